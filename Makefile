@@ -1,0 +1,45 @@
+# dtcp-bench: every stage is a `dtcp-bench` sub-command; these targets are the short forms.
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+TORCH_VERSION := 2.13.0
+# the seed, town and weather `make render` uses
+TOWN ?= town05_mixed
+WEATHER ?= HardRainNight
+SEED ?= 0
+OUT ?= runs/render
+
+.PHONY: install test test-fast lint format type bench render clean
+
+install:  ## create .venv, install torch (CPU build) first, then the project with its dev extras
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --upgrade pip
+	$(BIN)/pip install torch==$(TORCH_VERSION)
+	$(BIN)/pip install -e ".[dev]"
+
+test:  ## the whole test suite (slow end-to-end smokes included)
+	SDL_VIDEODRIVER=dummy $(BIN)/pytest -q
+
+test-fast:  ## unit tests only, no slow end-to-end runs
+	SDL_VIDEODRIVER=dummy $(BIN)/pytest -q -m "not slow"
+
+lint:  ## ruff check, ruff format --check, mypy
+	$(BIN)/ruff check dtcp_bench tests benchmarks
+	$(BIN)/ruff format --check dtcp_bench tests benchmarks
+	$(BIN)/mypy dtcp_bench
+
+format:
+	$(BIN)/ruff format dtcp_bench tests benchmarks
+	$(BIN)/ruff check --fix dtcp_bench tests benchmarks
+
+type:
+	$(BIN)/mypy dtcp_bench
+
+bench:  ## speed benchmarks: each prints a ratio against a baseline measured in the same run
+	SDL_VIDEODRIVER=dummy $(BIN)/python benchmarks/run_all.py
+
+render:  ## camera frame, semantic map and BEV of a town as PNGs
+	SDL_VIDEODRIVER=dummy $(BIN)/dtcp-bench render --town $(TOWN) --seed $(SEED) --weather $(WEATHER) --out $(OUT)
+
+clean:
+	rm -rf .pytest_cache .mypy_cache .ruff_cache build dist *.egg-info

@@ -1,0 +1,358 @@
+"""Actors of the town: background vehicles and cyclists (IDM/MOBIL that obey lights, stop signs and right of
+way), pedestrians (sidewalks and crosswalks, or a scripted crossing) and static obstacles.
+
+IDM parameters are set explicitly on our own classes: highway-env's intersection envs overwrite the class
+attributes of ``IDMVehicle`` for the whole process (probe gotcha 3), and a subclass attribute shields us from that.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import numpy as np
+from highway_env.vehicle.behavior import IDMVehicle
+from highway_env.vehicle.kinematics import Vehicle
+from highway_env.vehicle.objects import Obstacle
+
+from dtcp_bench.types import ActorKind, EdgeKey, JunctionKind, LightState, RoadOption
+
+if TYPE_CHECKING:
+    from dtcp_bench.world.road import TownRoad
+
+LOOKAHEAD = 40.0  # [m] car following looks this far into the next lane of the route
+STOP_LINE_MARGIN = 0.8  # [m] a stopping vehicle's front bumper stays this far behind the stop line
+STOPPED_SPEED = 0.3  # [m/s] below this a background vehicle counts as stopped at a stop sign
+YIELD_ZONE = 15.0  # [m] before a junction where vehicles register their arrival
+RING_YIELD_DISTANCE = 14.0  # [m] of ring upstream of an entry that must be clear to enter a roundabout
+
+
+class TownVehicle(IDMVehicle):
+    """A background car: IDM car following with bumper gaps, MOBIL lane changes, and junction rules."""
+
+    KIND = ActorKind.VEHICLE
+    LENGTH = 4.6  # [m]
+    WIDTH = 1.9  # [m]
+    ACC_MAX = 6.0  # [m/s²]
+    COMFORT_ACC_MAX = 2.5  # [m/s²]
+    COMFORT_ACC_MIN = -4.0  # [m/s²]
+    DISTANCE_WANTED = 2.5 + LENGTH  # [m] centre to centre, used by MOBIL through IDMVehicle.desired_gap
+    JAM_GAP = 2.5  # [m] bumper to bumper at standstill
+    TIME_WANTED = 1.2  # [s]
+    DELTA = 4.0  # []
+    POLITENESS = 0.1  # []
+    LANE_CHANGE_MIN_ACC_GAIN = 0.3  # [m/s²]
+    LANE_CHANGE_MAX_BRAKING_IMPOSED = 2.0  # [m/s²]
+    LANE_CHANGE_DELAY = 1.0  # [s]
+    YELLOW_DECELERATION = 3.0  # [m/s²] a vehicle stops at yellow if it can with at most this deceleration
+    MAX_STEERING_ANGLE = math.pi / 3  # [rad]
+    NO_LANE_CHANGE_BEFORE_END = 30.0  # [m] no lane changes this close to the end of a road
+    DEFAULT_TARGET_SPEED = 10.0  # [m/s], clipped by the lane's speed limit
+
+    road: TownRoad
+
+    def __init__(self, road, position, heading: float = 0, speed: float = 0, target_lane_index=None,
+                 target_speed: float | None = None, route=None, enable_lane_change: bool = True,
+                 timer: float | None = None, actor_id: int = 0) -> None:
+        super().__init__(road, position, heading, speed, target_lane_index, target_speed, route,
+                         enable_lane_change, timer)
+        self.actor_id = actor_id
+        self.granted: str | None = None  # junction id this vehicle was let into
+        self.stop_served = False
+        self.stopped_time = 0.0  # [s] continuously below STOPPED_SPEED
+        self.crash_time: float | None = None  # [s] simulated time of its first crash
+        self.color = None
+
+    def step(self, dt: float) -> None:
+        # IDM brakes hard when a gap is below the jam gap; never let that become reversing
+        self.action["acceleration"] = max(float(self.action.get("acceleration", 0.0)), -self.speed / dt)
+        super().step(dt)
+        self.speed = max(self.speed, 0.0)
+        if self.crashed and self.crash_time is None:
+            self.crash_time = self.road.time
+
+    def randomize_behavior(self) -> None:  # keep IDM parameters deterministic and explicit
+        pass
+
+    # ---------------------------------------------------------------- decisions
+    def act(self, action: dict | str | None = None) -> None:
+        if self.crashed:
+            return
+        self._extend_route()
+        self.follow_road()
+        lane_from, lane_to, _ = self.target_lane_index
+        lane = self.road.network.get_lane(self.target_lane_index)
+        s = lane.local_coordinates(self.position)[0]
+        if (
+            self.enable_lane_change
+            and len(self.road.network.graph[lane_from][lane_to]) > 1
+            and lane.length - s > self.NO_LANE_CHANGE_BEFORE_END
+        ):
+            self.change_lane_policy()
+        steering = float(np.clip(self.steering_control(self.target_lane_index), -self.MAX_STEERING_ANGLE,
+                                 self.MAX_STEERING_ANGLE))
+        acceleration = self.longitudinal(lane, s)
+        Vehicle.act(self, {"steering": steering, "acceleration": float(np.clip(acceleration, -self.ACC_MAX,
+                                                                                 self.ACC_MAX))})
+
+    def _extend_route(self) -> None:
+        """Keep at least two edges of route ahead: pick random turns at junctions (seeded by the road)."""
+        town = self.road.town
+        if not self.route:
+            self.route = [self.lane_index]
+        while len(self.route) < 4:
+            last = self.route[-1]
+            node = last[1]
+            nexts = sorted(town.successors.get(node, []))
+            if not nexts:
+                break
+            info = town.edges[(last[0], last[1])]
+            if info.kind == "road":
+                options = town.turn_options(node)
+                if not options:
+                    break
+                keys = sorted(options, key=int)
+                seq = options[keys[int(self.road.np_random.randint(len(keys)))]]
+                self.route.extend((a, b, None) for a, b in seq)
+            else:
+                self.route.append((node, nexts[0], None))
+
+    def next_route_lane(self):
+        """Lane index the vehicle will take after its current lane, following its route."""
+        route = list(self.route) if self.route else None
+        current = self.target_lane_index
+        nxt = self.road.network.next_lane(current, route=route, position=self.position,
+                                          np_random=self.road.np_random)
+        return None if nxt == current else nxt
+
+    def idm_term(self, gap: float, leader_speed: float) -> float:
+        """The IDM interaction term for a leader ``gap`` metres bumper to bumper ahead."""
+        ab = -self.COMFORT_ACC_MAX * self.COMFORT_ACC_MIN
+        dv = self.speed - leader_speed
+        s_star = self.JAM_GAP + max(0.0, self.speed * self.TIME_WANTED + self.speed * dv / (2 * math.sqrt(ab)))
+        return self.COMFORT_ACC_MAX * (s_star / max(gap, 0.1)) ** 2
+
+    def longitudinal(self, lane, s: float) -> float:
+        v0 = min(self.target_speed, lane.speed_limit or self.target_speed)
+        free = self.COMFORT_ACC_MAX * (1 - (max(self.speed, 0.0) / max(v0, 0.1)) ** self.DELTA)
+        term = 0.0
+        front, _ = self.road.neighbour_vehicles(self, self.target_lane_index)
+        if front is not None:
+            s_front = lane.local_coordinates(front.position)[0]
+            gap = s_front - s - (self.LENGTH + front.LENGTH) / 2
+            term = max(term, self.idm_term(gap, _speed_along(front, self.heading)))
+        remaining = lane.length - s
+        if remaining < LOOKAHEAD:
+            nxt = self.next_route_lane()
+            if nxt is not None:
+                nlane = self.road.network.get_lane(nxt)
+                nfront, _ = self.road.neighbour_vehicles(self, nxt)
+                if nfront is not None and nfront is not front:
+                    s_n = nlane.local_coordinates(nfront.position)[0]
+                    if s_n >= 0:
+                        gap = remaining + s_n - (self.LENGTH + nfront.LENGTH) / 2
+                        term = max(term, self.idm_term(gap, _speed_along(nfront, self.heading)))
+        stop_at = self.junction_stop_distance(lane, s)
+        if stop_at is not None:
+            gap = stop_at - self.LENGTH / 2 - STOP_LINE_MARGIN + self.JAM_GAP
+            term = max(term, self.idm_term(gap, 0.0))
+        if self.speed < STOPPED_SPEED:
+            self.stopped_time += 1.0 / self.road.simulation_frequency
+        else:
+            self.stopped_time = 0.0
+        return free - term
+
+    # ---------------------------------------------------------------- junction rules
+    def junction_stop_distance(self, lane, s: float) -> float | None:
+        """Distance [m] from the vehicle centre to where it must stop before the junction ahead, or None."""
+        road = self.road
+        town = road.town
+        edge: EdgeKey = (self.target_lane_index[0], self.target_lane_index[1])
+        info = town.edges.get(edge)
+        if info is None or info.kind != "road":
+            self.granted, self.stop_served = None, False
+            return None
+        node = edge[1]
+        jid = node.split(".")[0]
+        junction = town.junctions.get(jid)
+        if junction is None or junction.kind == JunctionKind.TERMINAL:
+            return None
+        if self.granted == jid:
+            return None
+        approach_i = road.traffic.approach_by_edge.get(edge)
+        if approach_i is not None:
+            decision = town.approaches[approach_i].stop_s
+        else:
+            decision = lane.length - 0.5
+        d = decision - s
+        if d < -1.0:
+            return None  # already past the decision point
+        if d > YIELD_ZONE + self.speed * 2:
+            return None
+        nxt = self.next_route_lane()
+        connector = (nxt[0], nxt[1]) if nxt is not None else None
+        if connector is None:
+            return None
+        t = road.time
+        must_stop = False
+        if junction.kind == JunctionKind.SIGNALISED and approach_i is not None:
+            state = road.traffic.light_state(approach_i, t)
+            if state == LightState.RED or (
+                state == LightState.YELLOW and d > self.speed**2 / (2 * self.YELLOW_DECELERATION)
+            ):
+                must_stop = True
+            elif not road.junction_may_enter(self, junction, connector):
+                must_stop = True
+        elif junction.kind == JunctionKind.STOP:
+            if not self.stop_served:
+                if self.speed < STOPPED_SPEED and d < 3.0 + STOP_LINE_MARGIN:
+                    self.stop_served = True
+                    road.register_arrival(jid, self.actor_id)
+                else:
+                    must_stop = True
+            if self.stop_served and not road.junction_may_enter(self, junction, connector):
+                must_stop = True
+        elif junction.kind == JunctionKind.UNCONTROLLED:
+            road.register_arrival(jid, self.actor_id)
+            if not road.junction_may_enter(self, junction, connector):
+                must_stop = True
+        elif junction.kind == JunctionKind.ROUNDABOUT:
+            if not road.ring_clear(self, connector):
+                must_stop = True
+        if must_stop:
+            return d
+        if d < 1.0:
+            self.granted = jid
+            road.unregister_arrival(jid, self.actor_id)
+        return None
+
+    @property
+    def kind(self) -> ActorKind:
+        return self.KIND
+
+
+class Cyclist(TownVehicle):
+    """A narrow, slow vehicle that keeps to its lane."""
+
+    KIND = ActorKind.CYCLIST
+    LENGTH = 1.8  # [m]
+    WIDTH = 0.7  # [m]
+    COMFORT_ACC_MAX = 1.2  # [m/s²]
+    COMFORT_ACC_MIN = -3.0  # [m/s²]
+    JAM_GAP = 1.5  # [m]
+    DISTANCE_WANTED = 1.5 + LENGTH  # [m]
+    DEFAULT_TARGET_SPEED = 4.5  # [m/s]
+
+    def __init__(self, *args, **kwargs) -> None:
+        kwargs["enable_lane_change"] = False
+        super().__init__(*args, **kwargs)
+
+
+def _speed_along(other, heading: float) -> float:
+    return float(other.speed * math.cos(other.heading - heading))
+
+
+class Pedestrian(Vehicle):
+    """A walker: follows a list of waypoints at walking speed; waits at crosswalks until it may cross.
+
+    Added to ``road.vehicles`` so it is stepped, collision-checked and seen by car following. It keeps its
+    initial ``lane_index`` (nobody needs a walker's lane) to avoid a closest-lane search every frame.
+    """
+
+    KIND = ActorKind.PEDESTRIAN
+    LENGTH = 0.7  # [m]
+    WIDTH = 0.7  # [m]
+    WALK_SPEED = 1.3  # [m/s]
+
+    road: TownRoad
+
+    def __init__(self, road, position, heading: float = 0.0, speed: float = WALK_SPEED, actor_id: int = 0,
+                 path: list[np.ndarray] | None = None, crossing: list[int] | None = None,
+                 wander: bool = True, start_time: float = 0.0) -> None:
+        super().__init__(road, position, heading, 0.0)
+        self.actor_id = actor_id
+        self.walk_speed = speed
+        self.path = [np.asarray(p, float) for p in (path or [])]
+        # crossing[k] = crosswalk index the leg ending at path[k] crosses (-1: sidewalk leg)
+        self.crossing = list(crossing or [-1] * len(self.path))
+        self.wander = wander
+        self.start_time = start_time
+        self.waiting = False
+        self.crossing_started = False
+        self.color = None
+
+    @property
+    def kind(self) -> ActorKind:
+        return self.KIND
+
+    def act(self, action=None) -> None:
+        pass
+
+    def on_state_update(self) -> None:  # walkers never need a lane
+        pass
+
+    def step(self, dt: float) -> None:
+        if self.crashed:
+            self.speed = 0.0
+            return
+        if self.road.time < self.start_time or not self.path:
+            self.speed = 0.0
+            if not self.path and self.wander:
+                self.road.pedestrians.plan_next(self)
+            return
+        target = self.path[0]
+        crossing = self.crossing[0]
+        if crossing >= 0 and not self.road.pedestrians.may_cross(self, crossing):
+            self.speed = 0.0
+            self.waiting = True
+            return
+        self.waiting = False
+        delta = target - self.position
+        dist = float(np.hypot(*delta))
+        step = self.walk_speed * dt
+        if dist > 1e-9:
+            self.heading = math.atan2(delta[1], delta[0])
+        if dist <= step:
+            self.position = target.copy()
+            self.path.pop(0)
+            if self.crossing.pop(0) >= 0:
+                self.crossing_started = False
+        else:
+            self.position = self.position + delta / dist * step
+        self.speed = self.walk_speed
+
+
+class StaticObstacle(Obstacle):
+    """A static layout object (barrier, box, broken-down car) the ego must avoid."""
+
+    KIND = ActorKind.OBSTACLE
+
+    def __init__(self, road, position, heading: float = 0.0, length: float = 2.0, width: float = 1.5,
+                 actor_id: int = 0) -> None:
+        self.LENGTH = length
+        self.WIDTH = width
+        super().__init__(road, position, heading)
+        self.actor_id = actor_id
+        self.check_collisions = False  # others check against it
+        self.color = None
+
+    @property
+    def kind(self) -> ActorKind:
+        return self.KIND
+
+
+def actor_kind(obj) -> ActorKind:
+    kind = getattr(obj, "kind", None)
+    if isinstance(kind, ActorKind):
+        return kind
+    return ActorKind.OBSTACLE if isinstance(obj, Obstacle) else ActorKind.VEHICLE
+
+
+__all__ = [
+    "Cyclist",
+    "Pedestrian",
+    "RoadOption",
+    "StaticObstacle",
+    "TownVehicle",
+    "actor_kind",
+]
