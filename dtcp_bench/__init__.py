@@ -1,20 +1,20 @@
-"""dtcp-bench: a benchmark harness for end-to-end driving by imitation learning (TCP vs DTCP) on highway-env."""
+"""dtcp-bench: a benchmark harness for end-to-end driving by imitation learning (TCP vs DTCP) on
+highway-env.
+
+Importing ``dtcp_bench`` stays light (scoring and report users need neither gymnasium nor torch). The
+gymnasium ids ``dtcp_bench/RouteDrive-v0`` and ``dtcp_bench/RouteDriveLite-v0`` are registered by
+``import dtcp_bench.world``, and also by ``import dtcp_bench`` when gymnasium has already been imported.
+"""
 
 from __future__ import annotations
+
+import sys
 
 __version__ = "0.1.0"
 
 __all__ = ["__version__"]
 
+if "gymnasium" in sys.modules:
+    from dtcp_bench.world import registration as _registration
 
-def _register_envs() -> None:
-    """Register the gymnasium ids lazily so `import dtcp_bench` stays light."""
-    from dtcp_bench.world import registration
-
-    registration.register_envs()
-
-
-try:  # registering needs gymnasium only; keep the package importable without it for scoring/report users
-    _register_envs()
-except ImportError:  # pragma: no cover - gymnasium is a hard dependency, but scoring must not need it
-    pass
+    _registration.register_envs()

@@ -57,7 +57,9 @@ def towns_cmd() -> None:
     for name in list_towns():
         t = load_town(name)
         kinds = Counter(j.kind.value for j in t.junctions.values())
-        typer.echo(f"{name:18s} {t.spec.split:8s} {t.road_length_m / 1000:5.2f} km  {dict(sorted(kinds.items()))}")
+        typer.echo(
+            f"{name:18s} {t.spec.split:8s} {t.road_length_m / 1000:5.2f} km  {dict(sorted(kinds.items()))}"
+        )
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,4 +1,5 @@
-"""One exception hierarchy for the harness. Messages name the file, the key, what was expected and what came."""
+"""One exception hierarchy for the harness. Messages name the file, the key, what was expected and what
+came."""
 
 from __future__ import annotations
 

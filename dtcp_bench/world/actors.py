@@ -2,7 +2,8 @@
 way), pedestrians (sidewalks and crosswalks, or a scripted crossing) and static obstacles.
 
 IDM parameters are set explicitly on our own classes: highway-env's intersection envs overwrite the class
-attributes of ``IDMVehicle`` for the whole process (probe gotcha 3), and a subclass attribute shields us from that.
+attributes of ``IDMVehicle`` for the whole process (probe gotcha 3), and a subclass attribute shields us
+from that.
 """
 
 from __future__ import annotations
@@ -50,17 +51,34 @@ class TownVehicle(IDMVehicle):
     DEFAULT_TARGET_SPEED = 10.0  # [m/s], clipped by the lane's speed limit
 
     road: TownRoad
+    speed: float
+    heading: float
+    position: np.ndarray
+    target_lane_index: tuple[str, str, int]
+    route: list | None
 
-    def __init__(self, road, position, heading: float = 0, speed: float = 0, target_lane_index=None,
-                 target_speed: float | None = None, route=None, enable_lane_change: bool = True,
-                 timer: float | None = None, actor_id: int = 0) -> None:
-        super().__init__(road, position, heading, speed, target_lane_index, target_speed, route,
-                         enable_lane_change, timer)
+    def __init__(
+        self,
+        road,
+        position,
+        heading: float = 0,
+        speed: float = 0,
+        target_lane_index=None,
+        target_speed: float | None = None,
+        route=None,
+        enable_lane_change: bool = True,
+        timer: float | None = None,
+        actor_id: int = 0,
+    ) -> None:
+        super().__init__(
+            road, position, heading, speed, target_lane_index, target_speed, route, enable_lane_change, timer
+        )
         self.actor_id = actor_id
         self.granted: str | None = None  # junction id this vehicle was let into
         self.stop_served = False
         self.stopped_time = 0.0  # [s] continuously below STOPPED_SPEED
         self.crash_time: float | None = None  # [s] simulated time of its first crash
+        self.lane_wait_at: float | None = None  # [m] ahead: waiting there for a gap to change lane
         self.color = None
 
     def step(self, dt: float) -> None:
@@ -80,20 +98,48 @@ class TownVehicle(IDMVehicle):
             return
         self._extend_route()
         self.follow_road()
-        lane_from, lane_to, _ = self.target_lane_index
+        lane_from, lane_to, lane_id = self.target_lane_index
         lane = self.road.network.get_lane(self.target_lane_index)
         s = lane.local_coordinates(self.position)[0]
-        if (
+        self.lane_wait_at = None
+        multi_lane = len(self.road.network.graph[lane_from][lane_to]) > 1
+        on_road = self.road.town.edges.get((lane_from, lane_to)) is not None and (
+            self.road.town.edges[(lane_from, lane_to)].kind == "road"
+        )
+        allowed = self.allowed_lanes() if multi_lane and on_road else None
+        if allowed and lane_id not in allowed and self.lane_index == self.target_lane_index:
+            self._obligatory_lane_change(lane, s, lane_id, allowed)
+        elif (
             self.enable_lane_change
-            and len(self.road.network.graph[lane_from][lane_to]) > 1
+            and multi_lane
+            and on_road
             and lane.length - s > self.NO_LANE_CHANGE_BEFORE_END
         ):
             self.change_lane_policy()
-        steering = float(np.clip(self.steering_control(self.target_lane_index), -self.MAX_STEERING_ANGLE,
-                                 self.MAX_STEERING_ANGLE))
-        acceleration = self.longitudinal(lane, s)
-        Vehicle.act(self, {"steering": steering, "acceleration": float(np.clip(acceleration, -self.ACC_MAX,
-                                                                                 self.ACC_MAX))})
+            if allowed and self.target_lane_index[2] not in allowed:
+                self.target_lane_index = (lane_from, lane_to, lane_id)  # never leave a lane the route needs
+        if self.target_lane_index[2] != lane_id:
+            lane = self.road.network.get_lane(self.target_lane_index)
+            s = lane.local_coordinates(self.position)[0]
+        self._next_lane_cache = self.next_route_lane()
+        steering = _clip(self.steering_control(self.target_lane_index), self.MAX_STEERING_ANGLE)
+        acceleration = _clip(self.longitudinal(lane, s), self.ACC_MAX)
+        self._next_lane_cache = None
+        Vehicle.act(self, {"steering": steering, "acceleration": acceleration})
+
+    def steering_control(self, target_lane_index) -> float:
+        """highway-env's cascaded lane-keeping controller (ControlledVehicle.steering_control), same formula,
+        written with scalar ``math`` instead of numpy calls on scalars (the probe's IDM ``act()`` cost)."""
+        target_lane = self.road.network.get_lane(target_lane_index)
+        s, lat = target_lane.local_coordinates(self.position)
+        future_heading = target_lane.heading_at(s + self.speed * self.TAU_PURSUIT)
+        speed = _not_zero(self.speed)
+        lateral_speed_command = -self.KP_LATERAL * lat
+        heading_command = math.asin(min(max(lateral_speed_command / speed, -1.0), 1.0))
+        heading_ref = future_heading + min(max(heading_command, -math.pi / 4), math.pi / 4)
+        heading_rate_command = self.KP_HEADING * _wrap_to_pi(heading_ref - self.heading)
+        slip = math.asin(min(max(self.LENGTH / 2 / speed * heading_rate_command, -1.0), 1.0))
+        return _clip(math.atan(2 * math.tan(slip)), self.MAX_STEERING_ANGLE)
 
     def _extend_route(self) -> None:
         """Keep at least two edges of route ahead: pick random turns at junctions (seeded by the road)."""
@@ -117,19 +163,70 @@ class TownVehicle(IDMVehicle):
             else:
                 self.route.append((node, nexts[0], None))
 
+    def allowed_lanes(self) -> set[int] | None:
+        """Lanes of the current road from which the route's next edge can be reached (None: any lane)."""
+        net = self.road.network
+        lane_from, lane_to, _ = self.target_lane_index
+        nxt = next((e for e in (self.route or []) if e[0] == lane_to), None)
+        if nxt is None:
+            return None
+        starts = [ln.position(0.0, 0.0) for ln in net.graph[nxt[0]][nxt[1]]]
+        lanes = net.graph[lane_from][lane_to]
+        allowed = {
+            i
+            for i, ln in enumerate(lanes)
+            if min(float(np.hypot(*(ln.position(ln.length, 0.0) - p))) for p in starts) < 0.5
+        }
+        return allowed if allowed and len(allowed) < len(lanes) else None
+
+    def _obligatory_lane_change(self, lane, s: float, lane_id: int, allowed: set[int]) -> None:
+        """Move one lane towards a lane the route needs when the gap is safe; wait before the end if not."""
+        lane_from, lane_to, _ = self.target_lane_index
+        step = 1 if min(allowed, key=lambda k: abs(k - lane_id)) > lane_id else -1
+        candidate = (lane_from, lane_to, lane_id + step)
+        preceding, following = self.road.neighbour_vehicles(self, candidate)
+        cand_lane = self.road.network.get_lane(candidate)
+        s_c = cand_lane.local_coordinates(self.position)[0]
+        safe = True
+        if preceding is not None:
+            gap = (
+                cand_lane.local_coordinates(preceding.position)[0]
+                - s_c
+                - (self.LENGTH + preceding.LENGTH) / 2
+            )
+            safe &= gap > 2.0 + 0.5 * self.speed
+        if following is not None:
+            gap = (
+                s_c
+                - cand_lane.local_coordinates(following.position)[0]
+                - (self.LENGTH + following.LENGTH) / 2
+            )
+            closing = max(0.0, following.speed - self.speed)
+            safe &= gap > 2.0 + 1.5 * closing + 0.3 * following.speed
+        if (safe and self.speed > 0.5) or (safe and preceding is None and following is None):
+            self.target_lane_index = candidate
+        else:
+            self.lane_wait_at = lane.length - 12.0 - s  # [m] ahead: wait here for a gap
+
     def next_route_lane(self):
         """Lane index the vehicle will take after its current lane, following its route."""
+        cached = getattr(self, "_next_lane_cache", None)
+        if cached is not None:
+            return cached
         route = list(self.route) if self.route else None
         current = self.target_lane_index
-        nxt = self.road.network.next_lane(current, route=route, position=self.position,
-                                          np_random=self.road.np_random)
+        nxt = self.road.network.next_lane(
+            current, route=route, position=self.position, np_random=self.road.np_random
+        )
         return None if nxt == current else nxt
 
     def idm_term(self, gap: float, leader_speed: float) -> float:
         """The IDM interaction term for a leader ``gap`` metres bumper to bumper ahead."""
         ab = -self.COMFORT_ACC_MAX * self.COMFORT_ACC_MIN
         dv = self.speed - leader_speed
-        s_star = self.JAM_GAP + max(0.0, self.speed * self.TIME_WANTED + self.speed * dv / (2 * math.sqrt(ab)))
+        s_star = self.JAM_GAP + max(
+            0.0, self.speed * self.TIME_WANTED + self.speed * dv / (2 * math.sqrt(ab))
+        )
         return self.COMFORT_ACC_MAX * (s_star / max(gap, 0.1)) ** 2
 
     def longitudinal(self, lane, s: float) -> float:
@@ -153,6 +250,8 @@ class TownVehicle(IDMVehicle):
                         gap = remaining + s_n - (self.LENGTH + nfront.LENGTH) / 2
                         term = max(term, self.idm_term(gap, _speed_along(nfront, self.heading)))
         stop_at = self.junction_stop_distance(lane, s)
+        if self.lane_wait_at is not None and self.lane_wait_at > -2.0:
+            stop_at = self.lane_wait_at if stop_at is None else min(stop_at, self.lane_wait_at)
         if stop_at is not None:
             gap = stop_at - self.LENGTH / 2 - STOP_LINE_MARGIN + self.JAM_GAP
             term = max(term, self.idm_term(gap, 0.0))
@@ -180,10 +279,7 @@ class TownVehicle(IDMVehicle):
         if self.granted == jid:
             return None
         approach_i = road.traffic.approach_by_edge.get(edge)
-        if approach_i is not None:
-            decision = town.approaches[approach_i].stop_s
-        else:
-            decision = lane.length - 0.5
+        decision = town.approaches[approach_i].stop_s if approach_i is not None else lane.length - 0.5
         d = decision - s
         if d < -1.0:
             return None  # already past the decision point
@@ -197,11 +293,11 @@ class TownVehicle(IDMVehicle):
         must_stop = False
         if junction.kind == JunctionKind.SIGNALISED and approach_i is not None:
             state = road.traffic.light_state(approach_i, t)
-            if state == LightState.RED or (
-                state == LightState.YELLOW and d > self.speed**2 / (2 * self.YELLOW_DECELERATION)
+            if (
+                state == LightState.RED
+                or (state == LightState.YELLOW and d > self.speed**2 / (2 * self.YELLOW_DECELERATION))
+                or not road.junction_may_enter(self, junction, connector)
             ):
-                must_stop = True
-            elif not road.junction_may_enter(self, junction, connector):
                 must_stop = True
         elif junction.kind == JunctionKind.STOP:
             if not self.stop_served:
@@ -216,9 +312,8 @@ class TownVehicle(IDMVehicle):
             road.register_arrival(jid, self.actor_id)
             if not road.junction_may_enter(self, junction, connector):
                 must_stop = True
-        elif junction.kind == JunctionKind.ROUNDABOUT:
-            if not road.ring_clear(self, connector):
-                must_stop = True
+        elif junction.kind == JunctionKind.ROUNDABOUT and not road.ring_clear(self, connector):
+            must_stop = True
         if must_stop:
             return d
         if d < 1.0:
@@ -248,6 +343,20 @@ class Cyclist(TownVehicle):
         super().__init__(*args, **kwargs)
 
 
+def _clip(x: float, bound: float) -> float:
+    return float(min(max(x, -bound), bound))
+
+
+def _not_zero(x: float, eps: float = 1e-2) -> float:
+    if abs(x) > eps:
+        return x
+    return eps if x >= 0 else -eps
+
+
+def _wrap_to_pi(x: float) -> float:
+    return ((x + math.pi) % (2 * math.pi)) - math.pi
+
+
 def _speed_along(other, heading: float) -> float:
     return float(other.speed * math.cos(other.heading - heading))
 
@@ -265,10 +374,22 @@ class Pedestrian(Vehicle):
     WALK_SPEED = 1.3  # [m/s]
 
     road: TownRoad
+    speed: float
+    heading: float
+    position: np.ndarray
 
-    def __init__(self, road, position, heading: float = 0.0, speed: float = WALK_SPEED, actor_id: int = 0,
-                 path: list[np.ndarray] | None = None, crossing: list[int] | None = None,
-                 wander: bool = True, start_time: float = 0.0) -> None:
+    def __init__(
+        self,
+        road,
+        position,
+        heading: float = 0.0,
+        speed: float = WALK_SPEED,
+        actor_id: int = 0,
+        path: list[np.ndarray] | None = None,
+        crossing: list[int] | None = None,
+        wander: bool = True,
+        start_time: float = 0.0,
+    ) -> None:
         super().__init__(road, position, heading, 0.0)
         self.actor_id = actor_id
         self.walk_speed = speed
@@ -279,6 +400,7 @@ class Pedestrian(Vehicle):
         self.start_time = start_time
         self.waiting = False
         self.crossing_started = False
+        self.crash_time: float | None = None  # [s] a walker that was hit leaves the road after a while
         self.color = None
 
     @property
@@ -294,6 +416,8 @@ class Pedestrian(Vehicle):
     def step(self, dt: float) -> None:
         if self.crashed:
             self.speed = 0.0
+            if self.crash_time is None:
+                self.crash_time = self.road.time
             return
         if self.road.time < self.start_time or not self.path:
             self.speed = 0.0
@@ -327,8 +451,9 @@ class StaticObstacle(Obstacle):
 
     KIND = ActorKind.OBSTACLE
 
-    def __init__(self, road, position, heading: float = 0.0, length: float = 2.0, width: float = 1.5,
-                 actor_id: int = 0) -> None:
+    def __init__(
+        self, road, position, heading: float = 0.0, length: float = 2.0, width: float = 1.5, actor_id: int = 0
+    ) -> None:
         self.LENGTH = length
         self.WIDTH = width
         super().__init__(road, position, heading)

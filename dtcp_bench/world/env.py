@@ -8,7 +8,7 @@ Observation (what a student sees), a Dict:
 
 Action: Box([0, 0, -1], [1, 1, 1]) = (throttle, brake, steer), mapped to the ego's kinematic bicycle model as
   acceleration = throttle · MAX_ACCELERATION − brake · MAX_DECELERATION    [m/s²] (never below standstill)
-  steering     = steer · MAX_STEERING_ANGLE                                [rad], positive turns right (clockwise)
+  steering     = steer · MAX_STEERING_ANGLE                                [rad], positive steers right
 
 Privileged state for experts (``env.unwrapped.privileged()``): BEV masks, ego pose, route, actors and light
 states. ``info`` reports route progress and events by name as they happen. Simulated time only.
@@ -19,7 +19,7 @@ from __future__ import annotations
 import copy
 import math
 import os
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
@@ -36,6 +36,10 @@ from dtcp_bench.world.scene import ActorSnapshot, SceneSnapshot
 from dtcp_bench.world.town import Town, list_towns, load_town
 from dtcp_bench.world.traffic import TrafficControl
 
+if TYPE_CHECKING:
+    from dtcp_bench.sensors.bev import Bev
+    from dtcp_bench.sensors.camera import Camera, CameraFrame
+
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
 MAX_ACCELERATION = 3.5  # [m/s²] at full throttle
@@ -43,6 +47,7 @@ MAX_DECELERATION = 8.0  # [m/s²] at full brake
 MAX_STEERING_ANGLE = 0.6  # [rad] at steer = ±1
 EGO_ID = 1
 OFF_ROAD_MARGIN = 1.3  # [m] beyond half a lane width from the nearest lane centre counts as off-road
+CRASH_CLEAR_TIME = 3.0  # [s] crashed background actors are removed (and replaced) after this
 GOAL_DISTANCE = 10.0  # [m] the route is complete within this of its end, past 99 % progress
 PROGRESS_WINDOW = 8  # [m] of dense route searched ahead of the current progress each step
 
@@ -64,7 +69,13 @@ def default_config() -> dict[str, Any]:
         "start_offset": 5.0,  # [m] into the first route edge
         "start_speed": 0.0,  # [m/s]
         "camera": {"width": 128, "height": 128, "pixels_per_metre": 3.0, "ego_row_fraction": 0.8},
-        "bev": {"size": 64, "pixels_per_metre": 2.0, "ego_row_fraction": 0.75, "history": 4, "history_stride": 2},
+        "bev": {
+            "size": 64,
+            "pixels_per_metre": 2.0,
+            "ego_row_fraction": 0.75,
+            "history": 4,
+            "history_stride": 2,
+        },
         "fast_paths": True,  # use the speed layer (bitwise identical to stock highway-env)
         "render_camera": True,  # render the camera image into observations
         "spawn_clearance": 25.0,  # [m] background actors keep this far from the ego at spawn
@@ -78,9 +89,18 @@ def default_config() -> dict[str, Any]:
 PRESETS: dict[str, dict[str, Any]] = {
     "default": {},
     "lite": {
-        "vehicles": 6, "cyclists": 1, "pedestrians": 4, "route_length": [150.0, 300.0],
+        "vehicles": 6,
+        "cyclists": 1,
+        "pedestrians": 4,
+        "route_length": [150.0, 300.0],
         "camera": {"width": 64, "height": 64, "pixels_per_metre": 2.0, "ego_row_fraction": 0.8},
-        "bev": {"size": 32, "pixels_per_metre": 1.0, "ego_row_fraction": 0.75, "history": 2, "history_stride": 2},
+        "bev": {
+            "size": 32,
+            "pixels_per_metre": 1.0,
+            "ego_row_fraction": 0.75,
+            "history": 2,
+            "history_stride": 2,
+        },
     },
 }
 
@@ -101,13 +121,16 @@ def resolve_config(overrides: dict[str, Any] | None) -> dict[str, Any]:
             if isinstance(config[key], dict) and isinstance(value, dict):
                 unknown = set(value) - set(config[key])
                 if unknown:
-                    raise ConfigError(None, f"{key}.{sorted(unknown)[0]}", f"one of {sorted(config[key])}", value)
+                    raise ConfigError(
+                        None, f"{key}.{sorted(unknown)[0]}", f"one of {sorted(config[key])}", value
+                    )
                 config[key] = {**config[key], **value}
             else:
                 config[key] = value
     if config["simulation_frequency"] % config["policy_frequency"]:
-        raise ConfigError(None, "simulation_frequency", "a multiple of policy_frequency",
-                          config["simulation_frequency"])
+        raise ConfigError(
+            None, "simulation_frequency", "a multiple of policy_frequency", config["simulation_frequency"]
+        )
     return config
 
 
@@ -117,6 +140,9 @@ class EgoVehicle(Vehicle):
     LENGTH = 4.6  # [m]
     WIDTH = 1.9  # [m]
     MAX_SPEED = 30.0  # [m/s]
+    speed: float
+    heading: float
+    position: np.ndarray
 
     def __init__(self, road, position, heading: float = 0.0, speed: float = 0.0) -> None:
         super().__init__(road, position, heading, speed)
@@ -129,10 +155,11 @@ class EgoVehicle(Vehicle):
         return ActorKind.EGO
 
     def step(self, dt: float) -> None:
+        speed = float(self.speed)
         acc = self.action.get("acceleration", 0.0)
-        self.action["acceleration"] = max(float(acc), -self.speed / dt)
+        self.action["acceleration"] = max(float(acc), -speed / dt)
         super().step(dt)
-        self.speed = max(self.speed, 0.0)
+        self.speed = max(float(self.speed), 0.0)
 
 
 def control_to_vehicle_action(action: np.ndarray) -> dict[str, float]:
@@ -145,7 +172,8 @@ def control_to_vehicle_action(action: np.ndarray) -> dict[str, float]:
 
 
 class RouteDriveEnv(AbstractEnv):
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+    metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 10}  # noqa: RUF012
+    road: TownRoad  # set by reset(); None before the first reset (highway-env's convention)
 
     def __init__(self, config: dict | None = None, render_mode: str | None = None) -> None:
         self._user_config = resolve_config(config)
@@ -154,12 +182,15 @@ class RouteDriveEnv(AbstractEnv):
         self.traffic: TrafficControl | None = None
         self.weather = Weather.CLEAR_NOON
         self.episode_seed = 0
-        self._camera = None
-        self._bev = None
+        self._camera: Camera | None = None
+        self._bev: Bev | None = None
         self._history: list[SceneSnapshot] = []
         self._frame_cache: tuple[int, Any] | None = None
+        self._scene_cache: tuple[int, SceneSnapshot] | None = None
         self._next_actor_id = EGO_ID + 1
+        self._constructing = True  # AbstractEnv.__init__ calls reset(); no episode is built until the user's
         super().__init__(config=None, render_mode=render_mode)
+        self._constructing = False
 
     # ---------------------------------------------------------------- highway-env plumbing
     @classmethod
@@ -184,12 +215,15 @@ class RouteDriveEnv(AbstractEnv):
             }
         )
         self.action_space = spaces.Box(
-            np.array([0.0, 0.0, -1.0], dtype=np.float32), np.array([1.0, 1.0, 1.0], dtype=np.float32),
+            np.array([0.0, 0.0, -1.0], dtype=np.float32),
+            np.array([1.0, 1.0, 1.0], dtype=np.float32),
             dtype=np.float32,
         )
 
     # ---------------------------------------------------------------- episode
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if getattr(self, "_constructing", False):
+            return None, {}
         gym.Env.reset(self, seed=seed)
         options = dict(options or {})
         if "config" in options:
@@ -204,6 +238,7 @@ class RouteDriveEnv(AbstractEnv):
         self.done = False
         self._history = []
         self._frame_cache = None
+        self._scene_cache: tuple[int, SceneSnapshot] | None = None
         self._events_seen = 0
         self._build_episode(rng, route_opts)
         obs = self._observe()
@@ -222,9 +257,15 @@ class RouteDriveEnv(AbstractEnv):
             self.weather = Weather(weather)
         except ValueError:
             raise UnknownNameError("weather", str(weather), [w.value for w in Weather]) from None
+        self.town.network.fast_paths = bool(cfg["fast_paths"])  # type: ignore[attr-defined]
         self.traffic = TrafficControl(self.town, rng)
-        self.road = TownRoad(self.town, self.traffic, np.random.RandomState(int(rng.integers(2**31 - 1))),
-                             cfg["simulation_frequency"], fast_paths=cfg["fast_paths"])
+        self.road = TownRoad(
+            self.town,
+            self.traffic,
+            np.random.RandomState(int(rng.integers(2**31 - 1))),
+            cfg["simulation_frequency"],
+            fast_paths=cfg["fast_paths"],
+        )
         self.road.record_history = False
         self.route = self._plan(route_cfg, rng)
         lane = self.town.lane(self.route.lanes[0])
@@ -246,7 +287,9 @@ class RouteDriveEnv(AbstractEnv):
         if "edges" in route_cfg:
             edges = [tuple(e) for e in route_cfg.pop("edges")]
         elif "start" in route_cfg:
-            edges = self.town.route_from_turns(tuple(route_cfg.pop("start")), list(route_cfg.pop("turns", [])))
+            edges = self.town.route_from_turns(
+                tuple(route_cfg.pop("start")), list(route_cfg.pop("turns", []))
+            )
         else:
             lo, hi = self.config["route_length"]
             edges = random_route(self.town, rng, lo, hi)
@@ -256,7 +299,9 @@ class RouteDriveEnv(AbstractEnv):
             raise ConfigError(None, f"route.{sorted(route_cfg)[0]}", "a known route key", sorted(route_cfg))
         for e in edges:
             if e not in self.town.edges:
-                raise UnknownNameError("edge", str(e), [str(k) for k in self.town.edges], where=self.town.name)
+                raise UnknownNameError(
+                    "edge", str(e), [str(k) for k in self.town.edges], where=self.town.name
+                )
         return plan_route(self.town, edges, start_s=start_offset)  # type: ignore[arg-type]
 
     def _new_id(self) -> int:
@@ -273,7 +318,10 @@ class RouteDriveEnv(AbstractEnv):
         clearance = float(cfg["spawn_clearance"])
 
         def free(p: np.ndarray, gap: float) -> bool:
-            return all(np.linalg.norm(p - q) > gap for q in taken[1:]) and np.linalg.norm(p - taken[0]) > clearance
+            return bool(
+                all(np.linalg.norm(p - q) > gap for q in taken[1:])
+                and np.linalg.norm(p - taken[0]) > clearance
+            )
 
         for klass, count in ((TownVehicle, int(cfg["vehicles"])), (Cyclist, int(cfg["cyclists"]))):
             placed, tries = 0, 0
@@ -290,26 +338,44 @@ class RouteDriveEnv(AbstractEnv):
                 if not free(p, 20.0):
                     continue
                 speed = float(rng.uniform(0.3, 0.8)) * (lane.speed_limit or 10.0)
-                v = klass(self.road, p, lane.heading_at(s), speed, target_lane_index=(*edge, lane_id),
-                          target_speed=min(klass.DEFAULT_TARGET_SPEED * float(rng.uniform(0.85, 1.15)),
-                                           lane.speed_limit or 10.0), actor_id=self._new_id())
+                v = klass(
+                    self.road,
+                    p,
+                    lane.heading_at(s),
+                    speed,
+                    target_lane_index=(*edge, lane_id),
+                    target_speed=min(
+                        klass.DEFAULT_TARGET_SPEED * float(rng.uniform(0.85, 1.15)), lane.speed_limit or 10.0
+                    ),
+                    actor_id=self._new_id(),
+                )
                 v.route = [(*edge, lane_id)]
                 self.road.vehicles.append(v)
                 taken.append(p)
                 placed += 1
-        for _ in range(int(cfg["pedestrians"])):
-            if not town.sidewalks:
-                break
+        placed, tries = 0, 0
+        while town.sidewalks and placed < int(cfg["pedestrians"]) and tries < 30 * int(cfg["pedestrians"]):
+            tries += 1
             sw = town.sidewalks[int(rng.integers(len(town.sidewalks)))]
             t = float(rng.uniform(0.1, 0.9))
             p = sw.start + t * (sw.end - sw.start)
+            if not free(p, 2.0):
+                continue
+            placed += 1
+            taken.append(p)
             ped = Pedestrian(self.road, p, actor_id=self._new_id(), speed=float(rng.uniform(1.0, 1.6)))
             self.road.pedestrians.plan_next(ped)
             self.road.vehicles.append(ped)
         for ob in cfg["obstacles"]:
             self.road.objects.append(
-                StaticObstacle(self.road, np.array(ob["position"], float), float(ob.get("heading", 0.0)),
-                               float(ob.get("length", 2.0)), float(ob.get("width", 1.5)), actor_id=self._new_id())
+                StaticObstacle(
+                    self.road,
+                    np.array(ob["position"], float),
+                    float(ob.get("heading", 0.0)),
+                    float(ob.get("length", 2.0)),
+                    float(ob.get("width", 1.5)),
+                    actor_id=self._new_id(),
+                )
             )
 
     # ---------------------------------------------------------------- stepping
@@ -333,7 +399,7 @@ class RouteDriveEnv(AbstractEnv):
             ego.crashed = False  # collisions are logged; the ego keeps driving as in CARLA
             self.steps += 1
             self._despawn_and_refill()
-        self.time = self.road.time
+        self.time = float(self.road.time)  # type: ignore[assignment]  # highway-env declares time as int
         self._frame_cache = None
         self._update_progress()
         self._update_ego_plan()
@@ -351,22 +417,31 @@ class RouteDriveEnv(AbstractEnv):
         town = self.town
         assert town is not None
         keep = []
-        removed = 0
+        removed = removed_walkers = 0
         for v in self.road.vehicles:
             if isinstance(v, TownVehicle):
                 info = town.edges.get((v.lane_index[0], v.lane_index[1]))
                 at_sink = (
-                    info is not None and info.kind == "road" and v.lane_index[1] not in town.successors
+                    info is not None
+                    and info.kind == "road"
+                    and v.lane_index[1] not in town.successors
                     and v.lane.local_coordinates(v.position)[0] > v.lane.length - 3.0
                 )
-                if at_sink or (v.crash_time is not None and self.road.time - v.crash_time > 3.0):
+                if at_sink or (v.crash_time is not None and self.road.time - v.crash_time > CRASH_CLEAR_TIME):
                     removed += 1
                     continue
+            elif (
+                isinstance(v, Pedestrian)
+                and v.crash_time is not None
+                and self.road.time - v.crash_time > CRASH_CLEAR_TIME
+            ):
+                removed_walkers += 1
+                continue
             keep.append(v)
-        if removed:
+        if removed or removed_walkers:
             self.road.vehicles = keep
             rng = np.random.default_rng([self.episode_seed, self.steps])
-            saved = {"vehicles": removed, "cyclists": 0, "pedestrians": 0, "obstacles": []}
+            saved = {"vehicles": removed, "cyclists": 0, "pedestrians": removed_walkers, "obstacles": []}
             cfg_backup = {k: self.config[k] for k in saved}
             self.config.update(saved)
             self.config["spawn_clearance"] = max(self.config["spawn_clearance"], 40.0)
@@ -401,8 +476,9 @@ class RouteDriveEnv(AbstractEnv):
     def _route_completed(self) -> bool:
         assert self.route is not None
         ego = self.road.ego
-        frac = self.route.cumulative[self._progress_index] / max(self.route.length, 1e-9)
-        return frac > 0.99 and float(np.linalg.norm(ego.position - self.route.points[-1])) < GOAL_DISTANCE
+        frac = float(self.route.cumulative[self._progress_index]) / max(self.route.length, 1e-9)
+        to_goal = float(np.linalg.norm(ego.position - self.route.points[-1]))
+        return bool(frac > 0.99 and to_goal < GOAL_DISTANCE)
 
     # ---------------------------------------------------------------- observations
     def _ego_frame(self, points: np.ndarray) -> np.ndarray:
@@ -436,19 +512,25 @@ class RouteDriveEnv(AbstractEnv):
         }
 
     def scene(self) -> SceneSnapshot:
+        """A snapshot of every actor's true polygon, the light states and the route (cached per step)."""
         assert self.traffic is not None and self.route is not None
+        cached = self._scene_cache
+        if cached is not None and cached[0] == self.steps:
+            return cached[1]
         ego = self.road.ego
-        actors = []
-        for v in self.road.vehicles + self.road.objects:
-            if v is ego:
-                continue
-            actors.append(_snapshot(v))
-        return SceneSnapshot(
-            time=float(self.road.time), ego=_snapshot(ego), actors=tuple(actors),
-            light_states=self.traffic.light_states(self.road.time), route=self.route.points,
+        others = [v for v in self.road.vehicles + self.road.objects if v is not ego]
+        snaps = _snapshots([ego, *others])
+        scene = SceneSnapshot(
+            time=float(self.road.time),
+            ego=snaps[0],
+            actors=tuple(snaps[1:]),
+            light_states=self.traffic.light_states(self.road.time),
+            route=self.route.points,
         )
+        self._scene_cache = (self.steps, scene)
+        return scene
 
-    def camera_frame(self):
+    def camera_frame(self) -> CameraFrame:
         """The current camera frame (RGB with weather, semantic and instance maps), rendered once per step."""
         if self._frame_cache is not None and self._frame_cache[0] == self.steps:
             return self._frame_cache[1]
@@ -458,7 +540,9 @@ class RouteDriveEnv(AbstractEnv):
         cfg = CameraConfig(**self.config["camera"])
         if self._camera is None or self._camera.town is not self.town or self._camera.config != cfg:
             self._camera = Camera(self.town, cfg)
-        frame = self._camera.render(self.scene(), self.weather, rng_seed=self.episode_seed * 100003 + self.steps)
+        frame = self._camera.render(
+            self.scene(), self.weather, rng_seed=self.episode_seed * 100003 + self.steps
+        )
         self._frame_cache = (self.steps, frame)
         return frame
 
@@ -466,9 +550,7 @@ class RouteDriveEnv(AbstractEnv):
         from dtcp_bench.sensors.bev import Bev, BevConfig
 
         assert self.town is not None
-        bcfg = dict(self.config["bev"])
-        stride = int(bcfg.pop("history_stride"))
-        cfg = BevConfig(**bcfg, history_stride=stride) if "history_stride" in BevConfig.__dataclass_fields__ else BevConfig(**bcfg)
+        cfg = BevConfig(**self.config["bev"])
         if self._bev is None or self._bev.town is not self.town or self._bev.config != cfg:
             self._bev = Bev(self.town, cfg)
         scene = self.scene()
@@ -486,8 +568,12 @@ class RouteDriveEnv(AbstractEnv):
         ego = self.road.ego
         return {
             "bev": self.bev(),
-            "ego": {"position": ego.position.copy(), "heading": float(ego.heading), "speed": float(ego.speed),
-                    "lane_index": ego.lane_index},
+            "ego": {
+                "position": ego.position.copy(),
+                "heading": float(ego.heading),
+                "speed": float(ego.speed),
+                "lane_index": ego.lane_index,
+            },
             "route": self.route,
             "progress_index": int(self._progress_index),
             "scene": self.scene(),
@@ -504,8 +590,16 @@ class RouteDriveEnv(AbstractEnv):
         ego = self.road.ego
         events: list[dict[str, Any]] = []
         for c in collisions:
-            events.append({"kind": "collision", "time": c.time, "other_kind": c.other_kind.value,
-                           "other_id": c.other_id, "position": list(c.position), "ego_speed": c.ego_speed})
+            events.append(
+                {
+                    "kind": "collision",
+                    "time": c.time,
+                    "other_kind": c.other_kind.value,
+                    "other_id": c.other_id,
+                    "position": list(c.position),
+                    "ego_speed": c.ego_speed,
+                }
+            )
         for i, a in enumerate(self.town.approaches):
             p0, p1 = np.array(a.stop_line[0]), np.array(a.stop_line[1])
             if _segments_cross(prev_position, ego.position, p0, p1):
@@ -514,12 +608,21 @@ class RouteDriveEnv(AbstractEnv):
                 if float(np.dot(moving, direction)) <= 0:
                     continue  # crossing the line backwards or from the other side of the road
                 state = self.traffic.light_state(i, self.road.time)
-                events.append({"kind": "stop_line_crossed", "time": float(self.road.time), "approach": i,
-                               "junction": a.junction, "control": a.kind.value,
-                               "light": state.name.lower() if a.kind.value == "signalised" else None,
-                               "speed": float(ego.speed)})
+                events.append(
+                    {
+                        "kind": "stop_line_crossed",
+                        "time": float(self.road.time),
+                        "approach": i,
+                        "junction": a.junction,
+                        "control": a.kind.value,
+                        "light": state.name.lower() if a.kind.value == "signalised" else None,
+                        "speed": float(ego.speed),
+                    }
+                )
         if self.is_off_road():
-            events.append({"kind": "off_road", "time": float(self.road.time), "position": ego.position.tolist()})
+            events.append(
+                {"kind": "off_road", "time": float(self.road.time), "position": ego.position.tolist()}
+            )
         return events
 
     def is_off_road(self) -> bool:
@@ -556,9 +659,10 @@ class RouteDriveEnv(AbstractEnv):
             return None
         from highway_env.envs.common.graphics import EnvViewer
 
-        if self.viewer is None:
-            self.viewer = EnvViewer(self)
-            self.viewer.enabled = True  # probe gotcha 1: headless viewers are disabled and render black
+        if getattr(self, "viewer", None) is None:
+            viewer = EnvViewer(self)
+            viewer.enabled = True  # probe gotcha 1: headless viewers are disabled and render black
+            self.viewer = viewer
         self.enable_auto_render = False  # gotcha 2: never render discarded intermediate frames
         self.viewer.display()
         return self.viewer.get_image()
@@ -592,14 +696,44 @@ def _default_town() -> str:
     raise UnknownNameError("town", "<default>", list_towns())
 
 
-def _snapshot(v) -> ActorSnapshot:
-    kind = getattr(v, "kind", None)
-    if not isinstance(kind, ActorKind):
-        kind = actor_kind(v)
-    return ActorSnapshot(
-        id=int(getattr(v, "actor_id", 0)), kind=kind, polygon=np.asarray(v.polygon()[:4], dtype=float),
-        position=np.array(v.position, dtype=float), heading=float(v.heading), speed=float(v.speed),
-    )
+def _snapshots(objects: list) -> list[ActorSnapshot]:
+    """Snapshots with each object's rectangle (LENGTH × WIDTH about its position and heading), all at once.
+
+    Same corners as highway-env's ``RoadObject.polygon()`` (rear-right, rear-left, front-left, front-right in
+    its frame), computed in one numpy expression instead of one small matrix product per object.
+    """
+    if not objects:
+        return []
+    pos = np.array([o.position for o in objects], dtype=float)
+    heading = np.array([o.heading for o in objects], dtype=float)
+    half_l = np.array([o.LENGTH / 2 for o in objects])
+    half_w = np.array([o.WIDTH / 2 for o in objects])
+    local = np.stack(
+        [
+            np.stack([-half_l, -half_w], 1),
+            np.stack([-half_l, half_w], 1),
+            np.stack([half_l, half_w], 1),
+            np.stack([half_l, -half_w], 1),
+        ],
+        axis=1,
+    )  # (N, 4, 2)
+    c, s = np.cos(heading)[:, None], np.sin(heading)[:, None]
+    world = np.stack([c * local[..., 0] - s * local[..., 1], s * local[..., 0] + c * local[..., 1]], -1)
+    world += pos[:, None, :]
+    snaps = []
+    for k, o in enumerate(objects):
+        kind = getattr(o, "kind", None)
+        snaps.append(
+            ActorSnapshot(
+                id=int(getattr(o, "actor_id", 0)),
+                kind=kind if isinstance(kind, ActorKind) else actor_kind(o),
+                polygon=world[k],
+                position=pos[k],
+                heading=float(heading[k]),
+                speed=float(o.speed),
+            )
+        )
+    return snaps
 
 
 def _segments_cross(a0: np.ndarray, a1: np.ndarray, b0: np.ndarray, b1: np.ndarray) -> bool:
@@ -611,5 +745,13 @@ def _segments_cross(a0: np.ndarray, a1: np.ndarray, b0: np.ndarray, b1: np.ndarr
     return (d1 > 0) != (d2 > 0) and (d3 > 0) != (d4 > 0) and d1 != 0 and d3 != d4
 
 
-__all__ = ["MAX_ACCELERATION", "MAX_DECELERATION", "MAX_STEERING_ANGLE", "LightState", "RouteDriveEnv",
-           "control_to_vehicle_action", "default_config", "resolve_config"]
+__all__ = [
+    "MAX_ACCELERATION",
+    "MAX_DECELERATION",
+    "MAX_STEERING_ANGLE",
+    "LightState",
+    "RouteDriveEnv",
+    "control_to_vehicle_action",
+    "default_config",
+    "resolve_config",
+]

@@ -1,4 +1,4 @@
-"""Pictures for people: a camera frame, its semantic and instance maps, the expert BEV and a town map as PNGs."""
+"""Pictures for people: a camera frame, its semantic and instance maps and the expert BEV as PNGs."""
 
 from __future__ import annotations
 
@@ -48,8 +48,12 @@ def colourise_instance(instance: np.ndarray) -> np.ndarray:
 def colourise_bev(bev: np.ndarray, channel_names: tuple[str, ...]) -> np.ndarray:
     """Composite BEV masks into one picture: later channels paint over earlier ones."""
     colours = {
-        "road": (70, 70, 70), "route": (40, 90, 160), "lane_markings": (200, 200, 200),
-        "stop_signs": (255, 128, 0), "lights_green": (0, 220, 0), "lights_yellow": (250, 220, 0),
+        "road": (70, 70, 70),
+        "route": (40, 90, 160),
+        "lane_markings": (200, 200, 200),
+        "stop_signs": (255, 128, 0),
+        "lights_green": (0, 220, 0),
+        "lights_yellow": (250, 220, 0),
         "lights_red": (255, 0, 0),
     }
     h, w = bev.shape[1:]
@@ -62,8 +66,11 @@ def colourise_bev(bev: np.ndarray, channel_names: tuple[str, ...]) -> np.ndarray
         if colour is None:
             age = _history_age(name)
             fade = 1.0 / (1 + age)
-            colour = (int(255 * fade), int(255 * fade), 0) if base.startswith("vehicles") else (
-                int(255 * fade), 0, int(255 * fade))
+            colour = (
+                (int(255 * fade), int(255 * fade), 0)
+                if base.startswith("vehicles")
+                else (int(255 * fade), 0, int(255 * fade))
+            )
         out[bev[i] > 0] = colour
     return out
 
@@ -81,20 +88,30 @@ def _bev_rank(name: str) -> tuple[int, int]:
     return (len(ranks), 0)
 
 
-def render_town_views(town: str, seed: int, weather: str, out: Path, steps: int = 20, size: int = 256) -> list[Path]:
+def render_town_views(
+    town: str, seed: int, weather: str, out: Path, steps: int = 20, size: int = 256
+) -> list[Path]:
     """Drive an idle ego for ``steps`` policy steps on a random route, then write the pictures."""
     from PIL import Image
 
-    from dtcp_bench.sensors.bev import BEV_CHANNELS
     from dtcp_bench.world.env import RouteDriveEnv
 
     out.mkdir(parents=True, exist_ok=True)
     ppm = 3.0 * size / 128
-    env = RouteDriveEnv(config={
-        "town": town, "weather": weather,
-        "camera": {"width": size, "height": size, "pixels_per_metre": ppm, "ego_row_fraction": 0.8},
-        "bev": {"size": 192, "pixels_per_metre": 3.0, "ego_row_fraction": 0.75, "history": 4, "history_stride": 2},
-    })
+    env = RouteDriveEnv(
+        config={
+            "town": town,
+            "weather": weather,
+            "camera": {"width": size, "height": size, "pixels_per_metre": ppm, "ego_row_fraction": 0.8},
+            "bev": {
+                "size": 192,
+                "pixels_per_metre": 3.0,
+                "ego_row_fraction": 0.75,
+                "history": 4,
+                "history_stride": 2,
+            },
+        }
+    )
     env.reset(seed=seed)
     for _ in range(steps):
         env.step(np.array([0.0, 1.0, 0.0]))
@@ -102,12 +119,16 @@ def render_town_views(town: str, seed: int, weather: str, out: Path, steps: int 
     frame = env.camera_frame()
     bev = env.bev()
     stem = f"{env.town.name}_seed{seed}_{env.weather.value}"  # type: ignore[union-attr]
-    paths = [out / f"{stem}_camera.png", out / f"{stem}_semantic.png", out / f"{stem}_instance.png",
-             out / f"{stem}_bev.png"]
+    paths = [
+        out / f"{stem}_camera.png",
+        out / f"{stem}_semantic.png",
+        out / f"{stem}_instance.png",
+        out / f"{stem}_bev.png",
+    ]
     Image.fromarray(frame.rgb).save(paths[0])
     Image.fromarray(colourise_semantic(frame.semantic)).save(paths[1])
     Image.fromarray(colourise_instance(frame.instance)).save(paths[2])
-    Image.fromarray(colourise_bev(bev, BEV_CHANNELS(env.config["bev"]["history"]) if callable(BEV_CHANNELS)
-                                  else BEV_CHANNELS)).resize((384, 384), Image.NEAREST).save(paths[3])
+    channels = env._bev.channels  # type: ignore[union-attr]
+    Image.fromarray(colourise_bev(bev, channels)).resize((384, 384), Image.Resampling.NEAREST).save(paths[3])
     env.close()
     return paths

@@ -1,10 +1,12 @@
-"""The town road: highway-env's Road plus simulated time, traffic control, junction bookkeeping, pedestrians and
-a collision log that records who the ego hit and when (stock highway-env only sets a sticky ``crashed`` flag).
+"""The town road: highway-env's Road plus simulated time, traffic control, junction bookkeeping, pedestrians
+and a collision log that records who the ego hit and when (stock highway-env only sets a sticky ``crashed``
+flag).
 """
 
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 from highway_env.road.road import Road
@@ -16,20 +18,28 @@ from dtcp_bench.world.town import Junction, Town
 from dtcp_bench.world.traffic import TrafficControl
 
 APPROACH_HORIZON = 60.0  # [m] vehicles this close to a junction are "approaching" it
+RING_YIELD_TIME = 4.0  # [s] ring traffic this close in time to the merge point has priority
 CROSSING_CLEAR_DISTANCE = 14.0  # [m] at unsignalised crosswalks walkers wait while a vehicle is this close
 
 
 class TownRoad(FastRoadMixin, Road):
-    def __init__(self, town: Town, traffic: TrafficControl, np_random: np.random.RandomState,
-                 simulation_frequency: float, fast_paths: bool = True) -> None:
-        super().__init__(network=town.network, vehicles=[], road_objects=[], np_random=np_random,
-                         record_history=False)
+    def __init__(
+        self,
+        town: Town,
+        traffic: TrafficControl,
+        np_random: np.random.RandomState,
+        simulation_frequency: float,
+        fast_paths: bool = True,
+    ) -> None:
+        super().__init__(
+            network=town.network, vehicles=[], road_objects=[], np_random=np_random, record_history=False
+        )
         self.fast_paths = fast_paths
         self.town = town
         self.traffic = traffic
         self.simulation_frequency = float(simulation_frequency)
         self.time = 0.0  # [s] simulated
-        self.ego = None
+        self.ego: Any = None  # the EgoVehicle, set by the env
         self.collision_log: list[CollisionEvent] = []
         self.pedestrians = PedestrianPlanner(self)
         self.occupants: dict[str, dict[EdgeKey, list[int]]] = {}
@@ -53,9 +63,11 @@ class TownRoad(FastRoadMixin, Road):
                 if intersecting:
                     self.collision_log.append(
                         CollisionEvent(
-                            time=round(self.time + dt, 6), other_kind=actor_kind(other),
+                            time=round(self.time + dt, 6),
+                            other_kind=actor_kind(other),
                             other_id=int(getattr(other, "actor_id", 0)),
-                            position=(float(ego.position[0]), float(ego.position[1])), ego_speed=float(ego.speed),
+                            position=(float(ego.position[0]), float(ego.position[1])),
+                            ego_speed=float(ego.speed),
                         )
                     )
         a.handle_collisions(b, dt)
@@ -107,8 +119,12 @@ class TownRoad(FastRoadMixin, Road):
 
     def junction_may_enter(self, v: TownVehicle, junction: Junction, connector: EdgeKey) -> bool:
         return self.traffic.may_enter(
-            v.actor_id, junction, connector, self.occupants.get(junction.id, {}),
-            self.approaching.get(junction.id, []), self.time,
+            v.actor_id,
+            junction,
+            connector,
+            self.occupants.get(junction.id, {}),
+            self.approaching.get(junction.id, []),
+            self.time,
         )
 
     def ring_clear(self, v: TownVehicle, entry: EdgeKey) -> bool:
@@ -125,7 +141,7 @@ class TownRoad(FastRoadMixin, Road):
             delta = merge - other.position
             dist = float(np.hypot(*delta))
             ahead = delta[0] * math.cos(other.heading) + delta[1] * math.sin(other.heading) > 0
-            if dist < 4.0 or (ahead and dist < RING_YIELD_DISTANCE):
+            if dist < 4.0 or (ahead and dist < max(RING_YIELD_DISTANCE, RING_YIELD_TIME * other.speed)):
                 return False
         return True
 
@@ -136,9 +152,7 @@ class PedestrianPlanner:
     def __init__(self, road: TownRoad) -> None:
         self.road = road
         town = road.town
-        self.approach_of_arm = {
-            (a.junction, a.arm): i for i, a in enumerate(town.approaches)
-        }
+        self.approach_of_arm = {(a.junction, a.arm): i for i, a in enumerate(town.approaches)}
 
     def plan_next(self, ped: Pedestrian) -> None:
         town = self.road.town
@@ -158,8 +172,11 @@ class PedestrianPlanner:
         crossing = [-1]
         if cw_index is not None:
             cw = town.crosswalks[cw_index]
-            near, far = (cw.start, cw.end) if np.linalg.norm(cw.start - target) < np.linalg.norm(
-                cw.end - target) else (cw.end, cw.start)
+            near, far = (
+                (cw.start, cw.end)
+                if np.linalg.norm(cw.start - target) < np.linalg.norm(cw.end - target)
+                else (cw.end, cw.start)
+            )
             path += [near.copy(), far.copy()]
             crossing += [-1, cw_index]
         ped.path, ped.crossing = path, crossing

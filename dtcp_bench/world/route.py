@@ -47,8 +47,14 @@ def _choose_lanes(town: Town, edges: list[EdgeKey], first_lane: int | None) -> l
             lane_id = (n - 1) if first_lane is None else min(first_lane, n - 1)
         else:
             prev_end = net.get_lane(lanes[-1]).position(net.get_lane(lanes[-1]).length, 0.0)  # type: ignore[attr-defined]
-            lane_id = int(np.argmin([np.linalg.norm(net.graph[a][b][i].position(0.0, 0.0) - prev_end)  # type: ignore[attr-defined]
-                                     for i in range(n)]))
+            lane_id = int(
+                np.argmin(
+                    [
+                        np.linalg.norm(net.graph[a][b][i].position(0.0, 0.0) - prev_end)  # type: ignore[attr-defined]
+                        for i in range(n)
+                    ]
+                )
+            )
         lanes.append((a, b, lane_id))
     # a turn connector starts from one lane only: make the road before it use that lane (no last-second jump)
     for k in range(len(lanes) - 1, 0, -1):
@@ -61,7 +67,9 @@ def _choose_lanes(town: Town, edges: list[EdgeKey], first_lane: int | None) -> l
     return lanes
 
 
-def plan_route(town: Town, edges: list[EdgeKey], start_s: float = 5.0, first_lane: int | None = None) -> PlannedRoute:
+def plan_route(
+    town: Town, edges: list[EdgeKey], start_s: float = 5.0, first_lane: int | None = None
+) -> PlannedRoute:
     """Build the dense route for ``edges``, starting ``start_s`` metres into the first edge."""
     if not edges:
         raise ValueError("a route needs at least one edge")
@@ -75,39 +83,55 @@ def plan_route(town: Town, edges: list[EdgeKey], start_s: float = 5.0, first_lan
     for k, index in enumerate(lanes):
         lane = net.get_lane(index)  # type: ignore[attr-defined]
         s0 = start_s if k == 0 else 0.0
-        n = max(1, int(math.floor((lane.length - s0) / DENSE_HOP)))
-        for s in np.linspace(s0, lane.length, n + 1)[:-1] if k < len(lanes) - 1 else np.linspace(s0, lane.length, n + 1):
+        n = max(1, math.floor((lane.length - s0) / DENSE_HOP))
+        for s in (
+            np.linspace(s0, lane.length, n + 1)[:-1]
+            if k < len(lanes) - 1
+            else np.linspace(s0, lane.length, n + 1)
+        ):
             pts.append(lane.position(float(s), 0.0))
             heads.append(float(lane.heading_at(float(s))))
             cmds.append(int(edge_options[k]))
             edge_of_point.append(k)
     points = np.array(pts)
     cumulative = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
-    commands = np.array(cmds)
+    edge_commands = np.array(cmds)
+    commands = edge_commands.copy()
     # the command of a junction is given COMMAND_LEAD metres before it
-    for i in range(len(commands) - 1, -1, -1):
-        if commands[i] == RoadOption.LANEFOLLOW:
+    for i in range(len(commands)):
+        if edge_commands[i] == RoadOption.LANEFOLLOW:
             j = np.searchsorted(cumulative, cumulative[i] + COMMAND_LEAD)
-            ahead = commands[i : min(j, len(commands))]
+            ahead = edge_commands[i : min(j, len(commands))]
             turns = ahead[ahead != RoadOption.LANEFOLLOW]
             if len(turns) and edge_options[edge_of_point[i]] == RoadOption.LANEFOLLOW:
                 commands[i] = turns[0]
     # keypoints: every edge end, subdivided to at most KEYPOINT_SPACING
     key_idx = [0]
     for i in range(1, len(points)):
-        if edge_of_point[i] != edge_of_point[i - 1] or cumulative[i] - cumulative[key_idx[-1]] >= KEYPOINT_SPACING:
+        if (
+            edge_of_point[i] != edge_of_point[i - 1]
+            or cumulative[i] - cumulative[key_idx[-1]] >= KEYPOINT_SPACING
+        ):
             key_idx.append(i)
     if key_idx[-1] != len(points) - 1:
         key_idx.append(len(points) - 1)
     return PlannedRoute(
-        town=town.name, edges=tuple(edges), lanes=tuple(lanes), points=points, headings=np.array(heads),
-        cumulative=cumulative, commands=commands, keypoints=points[key_idx], keypoint_s=cumulative[key_idx],
+        town=town.name,
+        edges=tuple(edges),
+        lanes=tuple(lanes),
+        points=points,
+        headings=np.array(heads),
+        cumulative=cumulative,
+        commands=commands,
+        keypoints=points[key_idx],
+        keypoint_s=cumulative[key_idx],
         start_s=start_s,
     )
 
 
 def _edge_options(town: Town, edges: list[EdgeKey]) -> list[RoadOption]:
-    """The command on each edge: the turn on connectors, the roundabout's turn on its entry/ring/exit edges."""
+    """The command on each edge: the turn on connectors, the roundabout's turn on its entry/ring/exit
+    edges."""
     options: list[RoadOption] = []
     for k, key in enumerate(edges):
         info = town.edges[key]
@@ -115,7 +139,9 @@ def _edge_options(town: Town, edges: list[EdgeKey]) -> list[RoadOption]:
             options.append(info.turn)
         elif info.kind in ("entry", "ring", "exit"):
             entry = next((edges[i] for i in range(k, -1, -1) if town.edges[edges[i]].kind == "entry"), None)
-            exit_ = next((edges[i] for i in range(k, len(edges)) if town.edges[edges[i]].kind == "exit"), None)
+            exit_ = next(
+                (edges[i] for i in range(k, len(edges)) if town.edges[edges[i]].kind == "exit"), None
+            )
             if entry is None or exit_ is None:
                 options.append(RoadOption.LANEFOLLOW)
                 continue
@@ -127,8 +153,13 @@ def _edge_options(town: Town, edges: list[EdgeKey]) -> list[RoadOption]:
     return options
 
 
-def random_route(town: Town, rng: np.random.Generator, min_length: float = 300.0, max_length: float = 900.0,
-                 max_tries: int = 50) -> list[EdgeKey]:
+def random_route(
+    town: Town,
+    rng: np.random.Generator,
+    min_length: float = 300.0,
+    max_length: float = 900.0,
+    max_tries: int = 50,
+) -> list[EdgeKey]:
     """A random route of road/junction edges, starting on a road edge that is not a terminal sink."""
     roads = sorted(town.road_edges())
     best: list[EdgeKey] = []

@@ -7,14 +7,16 @@ so they can be tested on hand-made snapshots.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
 from dtcp_bench.types import ActorKind, LightState
 
 
-@dataclass(frozen=True)
-class ActorSnapshot:
+class ActorSnapshot(NamedTuple):
+    """One actor (a NamedTuple: built for every actor every frame, so it must be cheap to make)."""
+
     id: int  # unique and stable within an episode; the ego is 1, 0 is never used (it marks "no instance")
     kind: ActorKind
     polygon: np.ndarray  # (4, 2) world corners, counter-clockwise or clockwise, convex

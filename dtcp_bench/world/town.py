@@ -1,30 +1,38 @@
-"""Towns as data: the TOML schema, its validation and the builder that turns a town into a highway-env network.
+"""Towns as data: the TOML schema, its validation and the builder that turns a town into a highway-env
+network.
 
-A town is a graph of junctions (signalised, stop-controlled, uncontrolled, roundabout, or a terminal at the town's
-edge) joined by straight, axis-aligned roads with a number of lanes per direction. The builder lays out lanes for
-right-hand traffic, connects every incoming lane to the outgoing roads through each junction (straight, left and
-right turns as circular arcs; roundabouts as a ring with tangent entry and exit arcs), and records the geometry
-the rest of the world needs: stop lines, crosswalks, sidewalks, drivable areas and which turn each connector is.
+A town is a graph of junctions (signalised, stop-controlled, uncontrolled, roundabout, or a terminal at the
+town's edge) joined by straight, axis-aligned roads with a number of lanes per direction. The builder lays out
+lanes for right-hand traffic, connects every incoming lane to the outgoing roads through each junction
+(straight, left and right turns as circular arcs; roundabouts as a ring with tangent entry and exit arcs), and
+records the geometry the rest of the world needs: stop lines, crosswalks, sidewalks, drivable areas and which
+turn each connector is.
 
 Coordinates follow highway-env: x to the east, y *down* the screen ("south"), headings ``atan2(dy, dx)``.
-A vehicle's right-hand side is its heading rotated by +90°, which is also highway-env's positive lateral offset.
+A vehicle's right-hand side is its heading rotated by +90°, which is also highway-env's positive lateral
+offset.
 """
 
 from __future__ import annotations
 
 import heapq
 import math
-import tomllib
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
+import tomllib
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from dtcp_bench.errors import TownError, UnknownNameError, did_you_mean
 from dtcp_bench.types import EdgeKey, JunctionKind, LaneIndex, RoadOption
+
+if TYPE_CHECKING:
+    from highway_env.road.lane import AbstractLane
+
+    from dtcp_bench.world.network import TownNetwork
 
 TOWNS_DIR = Path(__file__).resolve().parents[2] / "routes" / "towns"
 
@@ -57,17 +65,17 @@ def direction_name(u: np.ndarray) -> str:
     raise ValueError(f"not an axis direction: {u}")
 
 
-# --------------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------------------------
 # Schema (pydantic, unknown keys refused)
-# --------------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------------------------
 
 
 class SignalTiming(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    green: float = Field(12.0, gt=0)  # [s] per phase
-    yellow: float = Field(3.0, gt=0)  # [s]
-    all_red: float = Field(1.5, ge=0)  # [s] clearance between phases
+    green: float = Field(default=12.0, gt=0)  # [s] per phase
+    yellow: float = Field(default=3.0, gt=0)  # [s]
+    all_red: float = Field(default=1.5, ge=0)  # [s] clearance between phases
 
 
 class JunctionSpec(BaseModel):
@@ -80,7 +88,7 @@ class JunctionSpec(BaseModel):
     size: float | None = Field(None, gt=0)  # [m] half-size of the junction box; default from the widest arm
     ring_radius: float = Field(14.0, gt=4)  # [m] roundabouts: centre line of the inner ring lane
     ring_lanes: int = Field(1, ge=1, le=3)  # roundabouts
-    signal: SignalTiming = SignalTiming()  # signalised junctions
+    signal: SignalTiming = Field(default_factory=SignalTiming)  # signalised junctions
 
 
 class RoadSpec(BaseModel):
@@ -107,9 +115,9 @@ class TownSpec(BaseModel):
     roads: list[RoadSpec] = Field(min_length=1)
 
 
-# --------------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------------------------
 # Built town
-# --------------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------------------------
 
 
 @dataclass(frozen=True)
@@ -129,7 +137,8 @@ class EdgeInfo:
 
 @dataclass(frozen=True)
 class Approach:
-    """An incoming road at a controlled junction: where its stop line is and which signal group controls it."""
+    """An incoming road at a controlled junction: where its stop line is and which signal group controls
+    it."""
 
     junction: str
     arm: str
@@ -178,16 +187,19 @@ class Junction:
     def box(self) -> np.ndarray:
         """(4, 2) corners of the junction's drivable square (roundabouts: the square around the ring)."""
         c, s = self.center, self.size
-        return np.array([c + (-s, -s), c + (s, -s), c + (s, s), c + (-s, s)])
+        return np.array(
+            [c + np.array([-s, -s]), c + np.array([s, -s]), c + np.array([s, s]), c + np.array([-s, s])]
+        )
 
 
 @dataclass
 class Town:
-    """A built town: the highway-env network plus everything about it that highway-env has no notion of."""
+    """A built town: the highway-env network plus everything about it that highway-env has no notion
+    of."""
 
     spec: TownSpec
     path: Path | None
-    network: object  # highway_env.road.road.RoadNetwork (imported lazily)
+    network: TownNetwork  # a highway_env RoadNetwork (imported lazily)
     junctions: dict[str, Junction]
     edges: dict[EdgeKey, EdgeInfo]
     approaches: list[Approach]
@@ -224,8 +236,8 @@ class Town:
             out.setdefault(a, []).append(b)
         return out
 
-    def lane(self, index: LaneIndex):  # -> AbstractLane
-        return self.network.get_lane(index)  # type: ignore[attr-defined]
+    def lane(self, index: LaneIndex) -> AbstractLane:
+        return self.network.get_lane(index)
 
     def road_edges(self) -> list[EdgeKey]:
         return [k for k, e in self.edges.items() if e.kind == "road"]
@@ -256,22 +268,25 @@ class Town:
     def route_from_turns(self, start: EdgeKey, turns: list[str]) -> list[EdgeKey]:
         """Edges of the route that starts on road ``start`` and takes ``turns`` at successive junctions.
 
-        ``turns`` holds "left", "right" or "straight" per junction; at a roundabout "straight" is the exit most
-        nearly opposite the entry. The route ends on the road after the last junction.
+        ``turns`` holds "left", "right" or "straight" per junction; at a roundabout "straight" is the exit
+        most nearly opposite the entry. The route ends on the road after the last junction.
         """
         if start not in self.edges or self.edges[start].kind != "road":
             raise UnknownNameError("road edge", str(start), [str(k) for k in self.road_edges()])
         route = [start]
         for k, turn in enumerate(turns):
-            option = {"left": RoadOption.LEFT, "right": RoadOption.RIGHT, "straight": RoadOption.STRAIGHT}.get(turn)
+            option = {
+                "left": RoadOption.LEFT,
+                "right": RoadOption.RIGHT,
+                "straight": RoadOption.STRAIGHT,
+            }.get(turn)
             if option is None:
                 raise UnknownNameError("turn", turn, ["left", "right", "straight"], where=f"turns[{k}]")
             node = route[-1][1]
             options = self.turn_options(node)
             if option not in options:
-                raise ValueError(
-                    f"turns[{k}]: no {turn} turn at node {node!r}; possible: {sorted(o.name.lower() for o in options)}"
-                )
+                possible = sorted(o.name.lower() for o in options)
+                raise ValueError(f"turns[{k}]: no {turn} turn at node {node!r}; possible: {possible}")
             route.extend(options[option])
         return route
 
@@ -328,9 +343,9 @@ def turn_between(travel_in: np.ndarray, travel_out: np.ndarray) -> RoadOption:
     return RoadOption.RIGHT if cross > 0 else RoadOption.LEFT
 
 
-# --------------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------------------------
 # Loading and validation
-# --------------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------------------------
 
 
 def list_towns(directory: Path = TOWNS_DIR) -> list[str]:
@@ -351,7 +366,8 @@ _TOWN_CACHE: dict[tuple[str, float], Town] = {}
 
 
 def load_town(name_or_path: str | Path, directory: Path = TOWNS_DIR) -> Town:
-    """Load and build a town by name (``routes/towns/NAME.toml``) or path. Built towns are cached per process."""
+    """Load and build a town by name (``routes/towns/NAME.toml``) or path. Built towns are cached per
+    process."""
     path = town_path(str(name_or_path), directory)
     key = (str(path.resolve()), path.stat().st_mtime)
     if key not in _TOWN_CACHE:
@@ -431,11 +447,12 @@ def junction_size(spec: TownSpec, j: JunctionSpec, arm_lanes: list[int]) -> floa
 
 
 def roundabout_entry_radius(x_k: float, o: float, outer: float) -> float:
-    """Radius of the entry/exit arc from a road lane at lateral offset ``o``, ``x_k`` from the centre, to the ring.
+    """Radius of the entry/exit arc from a road lane at lateral offset ``o``, ``x_k`` from the centre, to the
+    ring.
 
     The arc meets the outer ring lane tangentially: its centre k = (x_k, o + r) lies at ``outer + r`` from the
-    ring's centre. ``x_k`` is set by the widest arm, where this is ROUNDABOUT_ENTRY_RADIUS; a narrower arm needs
-    a smaller arc (a fixed radius would leave its entry and exit off the ring).
+    ring's centre. ``x_k`` is set by the widest arm, where this is ROUNDABOUT_ENTRY_RADIUS; a narrower arm
+    needs a smaller arc (a fixed radius would leave its entry and exit off the ring).
     """
     return (x_k**2 + o**2 - outer**2) / (2 * (outer - o))
 
@@ -454,7 +471,10 @@ def validate_town(spec: TownSpec, path: Path | str | None = None) -> None:
         for end, name in (("from", road.from_), ("to", road.to)):
             if name not in by_id:
                 raise TownError(
-                    path, f"roads.{k}.{end}", "the id of a junction in this town", name,
+                    path,
+                    f"roads.{k}.{end}",
+                    "the id of a junction in this town",
+                    name,
                     "Dangling road." + did_you_mean(name, ids),
                 )
         if road.from_ == road.to:
@@ -463,18 +483,22 @@ def validate_town(spec: TownSpec, path: Path | str | None = None) -> None:
         if arm is None:
             a, b = by_id[road.from_], by_id[road.to]
             raise TownError(
-                path, f"roads.{k}", "an axis-aligned road (equal x or equal y at both ends)",
+                path,
+                f"roads.{k}",
+                "an axis-aligned road (equal x or equal y at both ends)",
                 f"({a.x}, {a.y}) -> ({b.x}, {b.y})",
             )
         back = {"E": "W", "W": "E", "N": "S", "S": "N"}[arm]
-        for jid, a in ((road.from_, arm), (road.to, back)):
-            if a in arms[jid]:
-                other = arms[jid][a]
+        for jid, end_arm in ((road.from_, arm), (road.to, back)):
+            if end_arm in arms[jid]:
+                other = arms[jid][end_arm]
                 raise TownError(
-                    path, f"roads.{k}", f"at most one road leaving junction {jid!r} towards {a}",
+                    path,
+                    f"roads.{k}",
+                    f"at most one road leaving junction {jid!r} towards {end_arm}",
                     f"roads.{other} and roads.{k} both do",
                 )
-            arms[jid][a] = k
+            arms[jid][end_arm] = k
     for k, j in enumerate(spec.junctions):
         n = len(arms[j.id])
         if j.kind == JunctionKind.TERMINAL and n != 1:
@@ -492,12 +516,14 @@ def validate_town(spec: TownSpec, path: Path | str | None = None) -> None:
             o = (n - 0.5) * spec.lane_width
             if x_k == 0.0 or roundabout_entry_radius(x_k, o, outer) < spec.lane_width:
                 raise TownError(
-                    path, f"junctions.{k}.ring_radius",
+                    path,
+                    f"junctions.{k}.ring_radius",
                     f"a ring wide enough for the {n}-lane arm {arm} (entry arc radius >= lane width)",
                     j.ring_radius,
                 )
     sizes = {
-        j.id: junction_size(spec, j, [spec.roads[r].lanes for r in arms[j.id].values()]) for j in spec.junctions
+        j.id: junction_size(spec, j, [spec.roads[r].lanes for r in arms[j.id].values()])
+        for j in spec.junctions
     }
     for k, road in enumerate(spec.roads):
         a, b = by_id[road.from_], by_id[road.to]
@@ -505,7 +531,8 @@ def validate_town(spec: TownSpec, path: Path | str | None = None) -> None:
         free = length - sizes[a.id] - sizes[b.id] - 2 * (CROSSWALK_WIDTH + STOP_LINE_GAP)
         if free < MIN_ROAD_LENGTH:
             raise TownError(
-                path, f"roads.{k}",
+                path,
+                f"roads.{k}",
                 f"junctions far enough apart to leave {MIN_ROAD_LENGTH:.0f} m of road between their boxes",
                 f"{a.id!r} and {b.id!r} are {length:.1f} m apart (overlapping junctions)",
             )
@@ -514,15 +541,16 @@ def validate_town(spec: TownSpec, path: Path | str | None = None) -> None:
             gap = max(abs(a.x - b.x), abs(a.y - b.y))
             if gap < sizes[a.id] + sizes[b.id] + 1.0:
                 raise TownError(
-                    path, f"junctions.{ids.index(b.id)}",
+                    path,
+                    f"junctions.{ids.index(b.id)}",
                     f"a junction clear of {a.id!r} (boxes must not overlap)",
                     f"{b.id!r} at ({b.x}, {b.y}), {gap:.1f} m from ({a.x}, {a.y})",
                 )
 
 
-# --------------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------------------------
 # Builder
-# --------------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------------------------------------------------------
 
 
 def node_in(jid: str, arm: str) -> str:
@@ -551,19 +579,24 @@ def build_town(spec: TownSpec, path: Path | None = None) -> Town:
         arms[road.from_][arm] = k
         arms[road.to][back] = k
     junctions: dict[str, Junction] = {}
-    for j in spec.junctions:
-        lanes = [spec.roads[r].lanes for r in arms[j.id].values()]
-        junctions[j.id] = Junction(
-            id=j.id, kind=j.kind, center=np.array([j.x, j.y], dtype=float), size=junction_size(spec, j, lanes),
-            arms=dict(arms[j.id]), signal=j.signal, ring_radius=j.ring_radius if j.kind == "roundabout" else 0.0,
-            ring_lanes=j.ring_lanes if j.kind == "roundabout" else 0,
+    for jspec in spec.junctions:
+        lanes = [spec.roads[r].lanes for r in arms[jspec.id].values()]
+        junctions[jspec.id] = Junction(
+            id=jspec.id,
+            kind=jspec.kind,
+            center=np.array([jspec.x, jspec.y], dtype=float),
+            size=junction_size(spec, jspec, lanes),
+            arms=dict(arms[jspec.id]),
+            signal=jspec.signal,
+            ring_radius=jspec.ring_radius if jspec.kind == "roundabout" else 0.0,
+            ring_lanes=jspec.ring_lanes if jspec.kind == "roundabout" else 0,
         )
     edges: dict[EdgeKey, EdgeInfo] = {}
     approaches: list[Approach] = []
     crosswalks: list[Crosswalk] = []
     sidewalks: list[SidewalkStrip] = []
     road_polygons: list[np.ndarray] = []
-    C, S, N = LineType.CONTINUOUS_LINE, LineType.STRIPED, LineType.NONE
+    continuous, striped, no_line = LineType.CONTINUOUS_LINE, LineType.STRIPED, LineType.NONE
 
     def speed_of(road: RoadSpec) -> float:
         return road.speed_limit or spec.default_speed_limit
@@ -580,9 +613,16 @@ def build_town(spec: TownSpec, path: Path | None = None) -> Town:
         p1 = jb.center - u * jb.size
         length = float(np.linalg.norm(p1 - p0))
         road_polygons.append(
-            np.array([p0 - right_of(u) * half, p1 - right_of(u) * half, p1 + right_of(u) * half, p0 + right_of(u) * half])
+            np.array(
+                [
+                    p0 - right_of(u) * half,
+                    p1 - right_of(u) * half,
+                    p1 + right_of(u) * half,
+                    p0 + right_of(u) * half,
+                ]
+            )
         )
-        for (jfrom, afrom, jto, ato, dvec, start, end) in (
+        for jfrom, afrom, jto, ato, dvec, start, end in (
             (ja, arm_a, jb, arm_b, u, p0, p1),
             (jb, arm_b, ja, arm_a, -u, p1, p0),
         ):
@@ -590,20 +630,29 @@ def build_town(spec: TownSpec, path: Path | None = None) -> Town:
             r = right_of(dvec)
             for i in range(n):
                 off = r * (i + 0.5) * w
-                line_types = (C if i == 0 else S, C if i == n - 1 else N)
+                line_types = (continuous if i == 0 else striped, continuous if i == n - 1 else no_line)
                 net.add_lane(
-                    key[0], key[1],
-                    StraightLane(start + off, end + off, width=w, line_types=line_types, speed_limit=speed_of(road)),
+                    key[0],
+                    key[1],
+                    StraightLane(
+                        start + off, end + off, width=w, line_types=line_types, speed_limit=speed_of(road)
+                    ),
                 )
             edges[key] = EdgeInfo(key, "road", None, RoadOption.LANEFOLLOW, length, speed_of(road), road=k)
             if jto.kind in (JunctionKind.SIGNALISED, JunctionKind.STOP):
-                stop_s = length - (CROSSWALK_WIDTH + STOP_LINE_GAP) if road.crosswalks else length - STOP_LINE_GAP
+                stop_s = (
+                    length - (CROSSWALK_WIDTH + STOP_LINE_GAP) if road.crosswalks else length - STOP_LINE_GAP
+                )
                 pos = start + dvec * stop_s
                 approaches.append(
                     Approach(
-                        junction=jto.id, arm=ato, edge=key, stop_s=stop_s,
+                        junction=jto.id,
+                        arm=ato,
+                        edge=key,
+                        stop_s=stop_s,
                         stop_line=(tuple(pos), tuple(pos + r * half)),  # type: ignore[arg-type]
-                        signal_group=0 if ato in ("N", "S") else 1, kind=jto.kind,
+                        signal_group=0 if ato in ("N", "S") else 1,
+                        kind=jto.kind,
                     )
                 )
         # sidewalks on both sides of the road, along its whole free length
@@ -631,7 +680,9 @@ def build_town(spec: TownSpec, path: Path | None = None) -> Town:
                 fwd = (node_out(ja.id, arm_a), node_in(jb.id, arm_b))
                 bwd = (node_out(jb.id, arm_b), node_in(ja.id, arm_a))
                 crosswalks.append(
-                    Crosswalk(jx.id, ax, poly, centre - r * (half + kerb), centre + r * (half + kerb), (fwd, bwd))
+                    Crosswalk(
+                        jx.id, ax, poly, centre - r * (half + kerb), centre + r * (half + kerb), (fwd, bwd)
+                    )
                 )
     # link sidewalks to the crosswalks at their ends
     for idx, swk in enumerate(sidewalks):
@@ -668,7 +719,12 @@ def build_town(spec: TownSpec, path: Path | None = None) -> Town:
                         o = (i + 0.5) * w
                         start = j.center - t * s + right_of(t) * o
                         end = j.center + b * s + right_of(b) * o
-                        net.add_lane(*key, StraightLane(start, end, width=w, line_types=(N, N), speed_limit=limit))
+                        net.add_lane(
+                            *key,
+                            StraightLane(
+                                start, end, width=w, line_types=(no_line, no_line), speed_limit=limit
+                            ),
+                        )
                     length = 2 * s
                 else:
                     i = min(n_in, n_out) - 1 if option == RoadOption.RIGHT else 0
@@ -682,7 +738,13 @@ def build_town(spec: TownSpec, path: Path | None = None) -> Town:
                     clockwise = option == RoadOption.RIGHT
                     phase1 = phase0 + (math.pi / 2 if clockwise else -math.pi / 2)
                     lane = CircularLane(
-                        centre, radius, phase0, phase1, clockwise=clockwise, width=w, line_types=(N, N),
+                        centre,
+                        radius,
+                        phase0,
+                        phase1,
+                        clockwise=clockwise,
+                        width=w,
+                        line_types=(no_line, no_line),
                         speed_limit=min(limit, _turn_speed(radius)),
                     )
                     net.add_lane(*key, lane)
@@ -692,8 +754,16 @@ def build_town(spec: TownSpec, path: Path | None = None) -> Town:
                 )
                 j.connectors[key] = option
     town = Town(
-        spec=spec, path=path, network=net, junctions=junctions, edges=edges, approaches=approaches,
-        crosswalks=crosswalks, sidewalks=sidewalks, road_polygons=road_polygons, lane_width=w,
+        spec=spec,
+        path=path,
+        network=net,
+        junctions=junctions,
+        edges=edges,
+        approaches=approaches,
+        crosswalks=crosswalks,
+        sidewalks=sidewalks,
+        road_polygons=road_polygons,
+        lane_width=w,
     )
     return town
 
@@ -703,12 +773,13 @@ def _turn_speed(radius: float, lateral_acc: float = 2.5) -> float:
     return max(3.0, math.sqrt(lateral_acc * radius))
 
 
-def _build_roundabout(spec: TownSpec, j: Junction, net, edges: dict[EdgeKey, EdgeInfo]) -> None:
-    """Ring lanes (counter-clockwise on screen, i.e. highway-env ``clockwise=False``) and tangent entry/exit arcs."""
+def _build_roundabout(spec: TownSpec, j: Junction, net: TownNetwork, edges: dict[EdgeKey, EdgeInfo]) -> None:
+    """Ring lanes (counter-clockwise on screen, i.e. highway-env ``clockwise=False``) and tangent entry/exit
+    arcs."""
     from highway_env.road.lane import CircularLane, LineType
 
     w = spec.lane_width
-    C, S, N = LineType.CONTINUOUS_LINE, LineType.STRIPED, LineType.NONE
+    continuous, striped, no_line = LineType.CONTINUOUS_LINE, LineType.STRIPED, LineType.NONE
     c = j.center
     outer = j.ring_radius + (j.ring_lanes - 1) * w
     ring_speed = _turn_speed(j.ring_radius)
@@ -729,12 +800,22 @@ def _build_roundabout(spec: TownSpec, j: Junction, net, edges: dict[EdgeKey, Edg
         ph0 = math.atan2(*(lane_pt - k_ent)[::-1])
         ph1 = math.atan2(*(tangent - k_ent)[::-1])
         sweep = (ph1 - ph0) % (2 * math.pi)
-        entry = CircularLane(k_ent, r_e, ph0, ph0 + sweep, clockwise=True, width=w, line_types=(N, N),
-                             speed_limit=ring_speed)
+        entry = CircularLane(
+            k_ent,
+            r_e,
+            ph0,
+            ph0 + sweep,
+            clockwise=True,
+            width=w,
+            line_types=(no_line, no_line),
+            speed_limit=ring_speed,
+        )
         ent_node = f"{j.id}.ring.{arm}.ent"
         key = (node_in(j.id, arm), ent_node)
         net.add_lane(*key, entry)
-        edges[key] = EdgeInfo(key, "entry", j.id, RoadOption.LANEFOLLOW, float(entry.length), ring_speed, arm_in=arm)
+        edges[key] = EdgeInfo(
+            key, "entry", j.id, RoadOption.LANEFOLLOW, float(entry.length), ring_speed, arm_in=arm
+        )
         # exit: leaves the ring towards +d on the right_of(d) side
         k_ext = c + d * x_k + right_of(d) * (o + r_e)
         lane_pt = c + d * x_k + right_of(d) * o
@@ -742,13 +823,22 @@ def _build_roundabout(spec: TownSpec, j: Junction, net, edges: dict[EdgeKey, Edg
         ph0 = math.atan2(*(tangent - k_ext)[::-1])
         ph1 = math.atan2(*(lane_pt - k_ext)[::-1])
         sweep = (ph1 - ph0) % (2 * math.pi)
-        exit_lane = CircularLane(k_ext, r_e, ph0, ph0 + sweep, clockwise=True, width=w, line_types=(N, N),
-                                 speed_limit=ring_speed)
+        exit_lane = CircularLane(
+            k_ext,
+            r_e,
+            ph0,
+            ph0 + sweep,
+            clockwise=True,
+            width=w,
+            line_types=(no_line, no_line),
+            speed_limit=ring_speed,
+        )
         ext_node = f"{j.id}.ring.{arm}.ext"
         key = (ext_node, node_out(j.id, arm))
         net.add_lane(*key, exit_lane)
-        edges[key] = EdgeInfo(key, "exit", j.id, RoadOption.LANEFOLLOW, float(exit_lane.length), ring_speed,
-                              arm_out=arm)
+        edges[key] = EdgeInfo(
+            key, "exit", j.id, RoadOption.LANEFOLLOW, float(exit_lane.length), ring_speed, arm_out=arm
+        )
         points.append((theta - alpha, arm, "ent"))
         points.append((theta + alpha, arm, "ext"))
     # ring: travel with decreasing phase; order the ring nodes by phase, descending, and join consecutive ones
@@ -762,8 +852,22 @@ def _build_roundabout(spec: TownSpec, j: Junction, net, edges: dict[EdgeKey, Edg
         key = (f"{j.id}.ring.{arm_a}.{kind_a}", f"{j.id}.ring.{arm_b}.{kind_b}")
         for lane_i in range(j.ring_lanes):
             radius = j.ring_radius + lane_i * w
-            line_types = (C if lane_i == 0 else S, C if lane_i == j.ring_lanes - 1 else N)
-            net.add_lane(*key, CircularLane(c, radius, start, end, clockwise=False, width=w, line_types=line_types,
-                                            speed_limit=ring_speed))
+            line_types = (
+                continuous if lane_i == 0 else striped,
+                continuous if lane_i == j.ring_lanes - 1 else no_line,
+            )
+            net.add_lane(
+                *key,
+                CircularLane(
+                    c,
+                    radius,
+                    start,
+                    end,
+                    clockwise=False,
+                    width=w,
+                    line_types=line_types,
+                    speed_limit=ring_speed,
+                ),
+            )
         length = j.ring_radius * (start - end)
         edges[key] = EdgeInfo(key, "ring", j.id, RoadOption.LANEFOLLOW, float(length), ring_speed)

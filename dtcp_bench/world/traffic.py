@@ -1,8 +1,8 @@
 """Traffic control: signal phase cycles per junction and the junction manager that grants right of way.
 
 Signals are pure functions of simulated time and a per-junction offset drawn from the episode seed, so the
-same seed gives the same phases. The junction manager decides, for background traffic, when a vehicle waiting at
-a junction may enter it: the box must be clear of vehicles on conflicting connectors, stop-controlled and
+same seed gives the same phases. The junction manager decides, for background traffic, when a vehicle waiting
+at a junction may enter it: the box must be clear of vehicles on conflicting connectors, stop-controlled and
 uncontrolled junctions serve waiting vehicles first come first served, and left turns on green yield to
 oncoming traffic that is close.
 """
@@ -59,7 +59,9 @@ class TrafficControl:
             if j.kind == JunctionKind.SIGNALISED:
                 timing = j.signal
                 cycle = 2 * (timing.green + timing.yellow + timing.all_red)
-                self.plans[jid] = SignalPlan(timing.green, timing.yellow, timing.all_red, float(rng.uniform(0, cycle)))
+                self.plans[jid] = SignalPlan(
+                    timing.green, timing.yellow, timing.all_red, float(rng.uniform(0, cycle))
+                )
         self.approach_by_edge = {a.edge: i for i, a in enumerate(town.approaches)}
         self.conflicts = {jid: _conflict_table(town, j) for jid, j in town.junctions.items() if j.connectors}
         # Vehicles waiting at a junction entry, in arrival order: junction -> {vehicle id: arrival time}
@@ -89,8 +91,8 @@ class TrafficControl:
     ) -> bool:
         """Whether a background vehicle waiting to take ``connector`` may enter ``junction`` now.
 
-        ``occupants``: vehicle ids on each connector of this junction. ``approaching``: (id, connector they will
-        take, distance to the box [m], speed [m/s]) of vehicles on this junction's incoming roads.
+        ``occupants``: vehicle ids on each connector of this junction. ``approaching``: (id, connector they
+        will take, distance to the box [m], speed [m/s]) of vehicles on this junction's incoming roads.
         """
         conflicts = self.conflicts.get(junction.id, {}).get(connector, set())
         for other_edge in conflicts:
@@ -132,7 +134,8 @@ def _sample_lane_polyline(lane, step: float = 1.0) -> np.ndarray:
 
 
 def _conflict_table(town: Town, junction: Junction) -> dict[EdgeKey, set[EdgeKey]]:
-    """For each connector, the connectors whose paths come within CONFLICT_CLEARANCE of it (same origin excluded)."""
+    """For each connector, the connectors whose paths come within CONFLICT_CLEARANCE of it (same origin
+    excluded)."""
     net = town.network
     paths: dict[EdgeKey, list[np.ndarray]] = {}
     for key in junction.connectors:
@@ -141,10 +144,15 @@ def _conflict_table(town: Town, junction: Junction) -> dict[EdgeKey, set[EdgeKey
     keys = sorted(paths)
     for i, a in enumerate(keys):
         for b in keys[i + 1 :]:
-            if a[0] == b[0]:
-                continue  # same incoming road: a queue, handled by car following
             pa = np.concatenate(paths[a])
             pb = np.concatenate(paths[b])
+            if a[0] == b[0]:
+                # same incoming road: lanes that start together form a queue (car following handles it);
+                # lanes that start side by side conflict only where one crosses the other
+                starts_a = np.array([p[0] for p in paths[a]])
+                starts_b = np.array([p[0] for p in paths[b]])
+                if np.linalg.norm(starts_a[:, None] - starts_b[None], axis=-1).min() < 0.5:
+                    continue
             d = np.linalg.norm(pa[:, None, :] - pb[None, :, :], axis=-1)
             if d.min() < CONFLICT_CLEARANCE:
                 table[a].add(b)

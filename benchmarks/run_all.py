@@ -1,0 +1,33 @@
+"""`make bench`: run every benchmark in turn; each prints its figures as ratios against a baseline measured in
+the same run. Figures also go to runs/bench/*.json."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+OUT = HERE.parent / "runs" / "bench"
+BENCHMARKS = [
+    ("bench_env.py", ["--json", str(OUT / "env.json")]),
+    ("bench_camera.py", ["--town", "town06_ring"]),
+    ("bench_fast_paths.py", []),
+]
+
+
+def main() -> int:
+    OUT.mkdir(parents=True, exist_ok=True)
+    failed = []
+    for script, args in BENCHMARKS:
+        print(f"\n=== {script} ===", flush=True)
+        rc = subprocess.call([sys.executable, str(HERE / script), *args])
+        if rc:
+            failed.append(script)
+    if failed:
+        print(f"\nfailed: {failed}", file=sys.stderr)
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

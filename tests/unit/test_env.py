@@ -1,0 +1,275 @@
+"""The route environment: spaces, action mapping, determinism, events, collision log, traffic rules."""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from dtcp_bench.types import ActorKind, LightState, RoadOption
+from dtcp_bench.world.actors import Pedestrian, TownVehicle
+from dtcp_bench.world.env import (
+    MAX_ACCELERATION,
+    MAX_DECELERATION,
+    MAX_STEERING_ANGLE,
+    RouteDriveEnv,
+    control_to_vehicle_action,
+    resolve_config,
+)
+from dtcp_bench.world.traffic import SignalPlan
+
+QUIET = {"vehicles": 0, "cyclists": 0, "pedestrians": 0}
+
+
+def lite_env(**config) -> RouteDriveEnv:
+    return RouteDriveEnv(config={"preset": "lite", **config})
+
+
+@pytest.mark.parametrize("env_id", ["dtcp_bench/RouteDriveLite-v0", "dtcp_bench/RouteDrive-v0"])
+def test_check_env_passes_on_every_registered_id(env_id):
+    env = gym.make(env_id)
+    check_env(env.unwrapped, skip_render_check=True)
+    env.close()
+
+
+def test_observation_matches_space_and_documented_keys():
+    env = lite_env()
+    obs, info = env.reset(seed=3)
+    assert set(obs) == {"image", "speed", "command", "target_point"}
+    assert obs["image"].shape == (64, 64, 3) and obs["image"].dtype == np.uint8
+    assert obs["image"].max() > 0  # never a black frame
+    assert env.observation_space.contains(obs)
+    assert 1 <= obs["command"] <= 6
+    assert {"route_progress_m", "route_length_m", "events", "weather", "seed"} <= set(info)
+
+
+def test_action_mapping_is_the_documented_one():
+    a = control_to_vehicle_action(np.array([1.0, 0.0, -1.0]))
+    assert a == {"acceleration": MAX_ACCELERATION, "steering": -MAX_STEERING_ANGLE}
+    b = control_to_vehicle_action(np.array([0.5, 0.25, 0.5]))
+    assert b["acceleration"] == pytest.approx(0.5 * MAX_ACCELERATION - 0.25 * MAX_DECELERATION)
+    assert b["steering"] == pytest.approx(0.5 * MAX_STEERING_ANGLE)
+
+
+def test_full_throttle_accelerates_and_braking_never_reverses():
+    env = lite_env(**QUIET)
+    env.reset(seed=0)
+    for _ in range(10):  # 1 s at 10 Hz
+        env.step(np.array([1.0, 0.0, 0.0]))
+    assert env.road.ego.speed == pytest.approx(MAX_ACCELERATION * 1.0, rel=1e-6)
+    for _ in range(20):
+        env.step(np.array([0.0, 1.0, 0.0]))
+    assert env.road.ego.speed == 0.0
+
+
+def test_malformed_actions_are_refused():
+    env = lite_env(**QUIET)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="3 finite numbers"):
+        env.step(np.array([np.nan, 0.0, 0.0]))
+    with pytest.raises(ValueError, match="3 finite numbers"):
+        env.step(np.array([1.0, 0.0]))
+
+
+def test_unknown_config_key_is_refused_with_suggestion():
+    with pytest.raises(Exception, match='Did you mean "vehicles"'):
+        resolve_config({"vehicle": 3})
+
+
+def _rollout(seed: int, steps: int, **config):
+    env = lite_env(**config)
+    obs, _ = env.reset(seed=seed)
+    rng = np.random.default_rng(123)
+    images, states = [obs["image"].copy()], []
+    for _ in range(steps):
+        action = np.array([rng.uniform(0.2, 0.8), 0.0, rng.uniform(-0.05, 0.05)])
+        obs, *_ = env.step(action)
+        images.append(obs["image"].copy())
+        states.append([(v.actor_id, *v.position, v.heading, v.speed) for v in env.road.vehicles])
+    return np.array(images), states
+
+
+def test_same_seed_and_actions_give_identical_observations_and_trajectories():
+    a_img, a_states = _rollout(5, 40)
+    b_img, b_states = _rollout(5, 40)
+    assert np.array_equal(a_img, b_img)
+    assert a_states == b_states
+    c_img, _ = _rollout(6, 5)
+    assert not np.array_equal(a_img[:6], c_img)
+
+
+def test_speed_layer_gives_bitwise_identical_trajectories_to_stock():
+    fast_img, fast_states = _rollout(11, 60, fast_paths=True, vehicles=10, pedestrians=6)
+    stock_img, stock_states = _rollout(11, 60, fast_paths=False, vehicles=10, pedestrians=6)
+    assert fast_states == stock_states
+    assert np.array_equal(fast_img, stock_img)
+
+
+def test_route_from_turns_and_commands():
+    env = lite_env(**QUIET)
+    obs, _info = env.reset(
+        seed=0,
+        options={
+            "route": {
+                "town": "town01_grid",
+                "start": ["T_W.E.out", "A1.W.in"],
+                "turns": ["straight", "right"],
+            }
+        },
+    )
+    route = env.route
+    assert route.edges[0] == ("T_W.E.out", "A1.W.in")
+    kinds = [env.town.edges[e].kind for e in route.edges]
+    assert kinds.count("connector") == 2
+    commands = set(route.commands.tolist())
+    assert {RoadOption.LANEFOLLOW, RoadOption.STRAIGHT, RoadOption.RIGHT} <= commands
+    # the command switches to the turn shortly before the junction, not at the start
+    assert route.commands[0] == RoadOption.LANEFOLLOW
+    # target point lies ahead of the ego (x forward in the ego frame)
+    assert obs["target_point"][0] > 0
+
+
+def _drive_straight(env, steps, throttle=0.6):
+    events = []
+    for _ in range(steps):
+        lane = env.town.lane(env.route.lanes[min(_route_edge(env), len(env.route.lanes) - 1)])
+        s = lane.local_coordinates(env.road.ego.position)[0]
+        heading_error = (lane.heading_at(s + 3.0) - env.road.ego.heading + math.pi) % (2 * math.pi) - math.pi
+        _, lat = lane.local_coordinates(env.road.ego.position)
+        steer = float(np.clip(1.5 * heading_error - 0.3 * lat, -1, 1))
+        target = 8.0
+        acc = throttle if env.road.ego.speed < target else 0.0
+        _, _, term, trunc, info = env.step(np.array([acc, 0.0, steer]))
+        events += info["events"]
+        if term or trunc:
+            break
+    return events
+
+
+def _route_edge(env):
+    ego = env.road.ego
+    edge = (ego.lane_index[0], ego.lane_index[1])
+    return env.route.edges.index(edge) if edge in env.route.edges else 0
+
+
+def test_collision_log_names_the_other_party_and_time():
+    env = lite_env(**QUIET)
+    env.reset(
+        seed=0, options={"route": {"town": "town01_grid", "start": ["T_W.E.out", "A1.W.in"], "turns": []}}
+    )
+    ego = env.road.ego
+    ahead = ego.position + 12.0 * np.array([math.cos(ego.heading), math.sin(ego.heading)])
+    ped = Pedestrian(env.road, ahead, actor_id=777, wander=False)
+    env.road.vehicles.append(ped)
+    events = _drive_straight(env, 40)
+    hits = [e for e in events if e["kind"] == "collision"]
+    assert hits, "driving into a standing walker must log a collision"
+    assert hits[0]["other_kind"] == ActorKind.PEDESTRIAN.value and hits[0]["other_id"] == 777
+    assert 0.5 < hits[0]["time"] < 4.0
+    assert not env.road.ego.crashed  # the ego keeps driving, as in CARLA
+
+
+def test_obstacle_collision_is_layout():
+    env = lite_env(**QUIET)
+    env.reset(
+        seed=0, options={"route": {"town": "town01_grid", "start": ["T_W.E.out", "A1.W.in"], "turns": []}}
+    )
+    ego = env.road.ego
+    ahead = ego.position + 15.0 * np.array([math.cos(ego.heading), math.sin(ego.heading)])
+    env.reset(
+        seed=0,
+        options={
+            "config": {"obstacles": [{"position": ahead.tolist(), "heading": float(ego.heading)}]},
+            "route": {"town": "town01_grid", "start": ["T_W.E.out", "A1.W.in"], "turns": []},
+        },
+    )
+    events = _drive_straight(env, 40)
+    kinds = {e["other_kind"] for e in events if e["kind"] == "collision"}
+    assert kinds == {ActorKind.OBSTACLE.value}
+
+
+def test_off_road_is_reported():
+    env = lite_env(**QUIET)
+    env.reset(seed=0)
+    events = []
+    for _ in range(40):
+        _, _, _, _, info = env.step(np.array([0.6, 0.0, 1.0]))
+        events += info["events"]
+    assert any(e["kind"] == "off_road" for e in events)
+
+
+def test_signal_plan_phases_hand_computed():
+    plan = SignalPlan(green=12.0, yellow=3.0, all_red=1.5, offset=0.0)
+    assert plan.cycle == 33.0
+    assert plan.state(0, 0.0) == LightState.GREEN
+    assert plan.state(0, 12.5) == LightState.YELLOW
+    assert plan.state(0, 15.2) == LightState.RED  # all-red clearance
+    assert plan.state(1, 15.2) == LightState.RED
+    assert plan.state(1, 16.5) == LightState.GREEN
+    assert plan.state(0, 16.5) == LightState.RED
+    assert plan.state(1, 28.6) == LightState.YELLOW
+    assert plan.state(0, 33.0) == LightState.GREEN  # next cycle
+    shifted = SignalPlan(12.0, 3.0, 1.5, offset=16.5)
+    assert shifted.state(1, 0.0) == LightState.GREEN
+
+
+def test_light_phases_are_deterministic_from_the_seed():
+    env = lite_env(**QUIET)
+    env.reset(seed=4)
+    a = {k: p.offset for k, p in env.traffic.plans.items()}
+    env.reset(seed=4)
+    assert a == {k: p.offset for k, p in env.traffic.plans.items()}
+    env.reset(seed=5)
+    assert a != {k: p.offset for k, p in env.traffic.plans.items()}
+
+
+def test_background_vehicles_never_cross_a_red_stop_line():
+    env = RouteDriveEnv(
+        config={"town": "town01_grid", "vehicles": 25, "render_camera": False, "pedestrians": 4}
+    )
+    env.reset(seed=2)
+    approaches = env.town.approaches
+    crossings = 0
+    prev = {v.actor_id: v.position.copy() for v in env.road.vehicles if isinstance(v, TownVehicle)}
+    from dtcp_bench.world.env import _segments_cross
+
+    for _ in range(600):  # 60 s
+        env.step(np.array([0.0, 1.0, 0.0]))
+        states = env.traffic.light_states(env.road.time)
+        for v in env.road.vehicles:
+            if not isinstance(v, TownVehicle) or v.actor_id not in prev:
+                continue
+            for i, a in enumerate(approaches):
+                if a.kind.value != "signalised":
+                    continue
+                if _segments_cross(
+                    prev[v.actor_id], v.position, np.array(a.stop_line[0]), np.array(a.stop_line[1])
+                ):
+                    crossings += 1
+                    assert (
+                        states[i] != LightState.RED
+                        or env.traffic.light_state(i, env.road.time - 0.1) != LightState.RED
+                    )
+        prev = {v.actor_id: v.position.copy() for v in env.road.vehicles if isinstance(v, TownVehicle)}
+    assert crossings > 5  # traffic did flow through the signals
+
+
+def test_idm_parameters_are_shielded_from_stock_intersection_env():
+    before = (TownVehicle.DISTANCE_WANTED, TownVehicle.COMFORT_ACC_MAX, TownVehicle.COMFORT_ACC_MIN)
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    saved = (IDMVehicle.DISTANCE_WANTED, IDMVehicle.COMFORT_ACC_MAX, IDMVehicle.COMFORT_ACC_MIN)
+    try:
+        env = gym.make("intersection-v1")
+        env.reset(seed=0)  # sets IDMVehicle class attributes process-wide (probe gotcha 3)
+        assert before == (
+            TownVehicle.DISTANCE_WANTED,
+            TownVehicle.COMFORT_ACC_MAX,
+            TownVehicle.COMFORT_ACC_MIN,
+        )
+        env.close()
+    finally:
+        IDMVehicle.DISTANCE_WANTED, IDMVehicle.COMFORT_ACC_MAX, IDMVehicle.COMFORT_ACC_MIN = saved
