@@ -238,7 +238,7 @@ class RouteDriveEnv(AbstractEnv):
         self.done = False
         self._history = []
         self._frame_cache = None
-        self._scene_cache: tuple[int, SceneSnapshot] | None = None
+        self._scene_cache = None
         self._events_seen = 0
         self._build_episode(rng, route_opts)
         obs = self._observe()
