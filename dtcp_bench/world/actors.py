@@ -79,6 +79,8 @@ class TownVehicle(IDMVehicle):
         self.stopped_time = 0.0  # [s] continuously below STOPPED_SPEED
         self.crash_time: float | None = None  # [s] simulated time of its first crash
         self.lane_wait_at: float | None = None  # [m] ahead: waiting there for a gap to change lane
+        self.ignores_rules = False  # scenarios: a red-light runner ignores lights, signs and right of way
+        self.override_acceleration: float | None = None  # [m/s²] scenarios: e.g. a lead car braking hard
         self.color = None
 
     def step(self, dt: float) -> None:
@@ -230,6 +232,8 @@ class TownVehicle(IDMVehicle):
         return self.COMFORT_ACC_MAX * (s_star / max(gap, 0.1)) ** 2
 
     def longitudinal(self, lane, s: float) -> float:
+        if self.override_acceleration is not None:
+            return self.override_acceleration
         v0 = min(self.target_speed, lane.speed_limit or self.target_speed)
         free = self.COMFORT_ACC_MAX * (1 - (max(self.speed, 0.0) / max(v0, 0.1)) ** self.DELTA)
         term = 0.0
@@ -264,6 +268,8 @@ class TownVehicle(IDMVehicle):
     # ---------------------------------------------------------------- junction rules
     def junction_stop_distance(self, lane, s: float) -> float | None:
         """Distance [m] from the vehicle centre to where it must stop before the junction ahead, or None."""
+        if self.ignores_rules:
+            return None
         road = self.road
         town = road.town
         edge: EdgeKey = (self.target_lane_index[0], self.target_lane_index[1])
@@ -444,6 +450,14 @@ class Pedestrian(Vehicle):
         else:
             self.position = self.position + delta / dist * step
         self.speed = self.walk_speed
+
+
+class ScriptedCyclist(Pedestrian):
+    """A cyclist on a scripted path (scenarios): moves like a walker, sized and classed as a cyclist."""
+
+    KIND = ActorKind.CYCLIST
+    LENGTH = 1.8  # [m]
+    WIDTH = 0.7  # [m]
 
 
 class StaticObstacle(Obstacle):

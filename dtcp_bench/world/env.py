@@ -31,7 +31,14 @@ from dtcp_bench.errors import ConfigError, UnknownNameError
 from dtcp_bench.types import ActorKind, LightState, RoadOption, Weather
 from dtcp_bench.world.actors import Cyclist, Pedestrian, StaticObstacle, TownVehicle, actor_kind
 from dtcp_bench.world.road import TownRoad
-from dtcp_bench.world.route import PlannedRoute, plan_route, random_route
+from dtcp_bench.world.route import (
+    PlannedRoute,
+    RouteRequest,
+    edges_for_request,
+    parse_route_request,
+    plan_route,
+)
+from dtcp_bench.world.scenarios_runtime import ScenarioRunner
 from dtcp_bench.world.scene import ActorSnapshot, SceneSnapshot
 from dtcp_bench.world.town import Town, list_towns, load_town
 from dtcp_bench.world.traffic import TrafficControl
@@ -46,7 +53,9 @@ MAX_ACCELERATION = 3.5  # [m/s²] at full throttle
 MAX_DECELERATION = 8.0  # [m/s²] at full brake
 MAX_STEERING_ANGLE = 0.6  # [rad] at steer = ±1
 EGO_ID = 1
+WRONG_WAY_ANGLE = math.radians(120)  # [rad] heading against the nearest lane beyond this is wrong-way
 OFF_ROAD_MARGIN = 1.3  # [m] beyond half a lane width from the nearest lane centre counts as off-road
+RESPAWN_CLEARANCE = 40.0  # [m] replacements for removed actors appear at least this far from the ego
 CRASH_CLEAR_TIME = 3.0  # [s] crashed background actors are removed (and replaced) after this
 GOAL_DISTANCE = 10.0  # [m] the route is complete within this of its end, past 99 % progress
 PROGRESS_WINDOW = 8  # [m] of dense route searched ahead of the current progress each step
@@ -245,19 +254,20 @@ class RouteDriveEnv(AbstractEnv):
         info = self._info(obs, None)
         return obs, info
 
-    def _build_episode(self, rng: np.random.Generator, route_opts: dict | None) -> None:
+    def _build_episode(self, rng: np.random.Generator, route_opts: dict | RouteRequest | None) -> None:
         cfg = self.config
-        route_cfg = dict(route_opts or cfg["route"] or {})
-        town_name = route_cfg.pop("town", None) or cfg["town"] or _default_town()
-        self.town = load_town(town_name)
-        weather = route_cfg.pop("weather", None) or cfg["weather"]
+        raw = route_opts if route_opts is not None else (cfg["route"] or {})
+        request = raw if isinstance(raw, RouteRequest) else parse_route_request(dict(raw))
+        self.request = request
+        self.town = load_town(request.town or cfg["town"] or _default_town())
+        weather = request.weather or cfg["weather"]
         if weather is None:
             weather = list(Weather)[int(rng.integers(len(Weather)))]
         try:
             self.weather = Weather(weather)
         except ValueError:
             raise UnknownNameError("weather", str(weather), [w.value for w in Weather]) from None
-        self.town.network.fast_paths = bool(cfg["fast_paths"])  # type: ignore[attr-defined]
+        self.town.network.fast_paths = bool(cfg["fast_paths"])
         self.traffic = TrafficControl(self.town, rng)
         self.road = TownRoad(
             self.town,
@@ -267,7 +277,9 @@ class RouteDriveEnv(AbstractEnv):
             fast_paths=cfg["fast_paths"],
         )
         self.road.record_history = False
-        self.route = self._plan(route_cfg, rng)
+        edges = edges_for_request(self.town, request, rng, tuple(cfg["route_length"]))
+        start_offset = request.start_offset if request.start_offset is not None else cfg["start_offset"]
+        self.route = plan_route(self.town, edges, start_s=float(start_offset))
         lane = self.town.lane(self.route.lanes[0])
         s0 = self.route.start_s
         ego = EgoVehicle(self.road, lane.position(s0, 0.0), lane.heading_at(s0), float(cfg["start_speed"]))
@@ -276,46 +288,35 @@ class RouteDriveEnv(AbstractEnv):
         self.controlled_vehicles = [ego]
         self._next_actor_id = EGO_ID + 1
         self._progress_index = 0
-        self._spawn_background(rng, route_cfg)
+        self.scenarios = ScenarioRunner(self, request.scenarios, rng)
+        counts = {
+            "vehicles": request.vehicles if request.vehicles is not None else cfg["vehicles"],
+            "cyclists": request.cyclists if request.cyclists is not None else cfg["cyclists"],
+            "pedestrians": request.pedestrians if request.pedestrians is not None else cfg["pedestrians"],
+        }
+        self._spawn_background(rng, counts, obstacles=cfg["obstacles"])
         max_seconds = cfg["max_seconds"]
         self.max_seconds = float(max_seconds) if max_seconds else 0.8 * self.route.length + 5.0
         self._update_ego_plan()
-
-    def _plan(self, route_cfg: dict, rng: np.random.Generator) -> PlannedRoute:
-        assert self.town is not None
-        start_offset = float(route_cfg.pop("start_offset", self.config["start_offset"]))
-        if "edges" in route_cfg:
-            edges = [tuple(e) for e in route_cfg.pop("edges")]
-        elif "start" in route_cfg:
-            edges = self.town.route_from_turns(
-                tuple(route_cfg.pop("start")), list(route_cfg.pop("turns", []))
-            )
-        else:
-            lo, hi = self.config["route_length"]
-            edges = random_route(self.town, rng, lo, hi)
-        for key in ("vehicles", "cyclists", "pedestrians", "obstacles", "id", "scenarios"):
-            route_cfg.pop(key, None)
-        if route_cfg:
-            raise ConfigError(None, f"route.{sorted(route_cfg)[0]}", "a known route key", sorted(route_cfg))
-        for e in edges:
-            if e not in self.town.edges:
-                raise UnknownNameError(
-                    "edge", str(e), [str(k) for k in self.town.edges], where=self.town.name
-                )
-        return plan_route(self.town, edges, start_s=start_offset)  # type: ignore[arg-type]
 
     def _new_id(self) -> int:
         self._next_actor_id += 1
         return self._next_actor_id - 1
 
-    def _spawn_background(self, rng: np.random.Generator, route_cfg: dict) -> None:
+    def _spawn_background(
+        self,
+        rng: np.random.Generator,
+        counts: dict[str, int],
+        obstacles: list | tuple = (),
+        clearance_override: float | None = None,
+    ) -> None:
         cfg = self.config
         town = self.town
         assert town is not None and self.route is not None
         road_edges = sorted(town.road_edges())
         taken: list[np.ndarray] = [self.road.ego.position.copy()]
-        taken += [v.position.copy() for v in self.road.vehicles if v is not self.road.ego]
-        clearance = float(cfg["spawn_clearance"])
+        taken += [v.position.copy() for v in self.road.vehicles + self.road.objects if v is not self.road.ego]
+        clearance = float(cfg["spawn_clearance"]) if clearance_override is None else clearance_override
 
         def free(p: np.ndarray, gap: float) -> bool:
             return bool(
@@ -323,7 +324,7 @@ class RouteDriveEnv(AbstractEnv):
                 and np.linalg.norm(p - taken[0]) > clearance
             )
 
-        for klass, count in ((TownVehicle, int(cfg["vehicles"])), (Cyclist, int(cfg["cyclists"]))):
+        for klass, count in ((TownVehicle, int(counts["vehicles"])), (Cyclist, int(counts["cyclists"]))):
             placed, tries = 0, 0
             while placed < count and tries < 30 * max(count, 1):
                 tries += 1
@@ -354,7 +355,8 @@ class RouteDriveEnv(AbstractEnv):
                 taken.append(p)
                 placed += 1
         placed, tries = 0, 0
-        while town.sidewalks and placed < int(cfg["pedestrians"]) and tries < 30 * int(cfg["pedestrians"]):
+        n_walkers = int(counts["pedestrians"])
+        while town.sidewalks and placed < n_walkers and tries < 30 * n_walkers:
             tries += 1
             sw = town.sidewalks[int(rng.integers(len(town.sidewalks)))]
             t = float(rng.uniform(0.1, 0.9))
@@ -366,7 +368,7 @@ class RouteDriveEnv(AbstractEnv):
             ped = Pedestrian(self.road, p, actor_id=self._new_id(), speed=float(rng.uniform(1.0, 1.6)))
             self.road.pedestrians.plan_next(ped)
             self.road.vehicles.append(ped)
-        for ob in cfg["obstacles"]:
+        for ob in obstacles:
             self.road.objects.append(
                 StaticObstacle(
                     self.road,
@@ -392,6 +394,7 @@ class RouteDriveEnv(AbstractEnv):
         log_start = len(self.road.collision_log)
         frames = int(self.config["simulation_frequency"] // self.config["policy_frequency"])
         dt = 1.0 / self.config["simulation_frequency"]
+        self.scenarios.update()
         for _ in range(frames):
             self.road.act()
             ego.act(control_to_vehicle_action(action))
@@ -441,15 +444,9 @@ class RouteDriveEnv(AbstractEnv):
         if removed or removed_walkers:
             self.road.vehicles = keep
             rng = np.random.default_rng([self.episode_seed, self.steps])
-            saved = {"vehicles": removed, "cyclists": 0, "pedestrians": removed_walkers, "obstacles": []}
-            cfg_backup = {k: self.config[k] for k in saved}
-            self.config.update(saved)
-            self.config["spawn_clearance"] = max(self.config["spawn_clearance"], 40.0)
-            try:
-                self._spawn_background(rng, {})
-            finally:
-                self.config.update(cfg_backup)
-                self.config["spawn_clearance"] = self._user_config["spawn_clearance"]
+            counts = {"vehicles": removed, "cyclists": 0, "pedestrians": removed_walkers}
+            clearance = max(float(self.config["spawn_clearance"]), RESPAWN_CLEARANCE)
+            self._spawn_background(rng, counts, clearance_override=clearance)
 
     def _update_progress(self) -> None:
         assert self.route is not None
@@ -557,17 +554,20 @@ class RouteDriveEnv(AbstractEnv):
         return self._bev.render(scene, self._history_for_bev(scene))
 
     def _history_for_bev(self, scene: SceneSnapshot) -> list[SceneSnapshot]:
-        self._history.append(scene)
+        if (
+            not self._history or self._history[-1] is not scene
+        ):  # once per step, however often bev() is called
+            self._history.append(scene)
         keep = (self.config["bev"]["history"]) * self.config["bev"]["history_stride"] + 1
         self._history = self._history[-keep:]
-        return list(self._history)
+        return list(self._history[:-1])  # Bev.render wants the past only, oldest first
 
-    def privileged(self) -> dict[str, Any]:
-        """Everything an expert may know: BEV, ego state, route, actors, lights, progress."""
+    def privileged(self, bev: bool = True) -> dict[str, Any]:
+        """Everything an expert may know: BEV (rendered only when asked), ego state, route, actors, lights."""
         assert self.route is not None and self.traffic is not None and self.town is not None
         ego = self.road.ego
         return {
-            "bev": self.bev(),
+            "bev": self.bev() if bev else None,
             "ego": {
                 "position": ego.position.copy(),
                 "heading": float(ego.heading),
@@ -626,12 +626,27 @@ class RouteDriveEnv(AbstractEnv):
         return events
 
     def is_off_road(self) -> bool:
+        return self.lane_status()["off_road"]
+
+    def lane_status(self) -> dict[str, bool]:
+        """Where the ego is with respect to the driving lanes (the leaderboard's OutsideRouteLanesTest).
+
+        off_road: farther than half a lane width + OFF_ROAD_MARGIN from the nearest lane centre line;
+        wrong_way: on a road (not in a junction) with the nearest lane pointing against the ego (> 120°);
+        in_junction: the nearest lane is a junction connector, ring, entry or exit.
+        """
+        assert self.town is not None
         ego = self.road.ego
         index = self.road.network.get_closest_lane_index(ego.position, None)
         lane = self.road.network.get_lane(index)
         s, lat = lane.local_coordinates(ego.position)
         outside_ends = s < -1.0 or s > lane.length + 1.0
-        return bool(abs(lat) > lane.width_at(s) / 2 + OFF_ROAD_MARGIN or outside_ends)
+        off_road = bool(abs(lat) > lane.width_at(s) / 2 + OFF_ROAD_MARGIN or outside_ends)
+        info = self.town.edges.get((index[0], index[1]))
+        in_junction = info is not None and info.kind != "road"
+        angle = abs((float(ego.heading) - lane.heading_at(s) + math.pi) % (2 * math.pi) - math.pi)
+        wrong_way = bool(not in_junction and not off_road and angle > WRONG_WAY_ANGLE)
+        return {"off_road": off_road, "wrong_way": wrong_way, "in_junction": bool(in_junction)}
 
     def _info(self, obs, action) -> dict[str, Any]:
         assert self.route is not None
@@ -650,6 +665,7 @@ class RouteDriveEnv(AbstractEnv):
             "ego_heading": float(ego.heading),
             "speed": float(ego.speed),
             "command": int(self.command()),
+            "scenarios": self.scenarios.status(),
             "events": [],
         }
 

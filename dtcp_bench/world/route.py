@@ -4,15 +4,117 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from dtcp_bench.types import EdgeKey, LaneIndex, RoadOption
+from dtcp_bench.errors import RouteError, did_you_mean
+from dtcp_bench.types import EdgeKey, LaneIndex, RoadOption, Weather
+from dtcp_bench.world.scenarios import ScenarioSpec
 from dtcp_bench.world.town import DIRECTIONS, Town, turn_between
 
 DENSE_HOP = 1.0  # [m] spacing of the dense route (the leaderboard's hop resolution)
 KEYPOINT_SPACING = 30.0  # [m] at most between keypoints (target points)
 COMMAND_LEAD = 15.0  # [m] before a junction the command switches from LANEFOLLOW to the turn
+
+
+class RouteRequest(BaseModel):
+    """What a route is, as a user writes it (a route suite entry, or ``reset(options={"route": ...})``).
+
+    The path is given by exactly one of: ``start`` (a road edge) with ``turns`` at successive junctions,
+    ``edges`` (every edge, in order), or ``waypoints`` (world points on the road, joined by shortest paths).
+    None of them: a random route in the town, drawn from the episode seed. Densities left out take the
+    environment config's values.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    id: str | None = None
+    town: str | None = None
+    start: tuple[str, str] | None = None
+    turns: list[Literal["left", "right", "straight"]] = Field(default_factory=list)
+    edges: list[tuple[str, str]] | None = None
+    waypoints: list[tuple[float, float]] | None = None
+    weather: Weather | None = None
+    vehicles: int | None = Field(None, ge=0, le=200)  # background cars []
+    cyclists: int | None = Field(None, ge=0, le=50)  # []
+    pedestrians: int | None = Field(None, ge=0, le=200)  # []
+    scenarios: list[ScenarioSpec] = Field(default_factory=list)
+    start_offset: float | None = Field(None, ge=0)  # [m] into the first edge
+
+    @model_validator(mode="after")
+    def _one_path(self) -> RouteRequest:
+        given = [k for k in ("start", "edges", "waypoints") if getattr(self, k) is not None]
+        if len(given) > 1:
+            raise ValueError(f"give one of start/edges/waypoints, not {given}")
+        if self.turns and self.start is None:
+            raise ValueError("turns need a start edge")
+        return self
+
+
+def parse_route_request(raw: dict, file: str | None = None, key_prefix: str = "route") -> RouteRequest:
+    """Validate a route dict; errors name the file, the key, what was expected and what came."""
+    try:
+        return RouteRequest.model_validate(raw)
+    except ValidationError as exc:
+        from dtcp_bench.world.scenarios import SCENARIO_KINDS
+
+        err = exc.errors()[0]
+        # drop pydantic's discriminator tag from the path: scenarios.0.cut_in.speed -> scenarios.0.speed
+        parts = [str(p) for p in err["loc"]]
+        tag = next((p for p in parts if p in SCENARIO_KINDS), None)
+        parts = [p for p in parts if p != tag]
+        loc = ".".join(parts)
+        key = f"{key_prefix}.{loc}" if loc else key_prefix
+        expected = err["msg"]
+        hint = ""
+        if err["type"] == "extra_forbidden":
+            fields = SCENARIO_KINDS[tag].model_fields if tag else RouteRequest.model_fields
+            expected = "a known key"
+            hint = did_you_mean(parts[-1], fields) + f" Known keys: {sorted(fields)}."
+        elif err["type"] == "union_tag_invalid":
+            hint = did_you_mean(str(err.get("input", {}).get("kind", "")), SCENARIO_KINDS) + (
+                f" Known scenarios: {sorted(SCENARIO_KINDS)}."
+            )
+        raise RouteError(file, key, expected, err.get("input"), hint) from None
+
+
+def edges_for_request(
+    town: Town,
+    request: RouteRequest,
+    rng: np.random.Generator,
+    length_range: tuple[float, float],
+    file: str | None = None,
+    key_prefix: str = "route",
+) -> list[EdgeKey]:
+    """The edge sequence a request asks for, checked against the town."""
+    try:
+        if request.edges is not None:
+            edges = [tuple(e) for e in request.edges]
+            for k, e in enumerate(edges):
+                if e not in town.edges:
+                    raise RouteError(
+                        file, f"{key_prefix}.edges.{k}", f"an edge of town {town.name!r}", list(e)
+                    )
+            return edges  # type: ignore[return-value]
+        if request.start is not None:
+            if tuple(request.start) not in town.edges:
+                roads = [list(k) for k in town.road_edges()]
+                raise RouteError(
+                    file,
+                    f"{key_prefix}.start",
+                    f"a road edge of town {town.name!r}",
+                    list(request.start),
+                    did_you_mean(str(list(request.start)), [str(r) for r in roads]),
+                )
+            return town.route_from_turns(tuple(request.start), list(request.turns))  # type: ignore[arg-type]
+        if request.waypoints is not None:
+            return town.route_from_waypoints(list(request.waypoints))
+    except ValueError as exc:
+        raise RouteError(file, key_prefix, "a drivable route", str(exc)) from None
+    lo, hi = length_range
+    return random_route(town, rng, lo, hi)
 
 
 @dataclass(frozen=True)
@@ -27,10 +129,20 @@ class PlannedRoute:
     keypoints: np.ndarray  # (K, 2) sparse keypoints (ends of edges, at most KEYPOINT_SPACING apart)
     keypoint_s: np.ndarray  # (K,) their distance along the route [m]
     start_s: float  # [m] offset of the ego's start on the first lane
+    edge_index: np.ndarray  # (N,) index into ``edges`` of the edge each dense point lies on
 
     @property
     def length(self) -> float:
         return float(self.cumulative[-1])
+
+    def index_at(self, s: float) -> int:
+        """Index of the dense point at ``s`` metres along the route (clipped to the route)."""
+        return int(np.clip(np.searchsorted(self.cumulative, s), 0, len(self.cumulative) - 1))
+
+    def edge_start_s(self, edge_idx: int) -> float:
+        """Distance along the route [m] where edge ``edge_idx`` begins (0 for the first edge)."""
+        hits = np.flatnonzero(self.edge_index == edge_idx)
+        return float(self.cumulative[hits[0]]) if len(hits) else float(self.cumulative[-1])
 
     @property
     def keypoint_length(self) -> float:
@@ -126,6 +238,7 @@ def plan_route(
         keypoints=points[key_idx],
         keypoint_s=cumulative[key_idx],
         start_s=start_s,
+        edge_index=np.array(edge_of_point),
     )
 
 

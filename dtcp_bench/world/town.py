@@ -16,6 +16,7 @@ offset.
 from __future__ import annotations
 
 import heapq
+import itertools
 import math
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -264,6 +265,53 @@ class Town:
         while path[-1] != start_node:
             path.append(prev[path[-1]])
         return path[::-1]
+
+    def nearest_road_edge(self, point: np.ndarray, heading: float | None = None) -> tuple[EdgeKey, float]:
+        """The road edge whose lane is nearest ``point`` (heading-aware when given), and that distance [m]."""
+        best: tuple[float, EdgeKey] | None = None
+        for key in sorted(self.road_edges()):
+            for lane in self.network.graph[key[0]][key[1]]:
+                s, lat = lane.local_coordinates(point)
+                d = abs(lat) + max(s - lane.length, 0.0) + max(-s, 0.0)
+                score = d
+                if heading is not None:
+                    score += 3.0 * abs((lane.heading_at(s) - heading + math.pi) % (2 * math.pi) - math.pi)
+                if best is None or score < best[0]:
+                    best = (score, key)
+                    best_d = d
+        assert best is not None
+        return best[1], float(best_d)
+
+    def route_from_waypoints(self, waypoints: list[tuple[float, float]]) -> list[EdgeKey]:
+        """Edges of the shortest route (by metres) through road edges nearest each waypoint, in order.
+
+        Raises ValueError naming the waypoint when one is off the road (farther than a lane width from any
+        driving lane).
+        """
+        pts = [np.asarray(p, dtype=float) for p in waypoints]
+        if len(pts) < 2:
+            raise ValueError("a waypoint route needs at least two waypoints")
+        edges: list[EdgeKey] = []
+        for k, p in enumerate(pts):
+            toward = pts[k + 1] - p if k + 1 < len(pts) else p - pts[k - 1]
+            heading = math.atan2(toward[1], toward[0])
+            key, dist = self.nearest_road_edge(p, heading)
+            if dist > self.lane_width:
+                raise ValueError(
+                    f"waypoints[{k}] = ({p[0]:.1f}, {p[1]:.1f}) is off the road: {dist:.1f} m from the "
+                    f"nearest driving lane (at most {self.lane_width:.1f} m allowed)"
+                )
+            if not edges:
+                edges.append(key)
+                continue
+            if key == edges[-1]:
+                continue
+            nodes = self.shortest_path(edges[-1][1], key[0])
+            if not nodes:
+                raise ValueError(f"waypoints[{k}]: no route from {edges[-1]} to {key}")
+            edges.extend(itertools.pairwise(nodes))
+            edges.append(key)
+        return edges
 
     def route_from_turns(self, start: EdgeKey, turns: list[str]) -> list[EdgeKey]:
         """Edges of the route that starts on road ``start`` and takes ``turns`` at successive junctions.
