@@ -68,6 +68,8 @@ class CameraConfig:
 
 
 ACTOR_REACH = 15.0  # [m] farthest polygon corner from an actor's position that is never culled
+WINDOW_MARGIN = 20.0  # [m] the local static window reaches this far beyond the view, and is cut again after
+# the ego has moved this far
 
 
 class CameraFrame(NamedTuple):
@@ -102,6 +104,7 @@ class Camera:
         self.grid = EgoGrid(c.width, c.height, c.pixels_per_metre, c.ego_row_fraction)
         self.layers = static_layers(town, c.static_pixels_per_metre)
         self._packed = self.layers.packed
+        self._window: tuple | None = None  # (centre, row0, col0, width, cells) of the local static copy
         self._light_values = {st: int(pack_rgbs([LIGHT_RGB[st]], [LIGHT_CLASS[st]])[0]) for st in LightState}
         self._actor_values: dict[tuple[ActorKind, int], int] = {}
         self.weather = WeatherEffects(self.grid.forward_m, self.grid.right_m)
@@ -138,14 +141,40 @@ class Camera:
         rgba, instance = self._render_packed(scene)
         return CameraFrame(split_rgb(rgba), rgba[..., 3].copy(), instance)
 
+    def _static_window_gather(self, position: np.ndarray, heading: float) -> np.ndarray:
+        """The static cells under every pixel, read from a local copy of the town raster around the ego.
+
+        A whole town's packed raster is several MB; between two frames the simulation evicts it from the CPU
+        caches, and 16k scattered reads then cost more than the rest of the frame. The window (the view
+        radius plus WINDOW_MARGIN on every side) fits in cache and is cut again only when the ego has moved
+        WINDOW_MARGIN metres. The cells read are exactly those of the full raster.
+        """
+        layers = self.layers
+        row, col = self.grid.static_cells(layers, position, heading)
+        ppm = layers.pixels_per_metre
+        h, w = layers.shape
+        win = self._window
+        if win is None or max(abs(position[0] - win[0][0]), abs(position[1] - win[0][1])) > WINDOW_MARGIN:
+            half = (self.grid.max_distance_m() + 2 * WINDOW_MARGIN) * ppm
+            c = (float(position[0]) - layers.origin[0]) * ppm
+            r = (float(position[1]) - layers.origin[1]) * ppm
+            r0, r1 = max(int(r - half), 0), min(int(r + half) + 1, h)
+            c0, c1 = max(int(c - half), 0), min(int(c + half) + 1, w)
+            crop = np.ascontiguousarray(self._packed.reshape(h, w)[r0:r1, c0:c1]).ravel()
+            win = self._window = ((float(position[0]), float(position[1])), r0, c0, c1 - c0, crop)
+        _, r0, c0, width, crop = win
+        row -= r0
+        row *= width
+        col -= c0
+        row += col
+        return crop[row].ravel()
+
     def _render_packed(self, scene: SceneSnapshot) -> tuple[np.ndarray, np.ndarray]:
         """(H, W, 4) uint8 ``R, G, B, semantic`` and (H, W) int32 instance ids of the clear-weather frame."""
         g = self.grid
         h, w = g.height, g.width
         ego = scene.ego
-        packed = self._packed[
-            g.static_index(self.layers, ego.position, ego.heading)
-        ].ravel()  # uint32 R,G,B,cls
+        packed = self._static_window_gather(ego.position, ego.heading)  # uint32 R,G,B,cls
         instance = np.zeros(h * w, dtype=np.int32)
 
         shapes: list[np.ndarray] = []

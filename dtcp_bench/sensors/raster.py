@@ -433,6 +433,15 @@ class EgoGrid:
         The sample lattice is a rotated regular grid, so each static coordinate is a row term plus a column
         term: two broadcast additions instead of a full rotation per pixel.
         """
+        row, col = self.static_cells(layers, ego_position, heading)
+        row *= layers.shape[1]
+        row += col
+        return row
+
+    def static_cells(
+        self, layers: StaticLayers, ego_position: np.ndarray, heading: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Row and column (intp, clipped to the layers) of the static cell under every sample point."""
         c, s = math.cos(heading), math.sin(heading)
         ppm = layers.pixels_per_metre
         h, w = layers.shape
@@ -443,10 +452,7 @@ class EgoGrid:
         row = (row0 + fwd * s).astype(np.float32)[:, None] + (right * c).astype(np.float32)[None, :]
         np.clip(col, 0, w - 1, out=col)
         np.clip(row, 0, h - 1, out=row)
-        index = row.astype(np.intp)  # intp indices gather three times faster than int32
-        index *= w
-        index += col.astype(np.intp)
-        return index
+        return row.astype(np.intp), col.astype(np.intp)  # intp indices gather three times faster than int32
 
     def max_distance_m(self) -> float:
         """Distance from the ego to the farthest image corner [m]."""
