@@ -28,11 +28,11 @@ File format::
 
 Rules beyond RouteRequest's own:
 
-* Every route gives its path (``start`` + ``turns``, ``edges`` or ``waypoints``): random routes are not allowed,
-  so a suite is the same on every machine. ``town`` and a weather are required too.
-* ``repeat_weathers`` expands one ``[[routes]]`` table into one route run per weather, in the order given, with
-  ids ``<id>_<Weather>`` (LAV's 4 paths x 4 weathers). A route sets either ``weather`` or ``repeat_weathers``;
-  setting either on a route overrides both in ``[defaults]``.
+* Every route gives its path (``start`` + ``turns``, ``edges`` or ``waypoints``): random routes are not
+  allowed, so a suite is the same on every machine. ``town`` and a weather are required too.
+* ``repeat_weathers`` expands one ``[[routes]]`` table into one route run per weather, in the order given,
+  with ids ``<id>_<Weather>`` (LAV's 4 paths x 4 weathers). A route sets either ``weather`` or
+  ``repeat_weathers``; setting either on a route overrides both in ``[defaults]``.
 * A route's ``scenarios`` list, when given, replaces the ``[defaults]`` one.
 * Errors are ``RouteError``s naming the file and the key path into the TOML (``routes.3.scenarios.0.kind``,
   indices counting ``[[routes]]`` tables before expansion), what was expected, what came, and the nearest
@@ -75,7 +75,7 @@ ROUTE_KEYS = (*RouteRequest.model_fields, "repeat_weathers")
 DEFAULT_KEYS = tuple(k for k in ROUTE_KEYS if k not in ("id", *PATH_KEYS))
 SCENARIO_KEYS = ("kind", "at", "params")
 _ID_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
-# Town.route_from_turns / route_from_waypoints start their ValueError messages with "turns[k]" / "waypoints[k]"
+# Town.route_from_turns / route_from_waypoints begin their ValueError messages "turns[k]" / "waypoints[k]"
 _INDEXED_MESSAGE = re.compile(r"^(turns|waypoints)\[(\d+)\]")
 
 
@@ -299,7 +299,7 @@ def _flatten_scenarios(value: object, file: str | None, prefix: str) -> list[dic
             raise RouteError(file, key, "a table with kind, at and optional params", sc)
         for k in sc:
             if k not in SCENARIO_KEYS:
-                hint = " Scenario parameters go in `params = { ... }`." if k not in SCENARIO_KEYS else ""
+                hint = " Scenario parameters go in `params = { ... }`."
                 raise RouteError(
                     file, f"{key}.{k}", "one of kind, at, params", k, _unknown_hint(k, SCENARIO_KEYS) + hint
                 )
@@ -367,9 +367,14 @@ def _parse_route(
         weathers = [None]
     if "scenarios" in merged:
         merged["scenarios"] = _flatten_scenarios(merged["scenarios"], file, origin["scenarios"])
+    names = [w.value for w in Weather]
+    if "weather" in merged and merged["weather"] not in names:
+        got = merged["weather"]
+        key = f"{origin['weather']}.weather"
+        raise RouteError(file, key, f"a weather from {names}", got, did_you_mean(str(got), names))
     request = parse_route_request(merged, file, prefix)
     if request.town is None:
-        raise RouteError(file, f"{prefix}.town", "a town (here or in [defaults])", None, did_you_mean("", []))
+        raise RouteError(file, f"{prefix}.town", "a town (here or in [defaults])", None)
     town_name = _check_town(request.town, file, f"{origin['town']}.town")
     if request.weather is None and weathers == [None]:
         raise RouteError(file, f"{prefix}.weather", "a weather, or repeat_weathers", None)

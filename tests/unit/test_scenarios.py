@@ -167,3 +167,14 @@ def test_unknown_scenario_kind_gets_a_suggestion():
         RouteError, match=r"suite\.toml: key 'route\.scenarios\.0\.speed': expected a known key"
     ):
         parse_route_request({"scenarios": [{"kind": "cut_in", "at": 10.0, "speed": 3}]}, "suite.toml")
+
+
+@pytest.mark.parametrize("suite_name", ["smoke", "train", "val", "lav", "lav-hard"])
+def test_every_shipped_suite_route_builds_with_its_scenarios(suite_name):
+    from dtcp_bench.world.suite import load_suite
+
+    env = make_env()
+    suite = load_suite(suite_name)
+    for _route_id, request in suite.routes:
+        env.reset(seed=0, options={"route": request})
+        assert len(env.scenarios.items) == len(request.scenarios)
