@@ -147,7 +147,7 @@ class TownVehicle(IDMVehicle):
         """Keep at least two edges of route ahead: pick random turns at junctions (seeded by the road)."""
         town = self.road.town
         if not self.route:
-            self.route = [self.lane_index]
+            self.route = [self.target_lane_index]
         while len(self.route) < 4:
             last = self.route[-1]
             node = last[1]

@@ -56,6 +56,7 @@ EGO_ID = 1
 WRONG_WAY_ANGLE = math.radians(120)  # [rad] heading against the nearest lane beyond this is wrong-way
 OFF_ROAD_MARGIN = 1.3  # [m] beyond half a lane width from the nearest lane centre counts as off-road
 RESPAWN_CLEARANCE = 40.0  # [m] replacements for removed actors appear at least this far from the ego
+STUCK_BEHIND_OBSTACLE_TIME = 5.0  # [s] stopped behind a static obstacle before a background car turns off
 CRASH_CLEAR_TIME = 3.0  # [s] crashed background actors are removed (and replaced) after this
 GOAL_DISTANCE = 10.0  # [m] the route is complete within this of its end, past 99 % progress
 PROGRESS_WINDOW = 8  # [m] of dense route searched ahead of the current progress each step
@@ -430,7 +431,11 @@ class RouteDriveEnv(AbstractEnv):
                     and v.lane_index[1] not in town.successors
                     and v.lane.local_coordinates(v.position)[0] > v.lane.length - 3.0
                 )
-                if at_sink or (v.crash_time is not None and self.road.time - v.crash_time > CRASH_CLEAR_TIME):
+                if (
+                    at_sink
+                    or (v.crash_time is not None and self.road.time - v.crash_time > CRASH_CLEAR_TIME)
+                    or self._stuck_behind_obstacle(v)
+                ):
                     removed += 1
                     continue
             elif (
@@ -447,6 +452,16 @@ class RouteDriveEnv(AbstractEnv):
             counts = {"vehicles": removed, "cyclists": 0, "pedestrians": removed_walkers}
             clearance = max(float(self.config["spawn_clearance"]), RESPAWN_CLEARANCE)
             self._spawn_background(rng, counts, clearance_override=clearance)
+
+    def _stuck_behind_obstacle(self, v: TownVehicle) -> bool:
+        """A background car queued behind a static obstacle turns off (is replaced elsewhere) after a while,
+        as leaderboard traffic never queues behind scenario props; only the ego has to get past them."""
+        if v.stopped_time < STUCK_BEHIND_OBSTACLE_TIME:
+            return False
+        front, _ = self.road.neighbour_vehicles(v, v.target_lane_index)
+        if not isinstance(front, StaticObstacle):
+            return False
+        return bool(np.linalg.norm(front.position - v.position) < 20.0)
 
     def _update_progress(self) -> None:
         assert self.route is not None

@@ -105,7 +105,7 @@ class TownRoad(FastRoadMixin, Road):
         planned = getattr(v, "planned_connector", None)
         if planned is not None:
             return planned
-        for entry in v.route or []:
+        for entry in getattr(v, "route", None) or []:  # the ego has no route of its own here
             if entry[0] == node:
                 return (entry[0], entry[1])
         return None
