@@ -3,13 +3,19 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 TORCH_VERSION := 2.13.0
-# the seed, town and weather `make render` uses
+# the seed, town, weather and output folder `make render` uses
 TOWN ?= town05_mixed
 WEATHER ?= HardRainNight
 SEED ?= 0
-OUT ?= runs/render
+RENDER_OUT ?= runs/render
+# `make evaluate`: agent spec, route suite, evaluation seeds, run folder, worker processes
+AGENT ?= agents/rule_based.toml
+SUITE ?= routes/lav.toml
+SEEDS ?= 0-4
+WORKERS ?= 2
+OUT ?= runs/eval/$(notdir $(basename $(AGENT)))_$(notdir $(basename $(SUITE)))
 
-.PHONY: install test test-fast lint format type bench render clean
+.PHONY: install test test-fast lint format type bench render clean evaluate
 
 install:  ## create .venv, install torch (CPU build) first, then the project with its dev extras
 	$(PYTHON) -m venv $(VENV)
@@ -39,7 +45,11 @@ bench:  ## speed benchmarks: each prints a ratio against a baseline measured in 
 	SDL_VIDEODRIVER=dummy $(BIN)/python benchmarks/run_all.py
 
 render:  ## camera frame, semantic map and BEV of a town as PNGs
-	SDL_VIDEODRIVER=dummy $(BIN)/dtcp-bench render --town $(TOWN) --seed $(SEED) --weather $(WEATHER) --out $(OUT)
+	SDL_VIDEODRIVER=dummy $(BIN)/dtcp-bench render --town $(TOWN) --seed $(SEED) --weather $(WEATHER) --out $(RENDER_OUT)
+
+evaluate:  ## evaluate AGENT on SUITE x SEEDS with WORKERS processes; results in OUT (resumes a matching run)
+	SDL_VIDEODRIVER=dummy $(BIN)/dtcp-bench evaluate --agent $(AGENT) --suite $(SUITE) --seeds $(SEEDS) \
+		--out $(OUT) --workers $(WORKERS) $(if $(wildcard $(OUT)/manifest.json),--resume,)
 
 clean:
 	rm -rf .pytest_cache .mypy_cache .ruff_cache build dist *.egg-info

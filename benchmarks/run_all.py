@@ -13,6 +13,7 @@ BENCHMARKS = [
     ("bench_env.py", ["--json", str(OUT / "env.json")]),
     ("bench_camera.py", ["--town", "town06_ring"]),
     ("bench_fast_paths.py", []),
+    ("bench_evaluate.py", []),
 ]
 
 

@@ -62,5 +62,42 @@ def towns_cmd() -> None:
         )
 
 
+@app.command("evaluate")
+def evaluate_cmd(
+    agent: Path = typer.Option(..., help="Agent spec (agents/NAME.toml): entry point, checkpoint, kwargs."),
+    suite: str = typer.Option(..., help="Route suite: routes/NAME.toml, or a suite name."),
+    seeds: str = typer.Option("0-4", help="Evaluation seeds: '0-4', '0,2,5' or '3'."),
+    out: Path = typer.Option(..., help="Run folder: records.jsonl, manifest.json, summary.json, videos/."),
+    workers: int = typer.Option(1, help="Parallel worker processes (routes run in parallel; same records)."),
+    resume: bool = typer.Option(False, "--resume", help="Skip route runs already finished in --out."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Delete a previous run in --out first."),
+    record_worst: int = typer.Option(0, help="Re-run the K lowest-DS route runs and write GIFs."),
+    max_routes: int | None = typer.Option(None, help="Only the first N routes of the suite (debugging)."),
+    progress: bool = typer.Option(True, help="Show a progress bar."),
+) -> None:
+    """Evaluate an agent on every route x seed of a suite, scored as CARLA Leaderboard 1.0."""
+    from dtcp_bench.evaluate import evaluate, parse_seeds
+    from dtcp_bench.evaluate.tables import render_tables
+
+    try:
+        summary = evaluate(
+            agent,
+            suite,
+            parse_seeds(seeds),
+            out,
+            workers=workers,
+            resume=resume,
+            record_worst=record_worst,
+            overwrite=overwrite,
+            max_routes=max_routes,
+            progress=progress,
+        )
+    except DtcpBenchError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(render_tables(summary))
+    typer.echo(f"results: {out / 'summary.json'}")
+
+
 if __name__ == "__main__":  # pragma: no cover
     app()

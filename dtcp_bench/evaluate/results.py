@@ -1,0 +1,244 @@
+"""Result files of an evaluation run: the JSON-lines records, the run manifest and the leaderboard summary.
+
+``out_dir/records.jsonl``: one line with ``"status": "Started"`` before each (route, seed) run and one full
+record after it, so a crash still leaves a trace; the last line of a (route_id, seed) wins.
+``out_dir/manifest.json``: what the run is (agent and suite hashes, resolved env config and its hash,
+criteria table, versions); ``--resume`` only continues a run whose hashes all match.
+``out_dir/summary.json``: the leaderboard 1.0 checkpoint layout (protocol.md §1.12) plus our provenance.
+
+Everything nondeterministic (wall-clock durations, timestamps) lives under the ``"wallclock"`` key of a record
+or the summary, so two runs can be compared with :func:`strip_nondeterministic`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import platform
+from collections.abc import Iterable, Mapping, Sequence
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+from dtcp_bench.scoring import (
+    GLOBAL_LABELS,
+    INFRACTION_KEYS,
+    PER_KM_VARIANTS,
+    aggregate,
+    criteria_table_dict,
+)
+from dtcp_bench.scoring.criteria import DEFAULT_CRITERIA, Criteria
+from dtcp_bench.scoring.scores import FAILURE_AGENT_CRASHED, STATUS_COMPLETED
+
+RECORDS_FILE = "records.jsonl"
+MANIFEST_FILE = "manifest.json"
+SUMMARY_FILE = "summary.json"
+TABLES_FILE = "tables.txt"
+VIDEOS_DIR = "videos"
+STATUS_STARTED = "Started"
+NONDETERMINISTIC_KEYS: tuple[str, ...] = ("wallclock",)
+VALUES_VARIANT = "per_km"  # the per-km variant behind the leaderboard-style ``values`` list
+RESULTS_FORMAT = "dtcp-eval-v1"
+
+# Episode seeds: a documented function of (route index, evaluation seed), so any record can be re-run alone.
+EPISODE_SEED_STRIDE = 10_007  # a prime above any suite's route count
+
+
+def episode_seed(route_index: int, seed: int) -> int:
+    """The env seed of route ``route_index`` (0-based position in the suite) under evaluation ``seed``.
+
+    ``seed * 10_007 + route_index``: distinct for every (route, seed) of suites with fewer than 10 007 routes,
+    and the same route under the same evaluation seed always replays the same episode.
+    """
+    if not 0 <= route_index < EPISODE_SEED_STRIDE:
+        raise ValueError(f"route index {route_index} outside [0, {EPISODE_SEED_STRIDE})")
+    if seed < 0:
+        raise ValueError(f"evaluation seeds are non-negative, got {seed}")
+    return int(seed) * EPISODE_SEED_STRIDE + int(route_index)
+
+
+EPISODE_SEED_RULE = (
+    f"episode_seed = eval_seed * {EPISODE_SEED_STRIDE} + route_index (0-based position in suite)"
+)
+
+
+def package_versions() -> dict[str, str]:
+    """Versions of the packages a result depends on."""
+    out: dict[str, str] = {}
+    for name in ("dtcp-bench", "highway-env", "gymnasium", "numpy"):
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "unknown"
+    out["python"] = platform.python_version()
+    return out
+
+
+def _json_default(obj: Any) -> Any:
+    import numpy as np
+
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, Path):
+        return str(obj)
+    if isinstance(obj, (set, frozenset)):
+        return sorted(obj)
+    if hasattr(obj, "value"):  # enums
+        return obj.value
+    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
+
+
+def _nan_to_none(obj: Any) -> Any:
+    """JSON has no NaN: write None (LB writes the string 'NaN' for a single record's std; we use null)."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _nan_to_none(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_nan_to_none(v) for v in obj]
+    return obj
+
+
+def dumps(obj: Any, indent: int | None = None) -> str:
+    return json.dumps(_nan_to_none(obj), default=_json_default, indent=indent, sort_keys=indent is None)
+
+
+def canonical_hash(obj: Any) -> str:
+    """sha256 of the canonical JSON of ``obj`` (sorted keys, no whitespace)."""
+    text = json.dumps(_nan_to_none(obj), default=_json_default, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def append_jsonl(path: Path, obj: Mapping[str, Any]) -> None:
+    """Append one JSON line with a single O_APPEND write, so parallel workers never interleave lines."""
+    data = (dumps(dict(obj)) + "\n").encode()
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    try:
+        os.write(fd, data)
+    finally:
+        os.close(fd)
+
+
+def record_key(record: Mapping[str, Any]) -> tuple[str, int]:
+    return (str(record["route_id"]), int(record["seed"]))
+
+
+def read_records(path: Path) -> dict[tuple[str, int], dict[str, Any]]:
+    """Latest line per (route_id, seed) in a records file; a torn last line (a crash mid-write) is skipped."""
+    out: dict[tuple[str, int], dict[str, Any]] = {}
+    if not path.exists():
+        return out
+    for line in path.read_text().splitlines():
+        if not line.strip():
+            continue
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        out[record_key(rec)] = rec
+    return out
+
+
+def finished_records(path: Path) -> dict[tuple[str, int], dict[str, Any]]:
+    """Records whose run finished (the latest line is not the "Started" marker)."""
+    return {k: r for k, r in read_records(path).items() if r.get("status") != STATUS_STARTED}
+
+
+def strip_nondeterministic(record: Mapping[str, Any]) -> dict[str, Any]:
+    """A copy without the wall-clock fields, for comparing two runs."""
+    return {k: v for k, v in record.items() if k not in NONDETERMINISTIC_KEYS}
+
+
+def write_json(path: Path, obj: Any) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(dumps(obj, indent=2) + "\n")
+    tmp.replace(path)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Summary (leaderboard checkpoint layout)
+# ------------------------------------------------------------------------------------------------------------
+
+
+def _fmt(value: float) -> str:
+    return "NaN" if not math.isfinite(value) else f"{value:.3f}"
+
+
+def _values(global_dict: Mapping[str, Any], variant: str) -> list[str]:
+    scores = global_dict["scores"]
+    per_km = global_dict["infractions_per_km"][variant]
+    head = [scores["score_composed"], scores["score_route"], scores["score_penalty"]]
+    return [_fmt(float(v)) for v in head] + [_fmt(float(per_km[k])) for k in INFRACTION_KEYS]
+
+
+def _entry_status(records: Sequence[Mapping[str, Any]], total: int) -> str:
+    if len(records) < total:
+        return "Finished with missing data"
+    if any(FAILURE_AGENT_CRASHED in str(r["status"]) for r in records):
+        return "Finished with agent errors"
+    return "Finished"
+
+
+def _per_seed(records: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
+    """The global scores of each evaluation seed's pass over the suite (the paper's 'runs')."""
+    by_seed: dict[int, list[Mapping[str, Any]]] = {}
+    for r in records:
+        by_seed.setdefault(int(r["seed"]), []).append(r)
+    out = {}
+    for seed in sorted(by_seed):
+        g = aggregate(by_seed[seed])
+        out[str(seed)] = {
+            "n_routes": g.n_routes,
+            "scores": {"score_composed": g.ds, "score_route": g.rc, "score_penalty": g.ip},
+            "infractions_per_km": g.infractions_per_km,
+            "km_driven": g.km_driven,
+        }
+    return out
+
+
+def build_summary(
+    records: Sequence[Mapping[str, Any]],
+    *,
+    total: int,
+    manifest: Mapping[str, Any],
+    criteria: Criteria = DEFAULT_CRITERIA,
+) -> dict[str, Any]:
+    """The leaderboard-style summary of finished records (in grid order) out of ``total`` planned runs."""
+    recs = list(records)
+    summary: dict[str, Any] = {"format": RESULTS_FORMAT}
+    if recs:
+        g = aggregate(recs).to_dict()
+        g["infractions"] = dict(g["infractions_per_km"][VALUES_VARIANT])  # LB: per-km floats per key
+        g["meta"]["duration_game"] = sum(float(r["meta"].get("duration_game", 0.0)) for r in recs)
+        g["meta"]["total_steps"] = sum(int(r["meta"].get("total_steps", 0)) for r in recs)
+        values = _values(g, VALUES_VARIANT)
+        values_by_variant = {v: _values(g, v) for v in PER_KM_VARIANTS}
+    else:
+        g, values, values_by_variant = {}, [], {}
+    summary["_checkpoint"] = {"progress": [len(recs), total], "records": recs, "global_record": g}
+    summary["entry_status"] = _entry_status(recs, total)
+    summary["eligible"] = summary["entry_status"] == "Finished"
+    summary["sensors"] = ["camera_rgb", "speed", "command", "target_point"]
+    summary["labels"] = list(GLOBAL_LABELS)
+    summary["values"] = values
+    summary["values_variant"] = VALUES_VARIANT
+    summary["values_by_variant"] = values_by_variant
+    summary["per_km_variants"] = dict(PER_KM_VARIANTS)
+    summary["per_seed"] = _per_seed(recs) if recs else {}
+    summary["n_completed"] = sum(1 for r in recs if r["status"] == STATUS_COMPLETED)
+    summary["criteria"] = criteria_table_dict(criteria)
+    summary["criteria_version"] = criteria.version
+    for key in ("agent", "suite", "env_config_hash", "seeds", "episode_seed_rule", "versions"):
+        if key in manifest:
+            summary[key] = manifest[key]
+    return summary
+
+
+def global_means(records: Iterable[Mapping[str, Any]]) -> dict[str, float]:
+    """DS, RC, IP means over records (a convenience for tests and tables)."""
+    g = aggregate(list(records))
+    return {"ds": g.ds, "rc": g.rc, "ip": g.ip}

@@ -1,0 +1,539 @@
+"""The evaluation grid: one agent over every route x seed of a suite, with failure isolation, resume and
+parallel workers.
+
+Each (route, seed) run is independent: the env is reset with :func:`~dtcp_bench.evaluate.results.episode_seed`
+and the agent with the same seed, so a run's record depends only on (agent, route, seed, env config) and the
+grid can be split over processes in any order. A run where the agent raises or returns a malformed action is
+recorded as "Failed - Agent crashed" (with the reason) and the grid goes on; an exception inside the simulator
+is "Failed - Simulation crashed".
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import os
+import shutil
+import sys
+import time
+import traceback
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dtcp_bench.errors import ConfigError, DtcpBenchError
+from dtcp_bench.evaluate.agent_spec import AgentSpec, instantiate, load_agent_spec
+from dtcp_bench.evaluate.results import (
+    EPISODE_SEED_RULE,
+    MANIFEST_FILE,
+    RECORDS_FILE,
+    RESULTS_FORMAT,
+    STATUS_STARTED,
+    SUMMARY_FILE,
+    TABLES_FILE,
+    VIDEOS_DIR,
+    append_jsonl,
+    build_summary,
+    canonical_hash,
+    episode_seed,
+    finished_records,
+    package_versions,
+    read_records,
+    write_json,
+)
+from dtcp_bench.scoring import DEFAULT_CRITERIA, Criteria, RouteScore, criteria_table_dict, score_route
+from dtcp_bench.scoring.scores import FAILURE_AGENT_CRASHED, FAILURE_SIMULATION_CRASHED
+from dtcp_bench.types import Agent
+
+log = logging.getLogger(__name__)
+
+ACTION_LOW = np.array([0.0, 0.0, -1.0])  # throttle, brake, steer
+ACTION_HIGH = np.array([1.0, 1.0, 1.0])
+ACTION_TOLERANCE = 1e-6  # float32 rounding of a value at a bound is still in range
+TRACEBACK_LINES = 25  # lines of the traceback tail kept in a failed record
+THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")  # one thread each per worker
+
+
+class EvaluationError(DtcpBenchError):
+    """The evaluation cannot start as asked (a resume against a different run, an occupied out_dir, ...)."""
+
+
+@dataclass(frozen=True)
+class RouteTask:
+    """One cell of the grid."""
+
+    route_index: int  # 0-based position in the suite
+    route_id: str
+    request: Any  # RouteRequest
+    seed: int  # evaluation seed
+
+    @property
+    def episode_seed(self) -> int:
+        return episode_seed(self.route_index, self.seed)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# One route run
+# ------------------------------------------------------------------------------------------------------------
+
+
+def check_action(action: Any) -> str | None:
+    """Why an agent's action is malformed (wrong shape, NaN/inf, out of range), or None when it is fine."""
+    try:
+        a = np.asarray(action, dtype=float)
+    except (TypeError, ValueError) as exc:
+        return f"action is not numeric: {type(action).__name__} ({exc})"
+    if a.shape != (3,):
+        return f"action has shape {a.shape}; expected (3,) = [throttle, brake, steer]"
+    if not np.all(np.isfinite(a)):
+        return f"action has non-finite values {a.tolist()}"
+    if np.any(a < ACTION_LOW - ACTION_TOLERANCE) or np.any(a > ACTION_HIGH + ACTION_TOLERANCE):
+        return f"action {a.tolist()} out of range [0,1] x [0,1] x [-1,1] (throttle, brake, steer)"
+    return None
+
+
+def _exception_detail(exc: BaseException) -> dict[str, Any]:
+    lines = "".join(traceback.format_exception(type(exc), exc, exc.__traceback__)).splitlines()
+    return {
+        "exception": type(exc).__name__,
+        "message": str(exc),
+        "traceback": "\n".join(lines[-TRACEBACK_LINES:]),
+    }
+
+
+def _now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="milliseconds")
+
+
+StepHook = Callable[[Any], None]
+
+
+class RouteRunner:
+    """Runs grid cells one after the other with one env and one agent (one per worker process)."""
+
+    def __init__(
+        self,
+        spec: AgentSpec,
+        agent: Agent,
+        env_config: dict[str, Any],
+        header: dict[str, Any],
+        records_path: Path | None,
+        criteria: Criteria = DEFAULT_CRITERIA,
+        render_mode: str | None = None,
+    ) -> None:
+        self.spec = spec
+        self.agent = agent
+        self.env_config = env_config
+        self.header = header  # identity fields copied into every record
+        self.records_path = records_path
+        self.criteria = criteria
+        self.render_mode = render_mode
+        self._env: Any = None
+
+    @property
+    def env(self) -> Any:
+        if self._env is None:
+            from dtcp_bench.world.env import RouteDriveEnv
+
+            self._env = RouteDriveEnv(config=dict(self.env_config), render_mode=self.render_mode)
+        return self._env
+
+    def close(self) -> None:
+        if self._env is not None:
+            self._env.close()
+            self._env = None
+
+    def _base(self, task: RouteTask) -> dict[str, Any]:
+        return {
+            "route_id": task.route_id,
+            "index": task.route_index,
+            "seed": task.seed,
+            "episode_seed": task.episode_seed,
+            **self.header,
+        }
+
+    def run(self, task: RouteTask, on_step: StepHook | None = None) -> dict[str, Any]:
+        """Run one cell; writes the "Started" line before and the full record after (when writing)."""
+        started_at = _now()
+        if self.records_path is not None:
+            append_jsonl(
+                self.records_path,
+                {**self._base(task), "status": STATUS_STARTED, "wallclock": {"started_at": started_at}},
+            )
+        t0 = time.perf_counter()
+        score, extra = self._drive(task, on_step)
+        meta_extra = extra.pop("_meta", {})
+        record = {**self._base(task), **score.to_dict(), **extra}
+        record["meta"] = {**record["meta"], **meta_extra}
+        record["wallclock"] = {
+            "duration_system": time.perf_counter() - t0,
+            "started_at": started_at,
+            "finished_at": _now(),
+        }
+        if self.records_path is not None:
+            append_jsonl(self.records_path, record)
+        return record
+
+    def _drive(self, task: RouteTask, on_step: StepHook | None) -> tuple[RouteScore, dict[str, Any]]:
+        from dtcp_bench.evaluate.scorer import RouteScorer
+
+        failure: dict[str, Any] | None = None
+        env = self.env
+        seed = task.episode_seed
+        try:
+            obs, _ = env.reset(seed=seed, options={"route": task.request})
+            scorer = RouteScorer(env.unwrapped, self.criteria)
+        except Exception as exc:  # the world could not build this route: nothing was driven
+            detail = {"reason": FAILURE_SIMULATION_CRASHED, "where": "reset", **_exception_detail(exc)}
+            log.warning("route %s seed %d: simulation crashed at reset: %s", task.route_id, task.seed, exc)
+            score = score_route(
+                route_id=task.route_id,
+                index=task.route_index,
+                rc=0.0,
+                completed=False,
+                infractions=[],
+                route_length=0.0,
+                failure=FAILURE_SIMULATION_CRASHED,
+                criteria=self.criteria,
+            )
+            return score, {"failure": detail, "infraction_events": [], "_meta": {"duration_game": 0.0}}
+        unwrapped = env.unwrapped
+        try:
+            self.agent.reset(seed=seed)
+        except Exception as exc:
+            failure = {"reason": FAILURE_AGENT_CRASHED, "where": "reset", **_exception_detail(exc)}
+        if on_step is not None:
+            on_step(unwrapped)
+        policy_hz = float(unwrapped.config["policy_frequency"])
+        max_steps = scorer.max_steps(policy_hz)
+        while failure is None and not scorer.done and scorer.steps < max_steps:
+            agent_obs = dict(obs)
+            if self.spec.privileged:
+                agent_obs["privileged"] = unwrapped.privileged(bev=self.spec.bev)
+            try:
+                action = self.agent.act(agent_obs)
+            except Exception as exc:
+                failure = {"reason": FAILURE_AGENT_CRASHED, "where": "act", **_exception_detail(exc)}
+                break
+            problem = check_action(action)
+            if problem is not None:
+                failure = {
+                    "reason": FAILURE_AGENT_CRASHED,
+                    "where": "action",
+                    "exception": "MalformedAction",
+                    "message": problem,
+                    "traceback": "",
+                }
+                break
+            try:
+                obs, _, _, _, info = env.step(np.asarray(action, dtype=np.float64))
+            except Exception as exc:
+                failure = {"reason": FAILURE_SIMULATION_CRASHED, "where": "step", **_exception_detail(exc)}
+                break
+            scorer.update(info.get("events", ()))
+            if on_step is not None:
+                on_step(unwrapped)
+        if failure is not None:
+            failure = {**failure, "step": scorer.steps, "time": scorer.time}
+            log.warning(
+                "route %s seed %d: %s (%s: %s)",
+                task.route_id,
+                task.seed,
+                failure["reason"],
+                failure.get("exception"),
+                failure.get("message"),
+            )
+        score = scorer.finish(task.route_id, task.route_index, failure["reason"] if failure else "")
+        extra = {
+            "failure": failure,
+            "infraction_events": [inf.to_dict() for inf in scorer.infractions],
+            "route": {
+                "town": unwrapped.town.name if unwrapped.town is not None else None,
+                "weather": unwrapped.weather.value,
+                "dense_length": scorer.dense.length,
+                "keypoint_length": scorer.keypoint_length,
+            },
+            "_meta": {
+                "duration_game": scorer.time,
+                "total_steps": scorer.steps,
+                "dense_length": scorer.dense.length,
+                "timeout_limit": scorer.timeout.limit,
+            },
+        }
+        return score, extra
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Worker processes
+# ------------------------------------------------------------------------------------------------------------
+
+_WORKER: RouteRunner | None = None
+_WORKER_ERROR: Exception | None = None
+
+
+def _limit_threads() -> None:
+    """One thread per worker for numeric libraries; torch only if the agent already imported it."""
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        torch.set_num_threads(1)
+
+
+def _init_worker(
+    spec_path: str, env_config: dict[str, Any], header: dict[str, Any], records_path: str, criteria: Criteria
+) -> None:
+    global _WORKER, _WORKER_ERROR
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+    try:
+        spec = load_agent_spec(spec_path)
+        agent = instantiate(spec)
+    except Exception as exc:  # raised from the first task instead: a failing initializer respawns forever
+        _WORKER_ERROR = exc
+        return
+    _limit_threads()
+    _WORKER = RouteRunner(spec, agent, env_config, header, Path(records_path), criteria)
+
+
+def _run_in_worker(task: RouteTask) -> dict[str, Any]:
+    if _WORKER_ERROR is not None:
+        raise _WORKER_ERROR
+    assert _WORKER is not None, "worker not initialised"
+    return _WORKER.run(task)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# The grid
+# ------------------------------------------------------------------------------------------------------------
+
+
+def _load_suite(suite: Any) -> tuple[str, str, list[tuple[str, Any]], str | None]:
+    """(name, hash, [(route_id, request)], path) from a suite path/name or an already loaded RouteSuite."""
+    from dtcp_bench.world.suite import load_suite, suite_hash
+
+    if isinstance(suite, (str, Path)):
+        loaded = load_suite(suite)
+        path: str | None = str(Path(loaded.path).resolve()) if loaded.path is not None else str(suite)
+    else:
+        loaded, path = suite, None
+    routes = [(str(rid), req) for rid, req in loaded.routes]
+    return str(loaded.name), suite_hash(loaded), routes, path
+
+
+def _prepare_out_dir(out: Path, manifest: dict[str, Any], resume: bool, overwrite: bool) -> None:
+    records = out / RECORDS_FILE
+    manifest_path = out / MANIFEST_FILE
+    if overwrite:
+        for name in (RECORDS_FILE, MANIFEST_FILE, SUMMARY_FILE, TABLES_FILE):
+            (out / name).unlink(missing_ok=True)
+        shutil.rmtree(out / VIDEOS_DIR, ignore_errors=True)
+        return
+    has_records = records.exists() and records.stat().st_size > 0
+    if not resume:
+        if has_records or manifest_path.exists():
+            raise EvaluationError(
+                f"{out} already holds an evaluation run ({RECORDS_FILE}/{MANIFEST_FILE}); pass --resume to "
+                "continue it or --overwrite to start fresh"
+            )
+        return
+    if not manifest_path.exists():
+        if has_records:
+            raise EvaluationError(
+                f"cannot resume in {out}: {RECORDS_FILE} exists but {MANIFEST_FILE} is missing, so the run "
+                "cannot be identified; pass --overwrite to start fresh"
+            )
+        return
+    import json
+
+    old = json.loads(manifest_path.read_text())
+    checks = [
+        ("suite hash", old.get("suite", {}).get("hash"), manifest["suite"]["hash"]),
+        ("agent spec hash", old.get("agent", {}).get("spec_hash"), manifest["agent"]["spec_hash"]),
+        ("env-config hash", old.get("env_config_hash"), manifest["env_config_hash"]),
+        ("criteria version", old.get("criteria_version"), manifest["criteria_version"]),
+    ]
+    diffs = [f"{what}: run has {a!r}, now {b!r}" for what, a, b in checks if a != b]
+    if diffs:
+        raise EvaluationError(
+            f"refusing to resume in {out}: it holds a different run ({'; '.join(diffs)}). "
+            "Use another --out, or --overwrite to start fresh"
+        )
+
+
+def parse_seeds(text: str) -> list[int]:
+    """ "0-4" -> [0..4], "0,2,5" -> [0, 2, 5], "3" -> [3]; ranges and lists mix ("0-2,7"). Sorted, unique."""
+    seeds: set[int] = set()
+    for part in str(text).split(","):
+        part = part.strip()
+        if not part:
+            continue
+        try:
+            if "-" in part:
+                lo_s, hi_s = part.split("-", 1)
+                lo, hi = int(lo_s), int(hi_s)
+                if hi < lo:
+                    raise ValueError
+                seeds.update(range(lo, hi + 1))
+            else:
+                seeds.add(int(part))
+        except ValueError:
+            raise ConfigError(
+                None, "--seeds", "'A-B', 'a,b,c' or 'n' with non-negative integers", text
+            ) from None
+    if not seeds or min(seeds) < 0:
+        raise ConfigError(None, "--seeds", "at least one non-negative integer seed", text)
+    return sorted(seeds)
+
+
+def evaluate(
+    agent_spec_path: str | Path,
+    suite_path: Any,
+    seeds: Sequence[int],
+    out_dir: str | Path,
+    workers: int = 1,
+    resume: bool = False,
+    record_worst: int = 0,
+    env_config: dict[str, Any] | None = None,
+    *,
+    overwrite: bool = False,
+    max_routes: int | None = None,
+    progress: bool = True,
+    criteria: Criteria = DEFAULT_CRITERIA,
+) -> dict[str, Any]:
+    """Evaluate one agent on every route x seed of a suite; returns the summary written to summary.json.
+
+    ``suite_path`` is a suite name, a path, or a loaded RouteSuite. ``env_config`` overrides the RouteDrive
+    config (its resolved form is hashed into the manifest). Files: see :mod:`dtcp_bench.evaluate.results`.
+    """
+    from dtcp_bench.world.env import resolve_config
+
+    seeds = [int(s) for s in seeds]
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        raise ConfigError(None, "seeds", "distinct non-negative integers", seeds)
+    if workers < 1:
+        raise ConfigError(None, "workers", "an integer >= 1", workers)
+    if record_worst < 0:
+        raise ConfigError(None, "record_worst", "an integer >= 0", record_worst)
+    if resume and overwrite:
+        raise ConfigError(None, "resume/overwrite", "at most one of --resume and --overwrite", "both")
+
+    spec = load_agent_spec(agent_spec_path)
+    agent = instantiate(spec)  # fail fast, in this process, with the spec's own error message
+    suite_name, suite_digest, routes, suite_file = _load_suite(suite_path)
+    if max_routes is not None:
+        if max_routes < 1:
+            raise ConfigError(None, "max_routes", "an integer >= 1", max_routes)
+        routes = routes[:max_routes]
+    env_resolved = resolve_config(dict(env_config or {}))
+    env_hash = canonical_hash(env_resolved)
+    versions = package_versions()
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    manifest = {
+        "format": RESULTS_FORMAT,
+        "agent": spec.identity(),
+        "suite": {"name": suite_name, "hash": suite_digest, "path": suite_file, "n_routes": len(routes)},
+        "seeds": seeds,
+        "episode_seed_rule": EPISODE_SEED_RULE,
+        "env_config": env_resolved,
+        "env_config_hash": env_hash,
+        "criteria_version": criteria.version,
+        "criteria": criteria_table_dict(criteria),
+        "versions": versions,
+    }
+    _prepare_out_dir(out, manifest, resume, overwrite)
+    write_json(out / MANIFEST_FILE, {**manifest, "wallclock": {"written_at": _now()}})
+
+    header = {
+        "agent": {"name": spec.name, "spec_hash": spec.spec_hash},
+        "suite": {"name": suite_name, "hash": suite_digest},
+        "env_config_hash": env_hash,
+        "criteria_version": criteria.version,
+        "versions": versions,
+    }
+    records_path = out / RECORDS_FILE
+    grid = [RouteTask(i, rid, req, s) for i, (rid, req) in enumerate(routes) for s in seeds]
+    done = finished_records(records_path) if resume else {}
+    todo = [t for t in grid if (t.route_id, t.seed) not in done]
+    if done:
+        log.info("resume: %d of %d route runs already finished in %s", len(grid) - len(todo), len(grid), out)
+
+    _run_grid(todo, spec, agent, env_resolved, header, records_path, criteria, workers, progress)
+
+    latest = read_records(records_path)
+    records = [
+        latest[(t.route_id, t.seed)]
+        for t in grid
+        if (t.route_id, t.seed) in latest and latest[(t.route_id, t.seed)].get("status") != STATUS_STARTED
+    ]
+    summary = build_summary(records, total=len(grid), manifest=manifest, criteria=criteria)
+    write_json(out / SUMMARY_FILE, summary)
+    from dtcp_bench.evaluate.tables import render_tables
+
+    (out / TABLES_FILE).write_text(render_tables(summary) + "\n")
+
+    if record_worst > 0 and records:
+        from dtcp_bench.evaluate.video import record_worst_routes
+
+        by_key = {(t.route_id, t.seed): t for t in grid}
+        summary["videos"] = record_worst_routes(
+            records, by_key, spec, agent, env_resolved, out / VIDEOS_DIR, record_worst, criteria
+        )
+        write_json(out / SUMMARY_FILE, summary)
+    return summary
+
+
+def _run_grid(
+    todo: list[RouteTask],
+    spec: AgentSpec,
+    agent: Agent,
+    env_config: dict[str, Any],
+    header: dict[str, Any],
+    records_path: Path,
+    criteria: Criteria,
+    workers: int,
+    progress: bool,
+) -> None:
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(todo), unit="route", desc=f"evaluate {spec.name}", disable=not progress)
+    try:
+        if workers == 1 or len(todo) <= 1:
+            runner = RouteRunner(spec, agent, env_config, header, records_path, criteria)
+            try:
+                for task in todo:
+                    _report(runner.run(task), bar)
+            finally:
+                runner.close()
+            return
+        ctx = mp.get_context("spawn")
+        n = min(workers, len(todo))
+        initargs = (str(spec.path), env_config, header, str(records_path), criteria)
+        # spawned children import numpy (and maybe torch) before the initializer runs: give them one thread
+        # per library through the environment they inherit
+        saved = {var: os.environ.get(var) for var in THREAD_VARS}
+        os.environ.update(dict.fromkeys(THREAD_VARS, "1"))
+        try:
+            pool = ctx.Pool(n, initializer=_init_worker, initargs=initargs)
+        finally:
+            for var, value in saved.items():
+                if value is None:
+                    os.environ.pop(var, None)
+                else:
+                    os.environ[var] = value
+        with pool:
+            for record in pool.imap_unordered(_run_in_worker, todo, chunksize=1):
+                _report(record, bar)
+    finally:
+        bar.close()
+
+
+def _report(record: dict[str, Any], bar: Any) -> None:
+    bar.update(1)
+    ds = record["scores"]["score_composed"]
+    bar.set_postfix_str(
+        f"{record['route_id']} s{record['seed']}: DS {ds:.1f} {record['status']}", refresh=False
+    )
