@@ -69,7 +69,7 @@ class RuleBasedConfig:
     yield_decision: float = 14.0  # [m] before the junction entry where yielding is decided
     ring_margin: float = 3.0  # [m] beyond the outer ring lane still counts as on the ring
     # --- static obstacles: passing
-    nudge_clearance: float = 0.7  # [m] between the ego side and an obstacle while passing
+    nudge_clearance: float = 0.5  # [m] between the ego side and an obstacle while passing
     nudge_ramp: float = 12.0  # [m] to move sideways (and back)
     nudge_min_ramp: float = 6.0  # [m] shortest sideways move (when starting close behind an obstacle)
     pass_speed: float = 5.0  # [m/s] at most while passing an obstacle

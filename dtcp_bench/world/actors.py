@@ -237,22 +237,18 @@ class TownVehicle(IDMVehicle):
         v0 = min(self.target_speed, lane.speed_limit or self.target_speed)
         free = self.COMFORT_ACC_MAX * (1 - (max(self.speed, 0.0) / max(v0, 0.1)) ** self.DELTA)
         term = 0.0
-        front, _ = self.road.neighbour_vehicles(self, self.target_lane_index)
+        front, s_front = self.road.leader(self, lane, s)
         if front is not None:
-            s_front = lane.local_coordinates(front.position)[0]
             gap = s_front - s - (self.LENGTH + front.LENGTH) / 2
             term = max(term, self.idm_term(gap, _speed_along(front, self.heading)))
         remaining = lane.length - s
         if remaining < LOOKAHEAD:
             nxt = self.next_route_lane()
             if nxt is not None:
-                nlane = self.road.network.get_lane(nxt)
-                nfront, _ = self.road.neighbour_vehicles(self, nxt)
+                nfront, s_n = self.road.leader(self, self.road.network.get_lane(nxt), 0.0)
                 if nfront is not None and nfront is not front:
-                    s_n = nlane.local_coordinates(nfront.position)[0]
-                    if s_n >= 0:
-                        gap = remaining + s_n - (self.LENGTH + nfront.LENGTH) / 2
-                        term = max(term, self.idm_term(gap, _speed_along(nfront, self.heading)))
+                    gap = remaining + s_n - (self.LENGTH + nfront.LENGTH) / 2
+                    term = max(term, self.idm_term(gap, _speed_along(nfront, self.heading)))
         stop_at = self.junction_stop_distance(lane, s)
         if self.lane_wait_at is not None and self.lane_wait_at > -2.0:
             stop_at = self.lane_wait_at if stop_at is None else min(stop_at, self.lane_wait_at)

@@ -9,6 +9,7 @@ import math
 from typing import Any
 
 import numpy as np
+from highway_env.road.lane import CircularLane, StraightLane
 from highway_env.road.road import Road
 
 from dtcp_bench.types import ActorKind, CollisionEvent, EdgeKey, JunctionKind, LightState
@@ -17,6 +18,7 @@ from dtcp_bench.world.fast import FastRoadMixin
 from dtcp_bench.world.town import Junction, Town
 from dtcp_bench.world.traffic import TrafficControl
 
+LEADER_CLEARANCE = 0.4  # [m] lateral gap below which an actor ahead is followed (it would be brushed)
 APPROACH_HORIZON = 60.0  # [m] vehicles this close to a junction are "approaching" it
 RING_YIELD_TIME = 4.0  # [s] ring traffic this close in time to the merge point has priority
 CROSSING_CLEAR_DISTANCE = 14.0  # [m] at unsignalised crosswalks walkers wait while a vehicle is this close
@@ -42,17 +44,60 @@ class TownRoad(FastRoadMixin, Road):
         self.ego: Any = None  # the EgoVehicle, set by the env
         self.collision_log: list[CollisionEvent] = []
         self.pedestrians = PedestrianPlanner(self)
+        self._frame: tuple | None = None
         self.occupants: dict[str, dict[EdgeKey, list[int]]] = {}
         self.approaching: dict[str, list[tuple[int, EdgeKey, float, float]]] = {}
 
     # ---------------------------------------------------------------- per-frame bookkeeping
     def act(self) -> None:
         self._update_junction_state()
+        self._frame = None
         super().act()
 
     def step(self, dt: float) -> None:
         super().step(dt)
         self.time += dt
+        self._frame = None
+
+    # ---------------------------------------------------------------- car following
+    def _frame_arrays(self) -> tuple[list, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Everything that can lead a car, with positions, headings and half sizes, read once per frame."""
+        if self._frame is None:
+            objs = [o for o in self.vehicles + self.objects if getattr(o, "collidable", True)]
+            pos = np.array([o.position for o in objs], dtype=float).reshape(-1, 2)
+            heading = np.array([o.heading for o in objs], dtype=float)
+            half_l = np.array([o.LENGTH / 2 for o in objs])
+            half_w = np.array([o.WIDTH / 2 for o in objs])
+            self._frame = (objs, pos, heading, half_l, half_w)
+        return self._frame
+
+    def leader(self, vehicle, lane, s_from: float) -> tuple[Any, float]:
+        """The nearest actor ahead of ``s_from`` on ``lane`` whose footprint overlaps the follower's corridor.
+
+        Unlike highway-env's ``neighbour_vehicles`` (anything within a lane width + 1 m of the centre line),
+        an actor counts only if its lateral extent comes within LEADER_CLEARANCE of the follower's half
+        width: cars meeting on a narrow street, or an ego nudging past an obstacle, do not stop each other.
+        Returns (actor, its longitudinal position on ``lane``) or (None, inf).
+        """
+        objs, pos, heading, half_l, half_w = self._frame_arrays()
+        if not objs:
+            return None, math.inf
+        s, lat = _lane_coordinates(lane, pos)
+        lane_heading = _lane_headings(lane, s)
+        rel = heading - lane_heading
+        lateral_extent = np.abs(np.sin(rel)) * half_l + np.abs(np.cos(rel)) * half_w
+        ok = (
+            (np.abs(lat) <= vehicle.WIDTH / 2 + lateral_extent + LEADER_CLEARANCE)
+            & (s >= s_from)
+            & (s < lane.length + vehicle.LENGTH / 2)
+        )
+        best, best_s = None, math.inf
+        for k in np.flatnonzero(ok).tolist():
+            o = objs[k]
+            if o is vehicle or s[k] >= best_s:
+                continue
+            best, best_s = o, float(s[k])
+        return best, best_s
 
     def _handle_pair(self, a, b, dt: float) -> None:
         ego = self.ego
@@ -205,6 +250,30 @@ class PedestrianPlanner:
                     break
         ped.crossing_started = allowed
         return allowed
+
+
+def _lane_coordinates(lane, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Vectorised ``lane.local_coordinates`` for straight and circular lanes (other lanes: per point)."""
+    if type(lane) is StraightLane:  # not SineLane, a subclass with its own geometry
+        delta = points - lane.start
+        return delta @ lane.direction, delta @ lane.direction_lateral
+    if type(lane) is CircularLane:
+        delta = points - lane.center
+        phi = np.arctan2(delta[:, 1], delta[:, 0])
+        phi = lane.start_phase + ((phi - lane.start_phase + np.pi) % (2 * np.pi) - np.pi)
+        r = np.hypot(delta[:, 0], delta[:, 1])
+        return lane.direction * (phi - lane.start_phase) * lane.radius, lane.direction * (lane.radius - r)
+    coords = np.array([lane.local_coordinates(p) for p in points]).reshape(-1, 2)
+    return coords[:, 0], coords[:, 1]
+
+
+def _lane_headings(lane, s: np.ndarray) -> np.ndarray | float:
+    if type(lane) is StraightLane:  # not SineLane, a subclass with its own geometry
+        return float(lane.heading)
+    if type(lane) is CircularLane:
+        phi = lane.direction * s / lane.radius + lane.start_phase
+        return phi + np.pi / 2 * lane.direction
+    return np.array([lane.heading_at(x) for x in s])
 
 
 def _point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:

@@ -32,9 +32,8 @@ class ObstacleInLane(_Scenario):
     kind: Literal["obstacle_in_lane"]
     length: float = Field(4.5, gt=0)  # [m]
     width: float = Field(1.9, gt=0)  # [m]
-    lateral: float = Field(
-        1.2
-    )  # [m] offset of its centre from the lane centre (positive: right, the kerb side)
+    # [m] of its centre right of the lane centre: half on the kerb, 1.1 m into the lane
+    lateral: float = Field(1.6)
 
 
 class PedestrianOccluded(_Scenario):

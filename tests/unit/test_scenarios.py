@@ -49,7 +49,7 @@ def test_obstacle_stands_at_its_route_position_with_the_lateral_offset():
     (ob,) = scenario_actors(env, StaticObstacle)
     i = env.route.index_at(100.0)
     h = env.route.headings[i]
-    expected = env.route.points[i] + 1.2 * np.array([-math.sin(h), math.cos(h)])
+    expected = env.route.points[i] + 1.6 * np.array([-math.sin(h), math.cos(h)])
     np.testing.assert_allclose(ob.position, expected, atol=1e-9)
     assert (ob.LENGTH, ob.WIDTH) == (4.5, 1.9)
     hits = [e for e in pursue(env, 250) if e["kind"] == "collision"]
