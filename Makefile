@@ -15,7 +15,11 @@ SEEDS ?= 0-4
 WORKERS ?= 2
 OUT ?= runs/eval/$(notdir $(basename $(AGENT)))_$(notdir $(basename $(SUITE)))
 
-.PHONY: install test test-fast lint format type bench render clean evaluate
+.PHONY: install test test-fast lint format type bench render clean evaluate expert
+# `make expert`: where the Roach-style expert trains, for how many env steps, with which seed
+EXPERT_OUT ?= runs/roach
+EXPERT_STEPS ?= 200000
+EXPERT_SEED ?= 2021
 
 install:  ## create .venv, install torch (CPU build) first, then the project with its dev extras
 	$(PYTHON) -m venv $(VENV)
@@ -50,6 +54,10 @@ render:  ## camera frame, semantic map and BEV of a town as PNGs
 evaluate:  ## evaluate AGENT on SUITE x SEEDS with WORKERS processes; results in OUT (resumes a matching run)
 	SDL_VIDEODRIVER=dummy $(BIN)/dtcp-bench evaluate --agent $(AGENT) --suite $(SUITE) --seeds $(SEEDS) \
 		--out $(OUT) --workers $(WORKERS) $(if $(wildcard $(OUT)/manifest.json),--resume,)
+
+expert:  ## train the Roach-style PPO expert (resumes from EXPERT_OUT/checkpoints if present)
+	SDL_VIDEODRIVER=dummy $(BIN)/dtcp-bench expert train --out $(EXPERT_OUT) --total-timesteps $(EXPERT_STEPS) \
+		--seed $(EXPERT_SEED) $(if $(wildcard $(EXPERT_OUT)/checkpoints/*.zip),--resume,)
 
 clean:
 	rm -rf .pytest_cache .mypy_cache .ruff_cache build dist *.egg-info

@@ -35,7 +35,7 @@ def render(
     steps: int = typer.Option(20, help="Simulated policy steps (at 10 Hz) before the snapshot, idling."),
     size: int = typer.Option(256, help="Camera image size [px] for the picture (the env default is 128)."),
 ) -> None:
-    """Write a camera frame, its semantic map, its instance map, the expert's BEV and a town map as PNGs."""
+    """Write a camera frame, its semantic map, its instance map and the expert's BEV as PNGs."""
     from dtcp_bench.world.render import render_town_views
 
     try:
@@ -97,6 +97,15 @@ def evaluate_cmd(
         raise typer.Exit(2) from None
     typer.echo(render_tables(summary))
     typer.echo(f"results: {out / 'summary.json'}")
+
+
+def _mount_expert() -> None:
+    from dtcp_bench.experts.roach.cli import app as expert_app
+
+    app.add_typer(expert_app, name="expert", help="The Roach-style RL expert: train, qualify.")
+
+
+_mount_expert()
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,0 +1,94 @@
+"""``dtcp-bench expert ...``: train and qualify the Roach expert. Each command parses options and calls one
+function (:func:`~.train.train_expert`, :func:`~.qualify.qualify`)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+from dtcp_bench.errors import DtcpBenchError
+
+app = typer.Typer(
+    help="The Roach-style RL expert: train it, qualify it.", no_args_is_help=True, add_completion=False
+)
+
+
+@app.command()
+def train(
+    out: Path = typer.Option(Path("runs/roach"), help="Output folder (checkpoints/, tb/, roach_expert.zip)."),
+    total_timesteps: int = typer.Option(200_000, help="Env steps in total (a resumed run continues to it)."),
+    seed: int = typer.Option(2021, help="Seed of PPO and of the episode generators (env i: seed·1000 + i)."),
+    n_envs: int = typer.Option(1, help="Envs in one DummyVecEnv. For the second core, start a second run."),
+    suite: str = typer.Option("train", help="Route suite the episodes are drawn from."),
+    random_routes: bool = typer.Option(
+        False, help="Random routes in the training towns instead of the suite."
+    ),
+    checkpoint_every: int = typer.Option(20_000, help="Env steps between checkpoints."),
+    n_steps: int = typer.Option(1024, help="PPO rollout length per env per update."),
+    learning_rate: float = typer.Option(1e-4, help="Adam learning rate."),
+    bc_steps: int = typer.Option(0, help="Behaviour-cloning warm start: rule-based expert steps (0: off)."),
+    bc_epochs: int = typer.Option(5, help="Behaviour-cloning epochs over the demonstrations."),
+    config: Path | None = typer.Option(None, help="A JSON TrainConfig (overrides every option above)."),
+    resume: bool = typer.Option(False, "--resume", help="Continue from the newest checkpoint in --out."),
+    progress: bool = typer.Option(True, help="Show a progress bar."),
+) -> None:
+    """Train a Roach expert with PPO (Beta policy) on BEV + measurements; writes roach_expert.zip/.toml."""
+    from dtcp_bench.experts.roach.env_wrapper import RoachEnvConfig
+    from dtcp_bench.experts.roach.train import BCConfig, PPOConfig, TrainConfig, train_expert
+
+    try:
+        if config is not None:
+            cfg = TrainConfig.from_dict({**json.loads(config.read_text()), "out": str(out)})
+        else:
+            cfg = TrainConfig(
+                out=str(out),
+                seed=seed,
+                total_timesteps=total_timesteps,
+                n_envs=n_envs,
+                checkpoint_every=checkpoint_every,
+                progress_bar=progress,
+                env=RoachEnvConfig(suite=suite, routes="random" if random_routes else "suite"),
+                ppo=PPOConfig(n_steps=n_steps, learning_rate=learning_rate),
+                bc=BCConfig(steps=bc_steps, epochs=bc_epochs) if bc_steps > 0 else None,
+            )
+        path = train_expert(cfg, resume=resume)
+    except DtcpBenchError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(str(path))
+
+
+@app.command("qualify")
+def qualify_cmd(
+    agent: Path = typer.Argument(..., help="Agent spec of the expert (e.g. runs/roach/roach_expert.toml)."),
+    suite: str = typer.Option("routes/train.toml", help="Suite name or path."),
+    seeds: str = typer.Option("0", help="Evaluation seeds: '0', '0,1,2' or '0-4'."),
+    threshold_ds: float = typer.Option(80.0, help="Global driving score needed to qualify."),
+    workers: int = typer.Option(1, help="Evaluation worker processes."),
+    max_routes: int | None = typer.Option(None, help="Only the first N routes of the suite (quick checks)."),
+    out: Path | None = typer.Option(
+        None, help="Evaluation results folder (default: next to the checkpoint)."
+    ),
+) -> None:
+    """Evaluate the expert and refuse it (exit code 1) below the driving-score threshold."""
+    from dtcp_bench.evaluate import parse_seeds
+    from dtcp_bench.experts.roach.qualify import qualify
+
+    try:
+        ready, verdict = qualify(
+            agent,
+            suite,
+            parse_seeds(seeds),
+            threshold_ds,
+            out_dir=out,
+            workers=workers,
+            max_routes=max_routes,
+        )
+    except DtcpBenchError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(verdict["message"])
+    if not ready:
+        raise typer.Exit(1)

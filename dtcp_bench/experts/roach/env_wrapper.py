@@ -1,0 +1,263 @@
+"""The Roach training environment: RouteDrive through the expert's eyes, with Roach's reward and terminals.
+
+``RoachEnv`` wraps a :class:`~dtcp_bench.world.env.RouteDriveEnv` (camera off: the expert never sees it):
+
+* observation ``Dict(bev=(C, H, W) uint8, measurements=(6,) float32)`` (see :mod:`.control`);
+* action ``Box(-1, 1, (2,))`` = (acc, steer), mapped by :func:`.control.acc_steer_to_control`;
+* reward (protocol.md §3.8 adapted), every part reported by name in ``info["reward_parts"]``:
+
+  ``speed    = w_speed · (1 - |v - v_des| / v_limit)``, v_des = the desired speed, by default the rule-based
+  expert's planned target speed (the speed limit, curves, and stopping for lights, stop signs, yielding
+  and actors in its corridor: Roach's hazard speeds, derived from the privileged state), else the limit;
+  ``position = -w_position · d_lat`` (Roach: d_lat / 2), d_lat [m] from the route centre line;
+  ``rotation = -w_rotation · |Δyaw|`` [rad] against the route heading;
+  ``action   = -steer_change_penalty`` when |steer_t - steer_t-1| > steer_change_threshold;
+  ``terminal = -terminal_penalty`` at any end but completion, and ``-speed_penalty · v`` [m/s] more for a
+  collision, red light or stop sign (Roach's ``valeo_no_det_px``).
+
+* terminations (protocol.md §3.9 adapted), named in ``info["termination"]``: ``collision`` (any object),
+  ``red_light`` and ``stop_sign`` (the leaderboard monitors of :class:`~dtcp_bench.evaluate.RouteScorer`),
+  ``off_road``, ``route_deviation`` (d_lat > max_lateral_deviation), ``blocked`` (below blocked_speed for
+  blocked_seconds), the scorer's own route-ending events, and ``completed``; ``timeout`` truncates.
+
+Routes are drawn from a suite (or are random routes in the training towns), with one seed per episode
+drawn from the wrapper's own generator, so a run is reproducible from its seed alone.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from dtcp_bench.errors import ConfigError, did_you_mean
+from dtcp_bench.experts.roach.control import (
+    MEASUREMENT_NAMES,
+    acc_steer_to_control,
+    control_to_acc_steer,
+    measurements,
+    route_speed_limit,
+)
+
+EPISODE_SEED_HIGH = 2**31 - 1
+ROUTE_SEARCH_BACK = 3  # [points] of the dense route (1 m apart) searched behind the progress index
+ROUTE_SEARCH_AHEAD = 12  # [points] ... and ahead, for the reference point of d_lat and Δyaw
+TERMINATIONS_WITH_SPEED_PENALTY = ("collision", "red_light", "stop_sign")
+
+
+@dataclass(frozen=True)
+class RoachEnvConfig:
+    """Everything the training environment is made of, with units. Frozen; recorded in every checkpoint."""
+
+    suite: str = "train"  # route suite the episodes draw from (``routes="suite"``)
+    routes: Literal["suite", "random"] = "suite"  # or random routes in the training towns
+    env_config: dict[str, Any] = field(default_factory=dict)  # RouteDrive overrides (camera is always off)
+    desired_speed: Literal["rule_based", "limit"] = "rule_based"  # source of v_des in the speed reward
+    # --- reward weights
+    w_speed: float = 1.0  # [-] per step
+    w_position: float = 0.5  # [1/m] Roach: -d_lat / 2
+    w_rotation: float = 1.0  # [1/rad]
+    steer_change_penalty: float = 0.1  # [-] Roach's r_action
+    steer_change_threshold: float = 0.01  # [-] of the steer command
+    terminal_penalty: float = 1.0  # [-] at any end but completion
+    speed_penalty: float = 1.0  # [s/m] × speed at a collision, red light or stop sign
+    # --- terminals
+    max_lateral_deviation: float = 3.5  # [m] from the route centre line (Roach)
+    blocked_speed: float = 0.1  # [m/s]
+    blocked_seconds: float = 40.0  # [s] (Roach 90 s; the longest legitimate wait here is under 20 s)
+
+    @classmethod
+    def from_dict(cls, raw: dict[str, Any]) -> RoachEnvConfig:
+        names = [f.name for f in dataclasses.fields(cls)]
+        for key in raw:
+            if key not in names:
+                raise ConfigError(None, f"env.{key}", "a RoachEnvConfig field", key, did_you_mean(key, names))
+        return cls(**raw)
+
+    def env_overrides(self) -> dict[str, Any]:
+        return {**self.env_config, "render_camera": False}
+
+
+def _training_towns() -> list[str]:
+    from dtcp_bench.world.town import TOWNS_DIR, list_towns, parse_town
+
+    return [n for n in list_towns() if parse_town(TOWNS_DIR / f"{n}.toml").split == "train"]
+
+
+def _wrap(angle: float) -> float:
+    return (angle + math.pi) % (2 * math.pi) - math.pi
+
+
+class RoachEnv(gym.Wrapper):
+    """RouteDrive for the Roach expert (see the module docstring)."""
+
+    def __init__(self, config: RoachEnvConfig | None = None, seed: int = 0) -> None:
+        from dtcp_bench.sensors.bev import BevConfig, bev_channels
+        from dtcp_bench.world.env import RouteDriveEnv
+
+        self.config = config or RoachEnvConfig()
+        super().__init__(RouteDriveEnv(config=self.config.env_overrides()))
+        bev = BevConfig(**self.env.unwrapped.config["bev"])  # type: ignore[attr-defined]
+        self.bev_channels = bev_channels(bev)
+        self.observation_space = spaces.Dict(
+            {
+                "bev": spaces.Box(0, 255, (len(self.bev_channels), bev.size, bev.size), dtype=np.uint8),
+                "measurements": spaces.Box(-np.inf, np.inf, (len(MEASUREMENT_NAMES),), dtype=np.float32),
+            }
+        )
+        self.action_space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
+        self._rng = np.random.default_rng(seed)
+        if self.config.routes == "suite":
+            from dtcp_bench.world.suite import load_suite
+
+            self._routes: list[Any] = list(load_suite(self.config.suite).routes)
+        elif self.config.routes == "random":
+            from dtcp_bench.world.route import RouteRequest
+
+            self._routes = [
+                (f"random_{t}", RouteRequest.model_validate({"town": t})) for t in _training_towns()
+            ]
+        else:
+            raise ConfigError(None, "env.routes", "'suite' or 'random'", self.config.routes)
+        self._planner: Any = None
+        if self.config.desired_speed == "rule_based":
+            from dtcp_bench.experts.rule_based import RuleBasedExpert
+
+            self._planner = RuleBasedExpert()
+        self.expert_action: np.ndarray | None = None  # the rule-based expert's (acc, steer) now, if planning
+        self.route_id = ""
+
+    # ---------------------------------------------------------------- generator state (for resume)
+    @property
+    def rng_state(self) -> dict[str, Any]:
+        return dict(self._rng.bit_generator.state)
+
+    @rng_state.setter
+    def rng_state(self, state: dict[str, Any]) -> None:
+        self._rng.bit_generator.state = state
+
+    # ---------------------------------------------------------------- episode
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):  # type: ignore[override]
+        from dtcp_bench.evaluate.scorer import RouteScorer
+
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        options = dict(options or {})
+        if "route" in options:
+            self.route_id, request = "custom", options.pop("route")
+        else:
+            self.route_id, request = self._routes[int(self._rng.integers(len(self._routes)))]
+        episode_seed = int(self._rng.integers(EPISODE_SEED_HIGH))
+        _, info = self.env.reset(seed=episode_seed, options={**options, "route": request})
+        u = self.env.unwrapped
+        self.scorer = RouteScorer(u)
+        self._last_control = np.zeros(3, dtype=np.float32)
+        self._still_since: float | None = None
+        if self._planner is not None:
+            self._planner.reset(seed=episode_seed)
+        obs, priv = self._observe()
+        self._plan(obs, priv)
+        info.update({"route_id": self.route_id, "episode_seed": episode_seed})
+        return obs, info
+
+    def _observe(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        priv = self.env.unwrapped.privileged(bev=True)  # type: ignore[attr-defined]
+        obs = {"bev": priv["bev"], "measurements": measurements(priv, self._last_control)}
+        return obs, priv
+
+    def _plan(self, obs: dict[str, Any], priv: dict[str, Any]) -> float | None:
+        """Run the rule-based planner on the current state: its (acc, steer) and target speed [m/s]."""
+        if self._planner is None:
+            self.expert_action = None
+            return None
+        control = self._planner.act({"privileged": priv})
+        self.expert_action = control_to_acc_steer(control)
+        return float(self._planner.debug["v_target"])
+
+    def route_offsets(self, priv: dict[str, Any]) -> tuple[float, float]:
+        """(d_lat [m], Δyaw [rad]) of the ego against the nearest dense route point around its progress."""
+        route = priv["route"]
+        i = int(priv["progress_index"])
+        lo, hi = max(i - ROUTE_SEARCH_BACK, 0), min(i + ROUTE_SEARCH_AHEAD, len(route.points))
+        pos = np.asarray(priv["ego"]["position"], dtype=float)
+        d = np.linalg.norm(route.points[lo:hi] - pos, axis=1)
+        j = lo + int(np.argmin(d))
+        h = float(route.headings[j])
+        delta = pos - route.points[j]
+        lateral = float(-delta[0] * math.sin(h) + delta[1] * math.cos(h))
+        return abs(lateral), abs(_wrap(float(priv["ego"]["heading"]) - h))
+
+    # ---------------------------------------------------------------- step
+    def step(self, action: Any):  # type: ignore[override]
+        cfg = self.config
+        control = acc_steer_to_control(action)
+        _, _, env_terminated, env_truncated, info = self.env.step(control)
+        steer_change = abs(float(control[2]) - float(self._last_control[2]))
+        self._last_control = control
+        obs, priv = self._observe()
+        events = info.get("events", [])
+        found = self.scorer.update(events)
+        speed = float(priv["ego"]["speed"])
+        limit = route_speed_limit(priv)
+        v_plan = self._plan(obs, priv)
+        v_des = limit if v_plan is None else min(max(v_plan, 0.0), limit)
+        d_lat, d_yaw = self.route_offsets(priv)
+
+        now = float(priv["time"])
+        if speed < cfg.blocked_speed:
+            self._still_since = now if self._still_since is None else self._still_since
+        else:
+            self._still_since = None
+        kinds = {inf.kind.value for inf in found}
+        reason: str | None = None
+        if any(e.get("kind") == "collision" for e in events):
+            reason = "collision"
+        elif "red_light" in kinds:
+            reason = "red_light"
+        elif "stop_infraction" in kinds:
+            reason = "stop_sign"
+        elif self.env.unwrapped.lane_status()["off_road"]:  # type: ignore[attr-defined]
+            reason = "off_road"
+        elif d_lat > cfg.max_lateral_deviation:
+            reason = "route_deviation"
+        elif self._still_since is not None and now - self._still_since > cfg.blocked_seconds:
+            reason = "blocked"
+        elif self.scorer.completion.completed or env_terminated:
+            reason = "completed"
+        elif self.scorer.ended_by is not None:
+            reason = {"route_dev": "route_deviation", "vehicle_blocked": "blocked"}.get(
+                self.scorer.ended_by.kind.value, "timeout"
+            )
+        elif env_truncated:
+            reason = "timeout"
+
+        terminal = 0.0
+        if reason is not None and reason != "completed":
+            terminal = -cfg.terminal_penalty
+            if reason in TERMINATIONS_WITH_SPEED_PENALTY:
+                terminal -= cfg.speed_penalty * speed
+        parts = {
+            "speed": cfg.w_speed * (1.0 - abs(speed - v_des) / max(limit, 1e-6)),
+            "position": -cfg.w_position * d_lat,
+            "rotation": -cfg.w_rotation * d_yaw,
+            "action": -cfg.steer_change_penalty if steer_change > cfg.steer_change_threshold else 0.0,
+            "terminal": terminal,
+        }
+        info.update(
+            {
+                "reward_parts": parts,
+                "desired_speed": v_des,
+                "termination": reason,
+                "infractions": sorted(kinds),
+                "route_id": self.route_id,
+                "expert_action": self.expert_action,
+            }
+        )
+        truncated = reason == "timeout"
+        terminated = reason is not None and not truncated
+        return obs, float(sum(parts.values())), terminated, truncated, info

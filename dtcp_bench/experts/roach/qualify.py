@@ -1,0 +1,83 @@
+"""Qualification: is a trained Roach expert good enough to collect TCP's data? Evaluate it on the training
+suite and refuse it below a driving-score threshold; the verdict is written next to its checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from collections.abc import Sequence
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+DEFAULT_THRESHOLD_DS = 80.0  # [DS points] global driving score needed to qualify
+QUALIFICATION_SUFFIX = ".qualification.json"
+
+
+def global_driving_score(summary: dict[str, Any]) -> float:
+    """The global DS of an evaluator summary (its ``_checkpoint.global_record.scores.score_composed``)."""
+    record = summary.get("_checkpoint", {}).get("global_record", {}) or {}
+    scores = record.get("scores", {})
+    return float(scores.get("score_composed", 0.0))
+
+
+def qualify(
+    agent_spec_path: str | Path,
+    suite: str | Path = "routes/train.toml",
+    seeds: Sequence[int] = (0,),
+    threshold_ds: float = DEFAULT_THRESHOLD_DS,
+    out_dir: str | Path | None = None,
+    workers: int = 1,
+    max_routes: int | None = None,
+) -> tuple[bool, dict[str, Any]]:
+    """Evaluate the agent of ``agent_spec_path`` on ``suite`` × ``seeds``; ready when global DS ≥ threshold.
+
+    Returns ``(ready, verdict)``; the verdict (with the evaluator's summary) is also written to
+    ``<checkpoint>.qualification.json`` (or next to the spec when it has no checkpoint).
+    """
+    from dtcp_bench.evaluate import evaluate, load_agent_spec
+
+    spec = load_agent_spec(agent_spec_path)
+    anchor = spec.checkpoint if spec.checkpoint is not None else spec.path
+    out = Path(out_dir) if out_dir is not None else anchor.parent / f"{anchor.stem}_qualification"
+    summary = evaluate(
+        spec.path,
+        suite,
+        list(seeds),
+        out,
+        workers=workers,
+        max_routes=max_routes,
+        overwrite=True,
+        progress=False,
+    )
+    ds = global_driving_score(summary)
+    ready = ds >= threshold_ds
+    message = (
+        f"qualified: global DS {ds:.1f} >= {threshold_ds:.1f} on {suite} seeds {list(seeds)}"
+        if ready
+        else f"refused: global DS {ds:.1f} < {threshold_ds:.1f} on {suite} seeds {list(seeds)}; "
+        "train longer (or warm-start with behaviour cloning) before collecting data with this expert"
+    )
+    (log.info if ready else log.warning)("%s: %s", spec.name, message)
+    verdict = {
+        "ready": ready,
+        "message": message,
+        "global_ds": ds,
+        "threshold_ds": threshold_ds,
+        "suite": str(suite),
+        "seeds": list(seeds),
+        "max_routes": max_routes,
+        "agent": spec.identity(),
+        "results_dir": str(out),
+        "written_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "summary_values": summary.get("values"),
+    }
+    path = anchor.with_name(anchor.name + QUALIFICATION_SUFFIX)
+    tmp = path.with_name("." + path.name + ".tmp")
+    tmp.write_text(json.dumps(verdict, indent=2) + "\n")
+    os.replace(tmp, path)
+    return ready, verdict

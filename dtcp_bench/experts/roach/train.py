@@ -1,0 +1,440 @@
+"""Training the Roach expert: SB3 PPO with the Beta policy on :class:`RoachEnv`, an optional behaviour-cloning
+warm start from the rule-based expert, atomic periodic checkpoints and resume.
+
+Parallelism on this 2-core machine (highway_env_probe.md §4): one process = DummyVecEnv with ``n_envs`` envs
+and one torch thread. SubprocVecEnv is not faster here; use the second core for a second, independent run
+(``dtcp-bench expert train --seed 2022 --out runs/roach_b &``): separate ``--out`` folders never collide.
+
+Checkpoints: ``OUT/checkpoints/ckpt_<timesteps>.zip`` (SB3 zip, written to a temporary name and then
+``os.replace``d), each carrying ``roach_meta``: the full config, the timestep counter, the numpy / torch /
+python RNG states, each env's route generator state and package versions. ``--resume`` continues from the
+newest one: same config required (``total_timesteps`` may grow); the interrupted episodes restart (SB3 does
+not save env state), the timestep counter, optimiser and generators continue. The final model is
+``OUT/roach_expert.zip`` with an agent spec ``OUT/roach_expert.toml`` next to it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+import random
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dtcp_bench.errors import ConfigError, DtcpBenchError, did_you_mean
+from dtcp_bench.experts.roach.env_wrapper import RoachEnv, RoachEnvConfig
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT_DIR = "checkpoints"
+CHECKPOINT_PATTERN = re.compile(r"^ckpt_(\d+)\.zip$")
+FINAL_NAME = "roach_expert"
+META_KEY = "roach_meta"
+ROACH_FORMAT = "dtcp-roach-v1"
+AGENT_ENTRY_POINT = "dtcp_bench.experts.roach.agent:RoachAgent"
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """protocol.md §3.6, scaled for CPU where marked. SB3's KL early stop is Roach's (> 1.5 × target_kl)."""
+
+    learning_rate: float = 1e-4  # Roach 1e-5 with halving; 10x for short CPU runs (no schedule)
+    n_steps: int = 1024  # [steps per env per update] Roach 12288 over 6 envs
+    batch_size: int = 256  # Roach
+    n_epochs: int = 10  # Roach up to 20; halved for CPU (the KL early stop usually ends sooner anyway)
+    gamma: float = 0.99  # Roach
+    gae_lambda: float = 0.9  # Roach
+    clip_range: float = 0.2  # Roach
+    ent_coef: float = 0.01  # Roach (constant)
+    vf_coef: float = 0.5  # Roach
+    max_grad_norm: float = 0.5  # Roach
+    target_kl: float = 0.01  # Roach
+    adam_eps: float = 1e-5  # Roach
+
+
+@dataclass(frozen=True)
+class BCConfig:
+    """Warm start: fit the policy's Beta log-likelihood (and the value) to rule-based expert driving."""
+
+    steps: int = 5000  # [env steps] of demonstrations collected inside RoachEnv
+    epochs: int = 5
+    batch_size: int = 256
+    learning_rate: float = 3e-4
+    action_margin: float = (
+        0.02  # targets clipped into ±(1 - margin): a Beta with α, β > 1 has zero density at ±1
+    )
+    value_weight: float = 0.5  # × MSE(value, discounted return to go)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run, complete: recorded in every checkpoint, compared on resume."""
+
+    out: str = "runs/roach"  # output folder
+    seed: int = 2021  # Roach's; env i draws its routes from seed · 1000 + i
+    total_timesteps: int = 200_000  # [env steps]
+    n_envs: int = 1  # DummyVecEnv
+    checkpoint_every: int = 20_000  # [env steps]
+    torch_threads: int = 1
+    device: str = "cpu"
+    progress_bar: bool = True
+    env: RoachEnvConfig = field(default_factory=RoachEnvConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    bc: BCConfig | None = None  # None: PPO from scratch
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, raw: dict[str, Any]) -> TrainConfig:
+        raw = dict(raw)
+        names = [f.name for f in dataclasses.fields(cls)]
+        for key in raw:
+            if key not in names:
+                raise ConfigError(None, key, "a TrainConfig field", key, did_you_mean(key, names))
+        env = RoachEnvConfig.from_dict(dict(raw.pop("env", {}) or {}))
+        ppo = _sub(PPOConfig, raw.pop("ppo", {}) or {}, "ppo")
+        bc_raw = raw.pop("bc", None)
+        bc = _sub(BCConfig, bc_raw, "bc") if bc_raw is not None else None
+        return cls(**raw, env=env, ppo=ppo, bc=bc)
+
+
+def _sub(klass: Any, raw: dict[str, Any], prefix: str) -> Any:
+    names = [f.name for f in dataclasses.fields(klass)]
+    for key in raw:
+        if key not in names:
+            raise ConfigError(
+                None, f"{prefix}.{key}", f"a {klass.__name__} field", key, did_you_mean(key, names)
+            )
+    return klass(**raw)
+
+
+class TrainingError(DtcpBenchError):
+    """A run cannot start or resume as asked (config mismatch, no checkpoint to resume from)."""
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Checkpoints
+# ------------------------------------------------------------------------------------------------------------
+
+
+def policy_kwargs() -> dict[str, Any]:
+    from torch import nn
+
+    from dtcp_bench.experts.roach.models import FEATURE_DIM, RoachFeaturesExtractor
+
+    return {
+        "features_extractor_class": RoachFeaturesExtractor,
+        "features_extractor_kwargs": {"features_dim": FEATURE_DIM},
+        "net_arch": {"pi": [256, 256], "vf": [256, 256]},  # Roach's policy and value heads
+        "activation_fn": nn.ReLU,
+        "optimizer_kwargs": {"eps": PPOConfig().adam_eps},
+    }
+
+
+def latest_checkpoint(out: str | Path) -> Path | None:
+    folder = Path(out) / CHECKPOINT_DIR
+    found = [
+        (int(m.group(1)), p) for p in folder.glob("ckpt_*.zip") if (m := CHECKPOINT_PATTERN.match(p.name))
+    ]
+    return max(found)[1] if found else None
+
+
+def _versions() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for name in ("dtcp-bench", "stable-baselines3", "torch", "gymnasium", "highway-env", "numpy"):
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = "unknown"
+    return out
+
+
+def _rng_states(envs: list[RoachEnv]) -> dict[str, Any]:
+    import torch
+
+    return {
+        "numpy": _jsonable(np.random.get_state()),
+        "python": _jsonable(random.getstate()),
+        "torch": torch.get_rng_state().tolist(),
+        "envs": [e.rng_state for e in envs],
+    }
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, (tuple, list)):
+        return [_jsonable(v) for v in x]
+    return x
+
+
+def _restore_rng(states: dict[str, Any], envs: list[RoachEnv]) -> None:
+    import torch
+
+    n = states["numpy"]
+    np.random.set_state((n[0], np.array(n[1], dtype=np.uint32), int(n[2]), int(n[3]), float(n[4])))
+    p = states["python"]
+    random.setstate((p[0], tuple(p[1]), p[2]))
+    torch.set_rng_state(torch.tensor(states["torch"], dtype=torch.uint8))
+    for env, s in zip(envs, states["envs"], strict=False):
+        env.rng_state = s
+
+
+def save_checkpoint(
+    model: Any, path: Path, config: TrainConfig, envs: list[RoachEnv], extra: dict | None = None
+) -> Path:
+    """Write ``model`` (+ ``roach_meta``) to ``path`` atomically: a temporary file, then os.replace."""
+    setattr(
+        model,
+        META_KEY,
+        {
+            "format": ROACH_FORMAT,
+            "config": config.to_dict(),
+            "num_timesteps": int(model.num_timesteps),
+            "rng": _rng_states(envs),
+            "versions": _versions(),
+            **(extra or {}),
+        },
+    )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp.zip")
+    model.save(str(tmp), include=[META_KEY])
+    os.replace(tmp, path)
+    return path
+
+
+def write_agent_spec(checkpoint: Path, name: str = "roach") -> Path:
+    """An agent spec next to the checkpoint, for the evaluator and :func:`~.qualify.qualify`."""
+    spec = checkpoint.with_suffix(".toml")
+    spec.write_text(
+        f'name = "{name}"\n'
+        f'entry_point = "{AGENT_ENTRY_POINT}"\n'
+        f'checkpoint = "{checkpoint.name}"\n'
+        "privileged = true\n"
+        "bev = true\n"
+        'description = "Roach-style PPO expert (BEV + measurements, Beta policy)."\n'
+    )
+    return spec
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Behaviour cloning warm start
+# ------------------------------------------------------------------------------------------------------------
+
+
+def collect_demonstrations(env: RoachEnv, steps: int, gamma: float) -> dict[str, np.ndarray]:
+    """Drive ``steps`` steps with the rule-based expert inside ``env``: obs, (acc, steer), return to go."""
+    if env.config.desired_speed != "rule_based":
+        raise ConfigError(
+            None, "env.desired_speed", "'rule_based' for a BC warm start", env.config.desired_speed
+        )
+    bevs, meas, acts, rewards, ends = [], [], [], [], []
+    obs, _ = env.reset()
+    for _ in range(steps):
+        assert env.expert_action is not None
+        action = env.expert_action.copy()
+        bevs.append(obs["bev"])
+        meas.append(obs["measurements"])
+        acts.append(action)
+        obs, r, terminated, truncated, _ = env.step(action)
+        rewards.append(r)
+        ends.append(terminated or truncated)
+        if terminated or truncated:
+            obs, _ = env.reset()
+    returns = np.zeros(len(rewards), dtype=np.float32)
+    g = 0.0
+    for i in range(len(rewards) - 1, -1, -1):
+        g = rewards[i] + (0.0 if ends[i] else gamma * g)
+        returns[i] = g
+    return {
+        "bev": np.stack(bevs),
+        "measurements": np.stack(meas),
+        "actions": np.stack(acts).astype(np.float32),
+        "returns": returns,
+    }
+
+
+def behaviour_clone(policy: Any, demos: dict[str, np.ndarray], bc: BCConfig, seed: int) -> dict[str, float]:
+    """Fit the Beta log-likelihood of the expert actions and the value to the returns; final losses."""
+    import torch as th
+
+    gen = th.Generator().manual_seed(seed)
+    opt = th.optim.Adam(policy.parameters(), lr=bc.learning_rate)
+    bev = th.as_tensor(demos["bev"])
+    meas = th.as_tensor(demos["measurements"])
+    lim = 1.0 - bc.action_margin
+    actions = th.as_tensor(demos["actions"]).clamp(-lim, lim)
+    returns = th.as_tensor(demos["returns"])
+    n = len(actions)
+    policy.set_training_mode(True)
+    nll = vloss = float("nan")
+    for epoch in range(bc.epochs):
+        order = th.randperm(n, generator=gen)
+        tot_nll = tot_v = 0.0
+        for k in range(0, n, bc.batch_size):
+            idx = order[k : k + bc.batch_size]
+            values, log_prob, _ = policy.evaluate_actions(
+                {"bev": bev[idx], "measurements": meas[idx]}, actions[idx]
+            )
+            loss_nll = -log_prob.mean()
+            loss_v = th.nn.functional.mse_loss(values.squeeze(-1), returns[idx])
+            opt.zero_grad()
+            (loss_nll + bc.value_weight * loss_v).backward()
+            th.nn.utils.clip_grad_norm_(policy.parameters(), 0.5)
+            opt.step()
+            tot_nll += loss_nll.item() * len(idx)
+            tot_v += loss_v.item() * len(idx)
+        nll, vloss = tot_nll / n, tot_v / n
+        log.info("BC epoch %d/%d: action NLL %.3f, value MSE %.3f", epoch + 1, bc.epochs, nll, vloss)
+    policy.set_training_mode(False)
+    return {"bc_action_nll": nll, "bc_value_mse": vloss, "bc_samples": float(n)}
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Training
+# ------------------------------------------------------------------------------------------------------------
+
+
+def _callbacks(config: TrainConfig, envs: list[RoachEnv], extra: dict[str, Any]) -> list[Any]:
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class RewardParts(BaseCallback):
+        """TensorBoard: mean reward parts per episode and the share of each termination reason."""
+
+        def _on_training_start(self) -> None:
+            self._sums = [
+                dict.fromkeys(("speed", "position", "rotation", "action", "terminal"), 0.0) for _ in envs
+            ]
+            self._episodes: list[dict[str, float]] = []
+            self._reasons: list[str] = []
+
+        def _on_step(self) -> bool:
+            for i, (info, done) in enumerate(zip(self.locals["infos"], self.locals["dones"], strict=True)):
+                for k, v in info.get("reward_parts", {}).items():
+                    self._sums[i][k] += v
+                if done:
+                    self._episodes.append(dict(self._sums[i]))
+                    self._reasons.append(str(info.get("termination")))
+                    self._sums[i] = dict.fromkeys(self._sums[i], 0.0)
+            return True
+
+        def _on_rollout_end(self) -> None:
+            if not self._episodes:
+                return
+            for k in self._episodes[0]:
+                self.logger.record(f"roach/part_{k}", float(np.mean([e[k] for e in self._episodes])))
+            for r in sorted(set(self._reasons)):
+                self.logger.record(f"roach/end_{r}", self._reasons.count(r) / len(self._reasons))
+            self._episodes, self._reasons = [], []
+
+    class AtomicCheckpoint(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__()
+            self._next = 0
+
+        def _on_training_start(self) -> None:
+            every = config.checkpoint_every
+            self._next = (self.model.num_timesteps // every + 1) * every
+
+        def _on_step(self) -> bool:
+            if self.model.num_timesteps >= self._next:
+                path = Path(config.out) / CHECKPOINT_DIR / f"ckpt_{self.model.num_timesteps:09d}.zip"
+                save_checkpoint(self.model, path, config, envs, extra)
+                log.info("checkpoint %s", path)
+                self._next += config.checkpoint_every
+            return True
+
+    cbs: list[Any] = [RewardParts(), AtomicCheckpoint()]
+    if config.progress_bar:
+        from stable_baselines3.common.callbacks import ProgressBarCallback
+
+        cbs.append(ProgressBarCallback())
+    return cbs
+
+
+def _comparable(cfg: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in cfg.items() if k not in ("total_timesteps", "progress_bar", "out")}
+
+
+def train_expert(config: TrainConfig, resume: bool = False) -> Path:
+    """Train (or resume) a Roach expert; returns the final checkpoint ``OUT/roach_expert.zip``."""
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from dtcp_bench.experts.roach.distributions import BetaActorCriticPolicy
+
+    torch.set_num_threads(config.torch_threads)
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    envs = [RoachEnv(config.env, seed=config.seed * 1000 + i) for i in range(config.n_envs)]
+    vec = DummyVecEnv([(lambda e=e: Monitor(e, info_keywords=("termination",))) for e in envs])  # type: ignore[misc]
+    extra: dict[str, Any] = {}
+    start = latest_checkpoint(out) if resume else None
+    if resume and start is None:
+        raise TrainingError(f"--resume: no checkpoint in {out / CHECKPOINT_DIR} (expected ckpt_<steps>.zip)")
+    if start is not None:
+        model = PPO.load(str(start), env=vec, device=config.device)
+        meta = getattr(model, META_KEY, None)
+        if not isinstance(meta, dict) or meta.get("format") != ROACH_FORMAT:
+            raise TrainingError(
+                f"{start}: not a Roach training checkpoint (no {META_KEY!r} of {ROACH_FORMAT})"
+            )
+        if _comparable(meta["config"]) != _comparable(config.to_dict()):
+            raise TrainingError(
+                f"{start}: --resume with a different config; checkpoint {_comparable(meta['config'])} "
+                f"vs now {_comparable(config.to_dict())}"
+            )
+        _restore_rng(meta["rng"], envs)
+        extra = {k: v for k, v in meta.items() if k.startswith("bc")}
+        log.info("resuming from %s at %d steps", start, model.num_timesteps)
+    else:
+        p = config.ppo
+        model = PPO(
+            BetaActorCriticPolicy,
+            vec,
+            learning_rate=p.learning_rate,
+            n_steps=p.n_steps,
+            batch_size=p.batch_size,
+            n_epochs=p.n_epochs,
+            gamma=p.gamma,
+            gae_lambda=p.gae_lambda,
+            clip_range=p.clip_range,
+            ent_coef=p.ent_coef,
+            vf_coef=p.vf_coef,
+            max_grad_norm=p.max_grad_norm,
+            target_kl=p.target_kl,
+            policy_kwargs={**policy_kwargs(), "optimizer_kwargs": {"eps": p.adam_eps}},
+            tensorboard_log=str(out / "tb"),
+            seed=config.seed,
+            device=config.device,
+            verbose=0,
+        )
+        if config.bc is not None:
+            demo_env = RoachEnv(config.env, seed=config.seed * 1000 + 999)
+            demos = collect_demonstrations(demo_env, config.bc.steps, p.gamma)
+            demo_env.close()
+            extra = {"bc": behaviour_clone(model.policy, demos, config.bc, config.seed)}
+    (out / "config.json").write_text(json.dumps(config.to_dict(), indent=2) + "\n")
+    remaining = max(config.total_timesteps - int(model.num_timesteps), 0)
+    if remaining:
+        model.learn(
+            total_timesteps=remaining,
+            callback=_callbacks(config, envs, extra),
+            reset_num_timesteps=start is None,
+            tb_log_name="ppo",
+        )
+    final = save_checkpoint(model, out / f"{FINAL_NAME}.zip", config, envs, extra)
+    write_agent_spec(final)
+    vec.close()
+    return final

@@ -1,0 +1,109 @@
+"""Roach training end to end on the smoke suite: a tiny PPO run learns, checkpoints resume, the CLI parses."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("stable_baselines3")
+
+
+def _mean_return(model, config, seeds=(11, 12), max_steps=300) -> float:
+    from dtcp_bench.experts.roach.env_wrapper import RoachEnv
+
+    env = RoachEnv(config, seed=0)
+    returns = []
+    for seed in seeds:
+        obs, _ = env.reset(seed=seed)
+        total = 0.0
+        for _ in range(max_steps):
+            action, _ = model.predict(obs, deterministic=True)
+            obs, reward, terminated, truncated, _ = env.step(action)
+            total += reward
+            if terminated or truncated:
+                break
+        returns.append(total)
+    env.close()
+    return float(np.mean(returns))
+
+
+@pytest.mark.slow
+def test_tiny_seeded_ppo_run_raises_mean_return() -> None:
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from dtcp_bench.experts.roach.distributions import BetaActorCriticPolicy
+    from dtcp_bench.experts.roach.env_wrapper import RoachEnv, RoachEnvConfig
+    from dtcp_bench.experts.roach.train import policy_kwargs
+
+    torch.set_num_threads(1)
+    config = RoachEnvConfig(suite="smoke", desired_speed="limit", blocked_seconds=10.0)
+    env = RoachEnv(config, seed=7)
+    model = PPO(
+        BetaActorCriticPolicy,
+        DummyVecEnv([lambda: env]),
+        n_steps=512,
+        batch_size=128,
+        n_epochs=4,
+        learning_rate=3e-4,
+        gamma=0.95,
+        policy_kwargs=policy_kwargs(),
+        seed=0,
+        device="cpu",
+    )
+    before = _mean_return(model, config)
+    model.learn(4096)
+    after = _mean_return(model, config)
+    assert after > before + 1.0, (before, after)
+
+
+@pytest.mark.slow
+def test_train_expert_checkpoints_and_resumes(tmp_path) -> None:
+    from dtcp_bench.experts.roach.agent import RoachAgent
+    from dtcp_bench.experts.roach.env_wrapper import RoachEnvConfig
+    from dtcp_bench.experts.roach.train import (
+        BCConfig,
+        PPOConfig,
+        TrainConfig,
+        TrainingError,
+        latest_checkpoint,
+        train_expert,
+    )
+
+    config = TrainConfig(
+        out=str(tmp_path / "run"),
+        total_timesteps=256,
+        checkpoint_every=128,
+        progress_bar=False,
+        env=RoachEnvConfig(suite="smoke"),
+        ppo=PPOConfig(n_steps=128, batch_size=64, n_epochs=1),
+        bc=BCConfig(steps=100, epochs=1, batch_size=64),
+    )
+    final = train_expert(config)
+    assert final.name == "roach_expert.zip" and final.with_suffix(".toml").is_file()
+    latest = latest_checkpoint(config.out)
+    assert latest is not None and latest.name == "ckpt_000000256.zip"
+    assert not list((tmp_path / "run" / "checkpoints").glob(".*tmp*"))  # atomic writes leave no temporaries
+    agent = RoachAgent(final)
+    assert agent.meta["num_timesteps"] == 256 and "bc" in agent.meta
+
+    longer = TrainConfig(**{**config.__dict__, "total_timesteps": 384})
+    resumed = train_expert(longer, resume=True)
+    assert RoachAgent(resumed).meta["num_timesteps"] == 384
+
+    changed = TrainConfig(**{**config.__dict__, "seed": 1})
+    with pytest.raises(TrainingError, match="different config"):
+        train_expert(changed, resume=True)
+
+
+def test_cli_help() -> None:
+    from typer.testing import CliRunner
+
+    from dtcp_bench.experts.roach.cli import app
+
+    runner = CliRunner()
+    for command in ("train", "qualify"):
+        result = runner.invoke(app, [command, "--help"])
+        assert result.exit_code == 0, result.output
+        assert "--" in result.output

@@ -1,0 +1,191 @@
+"""The Roach expert: Beta maths, action mapping, wrapper contract, strict checkpoint load, qualification."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from dtcp_bench.experts.roach.control import (  # noqa: E402
+    MEASUREMENT_NAMES,
+    acc_steer_to_control,
+    control_to_acc_steer,
+)
+from dtcp_bench.experts.roach.distributions import BetaDistribution, beta_mode  # noqa: E402
+
+
+def _inverse_softplus(y: torch.Tensor) -> torch.Tensor:
+    return torch.log(torch.expm1(y))
+
+
+def _dist(alpha: list[float], beta: list[float]) -> BetaDistribution:
+    a, b = torch.tensor([alpha]), torch.tensor([beta])
+    params = torch.cat([_inverse_softplus(a - 1.0), _inverse_softplus(b - 1.0)], dim=-1)
+    return BetaDistribution(2).proba_distribution(params)
+
+
+def test_beta_parameters_are_softplus_plus_one() -> None:
+    d = BetaDistribution(2).proba_distribution(torch.zeros(1, 4))
+    assert d.alpha is not None and d.beta is not None
+    assert torch.allclose(d.alpha, torch.full((1, 2), math.log(2.0) + 1.0))
+    assert torch.allclose(d.beta, torch.full((1, 2), math.log(2.0) + 1.0))
+
+
+def test_beta_log_prob_entropy_mode_match_torch() -> None:
+    alpha, beta = [2.0, 3.5], [5.0, 1.5]
+    d = _dist(alpha, beta)
+    ref = torch.distributions.Beta(torch.tensor(alpha), torch.tensor(beta))
+    actions = torch.tensor([[-0.5, 0.25]])
+    unit = (actions + 1) / 2
+    assert torch.allclose(d.log_prob(actions), ref.log_prob(unit[0]).sum(), atol=1e-5)
+    assert torch.allclose(d.entropy(), ref.entropy().sum(), atol=1e-5)
+    expected_mode = torch.tensor([[(2 - 1) / (2 + 5 - 2), (3.5 - 1) / (3.5 + 1.5 - 2)]]) * 2 - 1
+    assert torch.allclose(d.mode(), expected_mode, atol=1e-5)
+    # a hand value: Beta(2, 5) at x = 0.25: 30 x (1 - x)^4
+    assert math.isclose(
+        float(ref.log_prob(torch.tensor(0.25))[0]), math.log(30 * 0.25 * 0.75**4), rel_tol=1e-5
+    )
+
+
+def test_beta_log_prob_finite_at_bounds() -> None:
+    d = _dist([3.0, 3.0], [3.0, 3.0])
+    lp = d.log_prob(torch.tensor([[-1.0, 1.0]]))
+    assert torch.isfinite(lp).all()
+
+
+def test_beta_mode_edge_cases() -> None:
+    a = torch.tensor([0.5, 2.0, 0.5, 3.0])
+    b = torch.tensor([2.0, 0.8, 0.5, 3.0])
+    assert torch.allclose(beta_mode(a, b), torch.tensor([0.0, 1.0, 0.5, 0.5]))
+
+
+def test_samples_and_actions_within_bounds() -> None:
+    torch.manual_seed(0)
+    d = _dist([1.01, 40.0], [40.0, 1.01])
+    for deterministic in (False, True):
+        acts = torch.cat([d.get_actions(deterministic=deterministic) for _ in range(200)])
+        assert acts.min() >= -1.0 and acts.max() <= 1.0
+
+
+@pytest.mark.parametrize(
+    ("action", "control"),
+    [((0.6, -0.2), (0.6, 0.0, -0.2)), ((-0.4, 1.0), (0.0, 0.4, 1.0)), ((2.0, -3.0), (1.0, 0.0, -1.0))],
+)
+def test_acc_steer_mapping(action: tuple[float, float], control: tuple[float, float, float]) -> None:
+    out = acc_steer_to_control(action)
+    assert np.allclose(out, control)
+    assert np.allclose(control_to_acc_steer(out), np.clip(action, -1, 1))
+
+
+# ------------------------------------------------------------------------------------------------------------
+# wrapper, policy, checkpoints (a small env: the smoke suite)
+# ------------------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def roach_env():
+    from dtcp_bench.experts.roach.env_wrapper import RoachEnv, RoachEnvConfig
+
+    env = RoachEnv(RoachEnvConfig(suite="smoke"), seed=0)
+    yield env
+    env.close()
+
+
+@pytest.fixture(scope="module")
+def untrained_checkpoint(tmp_path_factory, roach_env):
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from dtcp_bench.experts.roach.distributions import BetaActorCriticPolicy
+    from dtcp_bench.experts.roach.train import TrainConfig, policy_kwargs, save_checkpoint, write_agent_spec
+
+    torch.set_num_threads(1)
+    model = PPO(
+        BetaActorCriticPolicy,
+        DummyVecEnv([lambda: roach_env]),
+        n_steps=64,
+        policy_kwargs=policy_kwargs(),
+        seed=3,
+    )
+    path = save_checkpoint(
+        model, tmp_path_factory.mktemp("roach") / "roach_expert.zip", TrainConfig(), [roach_env]
+    )
+    write_agent_spec(path)
+    return model, path
+
+
+def test_wrapper_spaces_and_named_reward_parts(roach_env) -> None:
+    obs, info = roach_env.reset(seed=1)
+    assert roach_env.observation_space.contains(obs)
+    assert obs["measurements"].shape == (len(MEASUREMENT_NAMES),)
+    obs, reward, _, _, info = roach_env.step(np.array([0.5, 0.0], dtype=np.float32))
+    assert roach_env.observation_space.contains(obs)
+    assert set(info["reward_parts"]) == {"speed", "position", "rotation", "action", "terminal"}
+    assert math.isclose(reward, sum(info["reward_parts"].values()))
+    assert obs["measurements"][0] == pytest.approx(0.5)  # the throttle just applied
+    assert info["expert_action"].shape == (2,)
+
+
+def test_wrapper_episodes_are_seeded(roach_env) -> None:
+    def run() -> list[float]:
+        roach_env.reset(seed=5)
+        return [roach_env.step(np.array([0.8, 0.1]))[1] for _ in range(15)]
+
+    assert run() == run()
+
+
+def test_save_load_identical_actions(untrained_checkpoint, roach_env) -> None:
+    from dtcp_bench.experts.roach.agent import RoachAgent
+
+    model, path = untrained_checkpoint
+    a, b = RoachAgent(path), RoachAgent(path)
+    roach_env.reset(seed=2)
+    for _ in range(5):
+        priv = roach_env.env.unwrapped.privileged(bev=True)
+        obs = {"privileged": priv}
+        act_a, act_b = a.act(obs), b.act(obs)
+        assert np.array_equal(act_a, act_b)
+        assert a.last_outputs is not None
+        ref, _ = model.predict(
+            {"bev": priv["bev"], "measurements": a.last_outputs.measurements}, deterministic=True
+        )
+        assert np.allclose(a.last_outputs.action, ref, atol=1e-6)
+        roach_env.step(a.last_outputs.action)
+    out = a.last_outputs
+    assert out.alpha.shape == out.beta.shape == (2,) and (out.alpha > 1).all() and (out.beta > 1).all()
+    assert out.feature.shape == (256,) and isinstance(out.value, float)
+    assert np.all(act_a >= [0, 0, -1]) and np.all(act_a <= [1, 1, 1])
+
+
+def test_agent_refuses_non_roach_files(tmp_path) -> None:
+    import zipfile
+
+    from dtcp_bench.experts.roach.agent import CheckpointError, RoachAgent
+
+    text = tmp_path / "notes.zip"
+    text.write_text("hello")
+    with pytest.raises(CheckpointError, match=r"notes\.zip"):
+        RoachAgent(text)
+    other = tmp_path / "other.zip"
+    with zipfile.ZipFile(other, "w") as z:
+        z.writestr("data", json.dumps({"policy_class": "x"}))
+    with pytest.raises(CheckpointError, match=r"other\.zip: not a Roach policy"):
+        RoachAgent(other)
+    with pytest.raises(CheckpointError, match=r"missing\.zip"):
+        RoachAgent(tmp_path / "missing.zip")
+
+
+def test_qualification_refuses_untrained_policy(untrained_checkpoint, tmp_path) -> None:
+    from dtcp_bench.experts.roach.qualify import QUALIFICATION_SUFFIX, qualify
+
+    _, path = untrained_checkpoint
+    ready, verdict = qualify(
+        path.with_suffix(".toml"), "smoke", seeds=[0], threshold_ds=80.0, out_dir=tmp_path / "q", max_routes=1
+    )
+    assert not ready and "refused" in verdict["message"]
+    written = json.loads(path.with_name(path.name + QUALIFICATION_SUFFIX).read_text())
+    assert written["ready"] is False and written["global_ds"] < 80.0
