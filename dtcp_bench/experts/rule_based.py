@@ -134,7 +134,6 @@ class RuleBasedExpert:
         self._geometry: _RouteGeometry | None = None
         self._route_id: int | None = None
         self._integral = 0.0
-        self._last_beta = 0.0
         # stop lines and junctions are keyed by their order along the route (a route may pass one twice)
         self._stop_served: dict[int, float] = {}  # stop -> time the full stop was completed
         self._stopped_at: float | None = None  # time the ego came to a standstill at a stop line
@@ -324,13 +323,14 @@ class RuleBasedExpert:
             target = target + (s_e + look - geo.s[-1]) * np.array([math.cos(h), math.sin(h)])
         delta = target - pos
         dist = max(float(np.hypot(*delta)), 1e-3)
-        alpha = float(_wrap(math.atan2(delta[1], delta[0]) - (heading + self._last_beta)))
+        # bearing from the heading, not from the last command's velocity direction: feeding the previous
+        # slip angle back made the steering flip between full left and full right at low speed
+        alpha = float(_wrap(math.atan2(delta[1], delta[0]) - heading))
         kappa = 2.0 * math.sin(alpha) / dist
         half = EGO_LENGTH / 2
         beta = math.asin(float(np.clip(kappa * half, -0.99, 0.99)))
         delta_f = math.atan(2.0 * math.tan(beta))
         delta_f = float(np.clip(delta_f, -MAX_STEERING_ANGLE, MAX_STEERING_ANGLE))
-        self._last_beta = math.atan(0.5 * math.tan(delta_f))
         return delta_f / MAX_STEERING_ANGLE
 
     @staticmethod
@@ -507,9 +507,13 @@ class RuleBasedExpert:
                     self._yellow_go.discard(n)
                     continue
                 if state == LightState.YELLOW:
-                    if n in self._yellow_go:
-                        continue
                     clear_time = (d_front + EGO_LENGTH + 1.0) / max(speed, 0.1)  # until the tail is across
+                    if n in self._yellow_go:
+                        if d_front <= 0 or clear_time <= cfg.yellow_clear_time:
+                            continue
+                        # it decided to go but has slowed since (yielding, a car ahead): decide again, or it
+                        # would creep over the line and still be on it when the light turns red
+                        self._yellow_go.discard(n)
                     comfortable = d_stop >= speed**2 / (2 * cfg.yellow_decel)
                     possible = d_stop >= speed**2 / (2 * cfg.emergency_decel)
                     if comfortable or (possible and clear_time > cfg.yellow_clear_time):

@@ -168,8 +168,15 @@ class EgoVehicle(Vehicle):
         speed = float(self.speed)
         acc = self.action.get("acceleration", 0.0)
         self.action["acceleration"] = max(float(acc), -speed / dt)
+        pushed = self.impact is not None and bool(np.any(self.impact))
+        before = self.position.copy()
         super().step(dt)
         self.speed = max(float(self.speed), 0.0)
+        if pushed:
+            # highway-env moves a car out of what it hit but leaves its speed alone: a car pinned against an
+            # obstacle would keep reporting (and being scored at) a speed it does not move at
+            moved = float(np.dot(self.position - before, [math.cos(self.heading), math.sin(self.heading)]))
+            self.speed = min(self.speed, max(moved / dt, 0.0))
 
 
 def control_to_vehicle_action(action: np.ndarray) -> dict[str, float]:

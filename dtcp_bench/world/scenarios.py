@@ -41,13 +41,18 @@ class PedestrianOccluded(_Scenario):
     side: Literal["left", "right"] = "right"
     speed: float = Field(1.8, gt=0)  # [m/s] walking speed when crossing
     trigger_distance: float = Field(18.0, gt=0)
+    # [s] ... or this long before the ego would reach ``at`` at its current speed, whichever is farther: a
+    # fixed distance is unavoidable at 60 km/h and trivial at 20 km/h
+    trigger_time: float = Field(2.5, gt=0)
     occluder: bool = True  # a parked van on the kerb hides the walker
 
 
 class CyclistAfterTurn(_Scenario):
     kind: Literal["cyclist_after_turn"]
     speed: float = Field(4.0, gt=0)  # [m/s]
-    trigger_distance: float = Field(20.0, gt=0)
+    # [m] before its waiting point, 8 m past the turn: the leaderboard's 13 m + one lane width
+    trigger_distance: float = Field(16.5, gt=0)
+    trigger_time: float = Field(2.5, gt=0)  # [s] as for pedestrian_occluded
 
 
 class RedLightRunner(_Scenario):

@@ -134,7 +134,11 @@ class ScenarioRunner:
             near, far = (kerb_right, kerb_left) if spec.side == "right" else (kerb_left, kerb_right)
             start = p + side * (near + KERB_STEP)
             end = p - side * (far + KERB_STEP)
-            item = _Active(spec, trigger_s=spec.at - spec.trigger_distance, data={"start": start, "end": end})
+            item = _Active(
+                spec,
+                trigger_s=spec.at - spec.trigger_distance,
+                data={"start": start, "end": end, "point_s": spec.at},
+            )
             if spec.occluder:
                 van_pos = p - u * (OCCLUDER_SIZE[0] / 2 + 0.8) + side * (near + OCCLUDER_SIZE[1] / 2 + 0.2)
                 van = StaticObstacle(env.road, van_pos, h, *OCCLUDER_SIZE, actor_id=env._new_id())
@@ -159,11 +163,10 @@ class ScenarioRunner:
             kerb_right, kerb_left = self._kerb_offsets(e_out)
             start = q + right_of(uq) * (kerb_right + KERB_STEP)
             end = q - right_of(uq) * (kerb_left + KERB_STEP)
-            d = town.lane_width
             return _Active(
                 spec,
-                trigger_s=s_wait - (13.0 + d) - spec.trigger_distance + 20.0,
-                data={"start": start, "end": end},
+                trigger_s=s_wait - spec.trigger_distance,
+                data={"start": start, "end": end, "point_s": s_wait},
             )
         if isinstance(spec, RedLightRunner):
             e = self._next_junction_edge(spec.at, {"connector"}, kinds={JunctionKind.SIGNALISED})
@@ -213,10 +216,13 @@ class ScenarioRunner:
         route = env.route
         assert route is not None
         s_ego = float(route.cumulative[env._progress_index])
+        speed = float(env.road.ego.speed)
         for item in self.items:
             if item.done:
                 continue
-            if not item.triggered and s_ego >= item.trigger_s:
+            lead = getattr(item.spec, "trigger_time", 0.0) * speed  # [m] a time-based trigger's reach
+            trigger_s = min(item.trigger_s, item.data.get("point_s", item.trigger_s) - lead)
+            if not item.triggered and s_ego >= trigger_s:
                 item.triggered = True
                 self._trigger(item, s_ego)
             elif item.triggered:
