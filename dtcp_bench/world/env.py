@@ -549,19 +549,39 @@ class RouteDriveEnv(AbstractEnv):
         self._scene_cache = (self.steps, scene)
         return scene
 
+    def _scene_within(self, radius: float) -> SceneSnapshot:
+        """A snapshot of only the actors within ``radius`` metres of the ego (not cached)."""
+        assert self.traffic is not None and self.route is not None
+        ego = self.road.ego
+        others = [v for v in self.road.vehicles + self.road.objects if v is not ego]
+        if others:
+            pos = np.array([o.position for o in others])
+            near = np.flatnonzero(((pos - ego.position) ** 2).sum(axis=1) < radius**2).tolist()
+            others = [others[i] for i in near]
+        snaps = _snapshots([ego, *others])
+        return SceneSnapshot(
+            time=float(self.road.time),
+            ego=snaps[0],
+            actors=tuple(snaps[1:]),
+            light_states=self.traffic.light_states(self.road.time),
+            route=self.route.points,
+        )
+
     def camera_frame(self) -> CameraFrame:
         """The current camera frame (RGB with weather, semantic and instance maps), rendered once per step."""
         if self._frame_cache is not None and self._frame_cache[0] == self.steps:
             return self._frame_cache[1]
-        from dtcp_bench.sensors.camera import Camera, CameraConfig
+        from dtcp_bench.sensors.camera import ACTOR_REACH, Camera, CameraConfig
 
         assert self.town is not None
-        cfg = CameraConfig(**self.config["camera"])
-        if self._camera is None or self._camera.town is not self.town or self._camera.config != cfg:
-            self._camera = Camera(self.town, cfg)
-        frame = self._camera.render(
-            self.scene(), self.weather, rng_seed=self.episode_seed * 100003 + self.steps
-        )
+        cam = self._camera
+        if cam is None or cam.town is not self.town or cam.config != CameraConfig(**self.config["camera"]):
+            cam = self._camera = Camera(self.town, CameraConfig(**self.config["camera"]))
+        scene = self._scene_cache[1] if self._scene_cache and self._scene_cache[0] == self.steps else None
+        if scene is None:
+            # only what the camera can see: it culls actors farther than this itself, so the frame is the same
+            scene = self._scene_within(cam.grid.max_distance_m() + ACTOR_REACH)
+        frame = cam.render(scene, self.weather, rng_seed=self.episode_seed * 100003 + self.steps)
         self._frame_cache = (self.steps, frame)
         return frame
 

@@ -273,3 +273,14 @@ def test_idm_parameters_are_shielded_from_stock_intersection_env():
         env.close()
     finally:
         IDMVehicle.DISTANCE_WANTED, IDMVehicle.COMFORT_ACC_MAX, IDMVehicle.COMFORT_ACC_MIN = saved
+
+
+def test_camera_frame_from_the_culled_scene_equals_the_full_scene_frame():
+    env = RouteDriveEnv(config={"town": "town05_mixed", "vehicles": 20, "pedestrians": 12})
+    obs, _ = env.reset(seed=3)
+    for _ in range(30):
+        obs, *_ = env.step(np.array([0.4, 0.0, 0.01]))
+        full = env._camera.render(
+            env._scene_within(1e9), env.weather, rng_seed=env.episode_seed * 100003 + env.steps
+        )
+        assert np.array_equal(obs["image"], full.rgb)
