@@ -642,8 +642,12 @@ class RouteDriveEnv(AbstractEnv):
                     "ego_speed": c.ego_speed,
                 }
             )
-        for i, a in enumerate(self.town.approaches):
-            p0, p1 = np.array(a.stop_line[0]), np.array(a.stop_line[1])
+        lines = self._stop_lines()
+        reach = float(np.linalg.norm(ego.position - prev_position)) + 10.0  # [m] lines are at most ~8 m long
+        near = np.flatnonzero(np.linalg.norm(lines[:, 0] - ego.position, axis=1) < reach).tolist()
+        for i in near:
+            a = self.town.approaches[i]
+            p0, p1 = lines[i, 0], lines[i, 1]
             if _segments_cross(prev_position, ego.position, p0, p1):
                 direction = (p1 - p0) @ np.array([[0.0, -1.0], [1.0, 0.0]])  # left normal of the line
                 moving = ego.position - prev_position
@@ -666,6 +670,16 @@ class RouteDriveEnv(AbstractEnv):
                 {"kind": "off_road", "time": float(self.road.time), "position": ego.position.tolist()}
             )
         return events
+
+    def _stop_lines(self) -> np.ndarray:
+        """(A, 2, 2) stop-line segments of the town's approaches, cached per town."""
+        assert self.town is not None
+        cached = getattr(self, "_stop_line_cache", None)
+        if cached is None or cached[0] is not self.town:
+            lines = np.array([a.stop_line for a in self.town.approaches], dtype=float).reshape(-1, 2, 2)
+            self._stop_line_cache = (self.town, lines)
+            return lines
+        return cached[1]
 
     def is_off_road(self) -> bool:
         return self.lane_status()["off_road"]
