@@ -257,33 +257,24 @@ class ScenarioRunner:
         town = env.town
         assert route is not None and town is not None
         ego = env.road.ego
-        if isinstance(spec, PedestrianOccluded):
-            ped = Pedestrian(
+        if isinstance(spec, (PedestrianOccluded, CyclistAfterTurn)):
+            # a walker crosses and then wanders on; a cyclist crosses and is cleared away by _run
+            walker = isinstance(spec, PedestrianOccluded)
+            cls = Pedestrian if walker else ScriptedCyclist
+            crosser = cls(
                 env.road,
                 item.data["start"],
                 actor_id=env._new_id(),
                 speed=spec.speed,
                 path=[item.data["end"]],
                 crossing=[-1],
-                wander=True,
-            )
-            env.road.vehicles.append(ped)
-            item.actors.append(ped)
-            item.done = True
-        elif isinstance(spec, CyclistAfterTurn):
-            bike = ScriptedCyclist(
-                env.road,
-                item.data["start"],
-                actor_id=env._new_id(),
-                speed=spec.speed,
-                path=[item.data["end"]],
-                crossing=[-1],
-                wander=False,
+                wander=walker,
             )
             delta = item.data["end"] - item.data["start"]
-            bike.heading = math.atan2(delta[1], delta[0])
-            env.road.vehicles.append(bike)
-            item.actors.append(bike)
+            crosser.heading = math.atan2(delta[1], delta[0])
+            env.road.vehicles.append(crosser)
+            item.actors.append(crosser)
+            item.done = walker
         elif isinstance(spec, (RedLightRunner, UnprotectedLeftTurn)):
             jid, arm = item.data["junction"], item.data["arm"]
             edge_in = next(
