@@ -13,7 +13,12 @@ BENCHMARKS = [
     ("bench_env.py", ["--json", str(OUT / "env.json")]),
     ("bench_camera.py", ["--town", "town06_ring"]),
     ("bench_fast_paths.py", []),
-    ("bench_evaluate.py", []),
+    # the rule-based expert on the smoke suite: route runs long enough that worker start-up is not the
+    # whole measurement, as in real evaluations
+    (
+        "bench_evaluate.py",
+        ["--suite", "routes/smoke.toml", "--seeds", "0-7", "--agent", "agents/rule_based.toml"],
+    ),
 ]
 
 
@@ -22,7 +27,7 @@ def main() -> int:
     failed = []
     for script, args in BENCHMARKS:
         print(f"\n=== {script} ===", flush=True)
-        rc = subprocess.call([sys.executable, str(HERE / script), *args])
+        rc = subprocess.call([sys.executable, str(HERE / script), *args], cwd=HERE.parent)
         if rc:
             failed.append(script)
     if failed:

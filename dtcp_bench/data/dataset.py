@@ -1,0 +1,164 @@
+"""A torch Dataset over every frame of every episode of a dataset root: memory-mapped, random access.
+
+Items are :class:`FrameItem` NamedTuples; the image is normalised in one place, :class:`Normalisation`.
+This is the only module of ``dtcp_bench.data`` that imports torch.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from dtcp_bench.data.schema import FIELDS, DatasetError
+from dtcp_bench.data.writer import Episode, finished_episodes
+from dtcp_bench.errors import UnknownNameError
+from dtcp_bench.types import RoadOption
+
+NUM_COMMANDS = 6  # TCP's one-hot command: LEFT, RIGHT, STRAIGHT, LANEFOLLOW, CHANGELANELEFT, CHANGELANERIGHT
+
+# FrameItem attribute -> stored field; the optional ones are None when not requested
+_ITEM_FIELDS = {
+    "speed": "speed",
+    "target_point": "target_point",
+    "action": "action",
+    "future_waypoints": "future_waypoints",
+    "future_action": "future_action",
+    "alpha": "alpha",
+    "beta": "beta",
+    "value": "value",
+    "latent": "latent",
+    "future_alpha": "future_alpha",
+    "future_beta": "future_beta",
+    "future_latent": "future_latent",
+}
+OPTIONAL_ITEM_FIELDS = ("alpha", "beta", "value", "latent", "future_alpha", "future_beta", "future_latent")
+EXPERT_TARGETS = OPTIONAL_ITEM_FIELDS  # what a Roach-like expert provides and TCP distils
+
+
+@dataclass(frozen=True)
+class Normalisation:
+    """uint8 HWC RGB → float CHW: ``(pixel / 255 - mean) / std`` per channel.
+
+    The defaults are the ImageNet statistics (torchvision's ResNet weights, which TCP's image encoder starts
+    from, were trained on images normalised this way).
+    """
+
+    mean: tuple[float, float, float] = (0.485, 0.456, 0.406)  # per-channel mean of pixel/255, RGB
+    std: tuple[float, float, float] = (0.229, 0.224, 0.225)  # per-channel std of pixel/255, RGB
+    pixel_scale: float = 255.0  # uint8 range
+
+    def __call__(self, image: np.ndarray) -> torch.Tensor:
+        chw = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).to(torch.float32)
+        mean = torch.tensor(self.mean, dtype=torch.float32).view(3, 1, 1)
+        std = torch.tensor(self.std, dtype=torch.float32).view(3, 1, 1)
+        return (chw / self.pixel_scale - mean) / std
+
+    def invert(self, image: torch.Tensor) -> np.ndarray:
+        """A normalised (3, H, W) tensor back to uint8 (H, W, 3) pixels (for looking at a batch)."""
+        mean = torch.tensor(self.mean, dtype=image.dtype).view(3, 1, 1)
+        std = torch.tensor(self.std, dtype=image.dtype).view(3, 1, 1)
+        pixels = ((image * std + mean) * self.pixel_scale).round().clamp(0, 255).to(torch.uint8)
+        return pixels.permute(1, 2, 0).numpy()
+
+
+class FrameItem(NamedTuple):
+    """One frame as a model sees it (a batch of them, after :func:`collate_frames`)."""
+
+    image: torch.Tensor  # (3, H, W) float32, normalised
+    speed: torch.Tensor  # () float32 [m/s]
+    command: torch.Tensor  # (6,) float32 one-hot (RoadOption.one_hot_index)
+    target_point: torch.Tensor  # (2,) float32, ego frame [m]
+    action: torch.Tensor  # (3,) float32 expert (throttle, brake, steer)
+    future_waypoints: torch.Tensor  # (4, 2) float32, ego frame [m]
+    future_action: torch.Tensor  # (4, 3) float32
+    alpha: torch.Tensor | None = None  # (2,)
+    beta: torch.Tensor | None = None  # (2,)
+    value: torch.Tensor | None = None  # ()
+    latent: torch.Tensor | None = None  # (256,)
+    future_alpha: torch.Tensor | None = None  # (4, 2)
+    future_beta: torch.Tensor | None = None  # (4, 2)
+    future_latent: torch.Tensor | None = None  # (4, 256)
+
+
+def command_one_hot(command: int) -> torch.Tensor:
+    """TCP's 6-way command vector: VOID → LANEFOLLOW, then index ``value - 1``."""
+    one_hot = torch.zeros(NUM_COMMANDS, dtype=torch.float32)
+    one_hot[RoadOption(int(command)).one_hot_index()] = 1.0
+    return one_hot
+
+
+def collate_frames(items: Sequence[FrameItem]) -> FrameItem:
+    """Stack items into a batch; optional fields that are None stay None (torch's default collate refuses)."""
+    stacked: dict[str, Any] = {}
+    for name in FrameItem._fields:
+        values = [getattr(item, name) for item in items]
+        stacked[name] = None if values[0] is None else torch.stack(values)
+    return FrameItem(**stacked)
+
+
+class FrameDataset(Dataset[FrameItem]):
+    """Every frame of every finished episode under ``root``, in episode-id order, memory-mapped.
+
+    ``optional``: the optional expert targets to return (e.g. ``EXPERT_TARGETS`` for TCP); an episode that
+    lacks one raises :class:`MissingFieldError` naming its ``episode.json`` at construction.
+    ``full_future_only``: skip the last frames whose 4 future labels would run past the episode end (TCP).
+    ``augment``: applied to the uint8 (H, W, 3) image before normalisation (e.g. colour jitter, training).
+    """
+
+    def __init__(
+        self,
+        root: str | Path,
+        optional: Iterable[str] = (),
+        normalisation: Normalisation | None = None,
+        augment: Callable[[np.ndarray], np.ndarray] | None = None,
+        full_future_only: bool = True,
+    ) -> None:
+        self.optional = tuple(optional)
+        for name in self.optional:
+            if name not in OPTIONAL_ITEM_FIELDS:
+                raise UnknownNameError("optional dataset field", name, OPTIONAL_ITEM_FIELDS)
+        self.normalisation = normalisation or Normalisation()
+        self.augment = augment
+        self.episodes: list[Episode] = finished_episodes(root)
+        needed = ("image", "command", *(_ITEM_FIELDS[n] for n in FrameItem._fields if n in _ITEM_FIELDS))
+        needed = tuple(n for n in needed if n not in OPTIONAL_ITEM_FIELDS or n in self.optional)
+        self._arrays: list[dict[str, np.ndarray]] = [
+            {name: episode.array(name) for name in needed} for episode in self.episodes
+        ]
+        frames = []
+        for i, (episode, arrays) in enumerate(zip(self.episodes, self._arrays, strict=True)):
+            keep = np.arange(episode.num_frames)
+            if full_future_only:
+                keep = keep[np.asarray(episode.array("future_valid")) == 1]
+            frames.append(np.stack([np.full_like(keep, i), keep], axis=1))
+            if arrays["image"].shape[0] != episode.num_frames:
+                raise DatasetError(f"{episode.path}: image.npy has {arrays['image'].shape[0]} frames")
+        self._index = np.concatenate(frames) if frames else np.zeros((0, 2), dtype=np.int64)
+
+    def __len__(self) -> int:
+        return len(self._index)
+
+    def __getitem__(self, index: int) -> FrameItem:
+        if not -len(self) <= index < len(self):
+            raise IndexError(f"frame {index} out of range for a dataset of {len(self)} frames")
+        episode, frame = (int(v) for v in self._index[index])
+        arrays = self._arrays[episode]
+        image = np.array(arrays["image"][frame])  # a copy: the memmap is read-only
+        if self.augment is not None:
+            image = self.augment(image)
+        values: dict[str, Any] = {
+            "image": self.normalisation(image),
+            "command": command_one_hot(int(arrays["command"][frame])),
+        }
+        for name, field_name in _ITEM_FIELDS.items():
+            if field_name in arrays:
+                values[name] = torch.from_numpy(
+                    np.array(arrays[field_name][frame], dtype=FIELDS[field_name].dtype)
+                )
+        return FrameItem(**values)

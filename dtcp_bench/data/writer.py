@@ -1,0 +1,367 @@
+"""Atomic, resumable episode writing and the dataset root (manifest, resume, cleanup of killed writes).
+
+An episode is buffered in memory, then written to a temporary folder beside its final place and moved there
+with one ``os.replace``: a reader sees either a whole episode or none. Finished episodes are never rewritten.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import hashlib
+import json
+import logging
+import os
+import shutil
+import time
+import uuid
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dtcp_bench.data.schema import (
+    EPISODE_FILE,
+    EPISODE_ID_PATTERN,
+    EPISODES_DIR,
+    FIELDS,
+    LOGGED_FIELDS,
+    MANIFEST_FILE,
+    REQUIRED_LOGGED,
+    SCHEMA_VERSION,
+    TEMP_PREFIX,
+    DatasetError,
+    EpisodeMetadata,
+    MissingFieldError,
+    derive_future,
+)
+from dtcp_bench.errors import UnknownNameError
+from dtcp_bench.types import RoadOption
+
+logger = logging.getLogger(__name__)
+
+_HASH_CHUNK = 1 << 20  # [bytes] read size when hashing a file
+
+
+def sha256_file(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(_HASH_CHUNK):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def _write_json_atomic(path: Path, data: Any) -> None:
+    tmp = path.with_name(f"{TEMP_PREFIX}{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}")
+    with open(tmp, "w") as f:
+        json.dump(data, f, indent=2, sort_keys=True)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+class EpisodeWriter:
+    """Buffers one episode's frames and writes them atomically into ``root/episodes/<episode_id>/``.
+
+    ``add(frame)`` takes a dict of logged fields (``schema.LOGGED_FIELDS``); the first frame fixes which
+    optional fields the episode has and the image size. ``close(metadata)`` derives the future labels and
+    writes the episode; it returns the episode's folder.
+    """
+
+    def __init__(self, root: str | Path, episode_id: str | None = None) -> None:
+        self.root = Path(root)
+        self.episode_id = episode_id if episode_id is not None else uuid.uuid4().hex
+        if not EPISODE_ID_PATTERN.match(self.episode_id):
+            raise DatasetError(
+                f"episode_id: expected letters, digits and '_.=-' (not starting with '.'), "
+                f"got {self.episode_id!r}"
+            )
+        self.final_dir = self.root / EPISODES_DIR / self.episode_id
+        if self.final_dir.exists():
+            raise DatasetError(f"{self.final_dir}: episode {self.episode_id!r} is already finished")
+        self._frames: dict[str, list[np.ndarray]] = {}
+        self._size: tuple[int, int] | None = None
+        self._closed = False
+
+    def __len__(self) -> int:
+        return len(self._frames.get("image", []))
+
+    @property
+    def fields(self) -> frozenset[str]:
+        return frozenset(self._frames)
+
+    def add(self, frame: Mapping[str, Any]) -> None:
+        if self._closed:
+            raise DatasetError(f"episode {self.episode_id!r}: add() after close()")
+        index = len(self)
+        unknown = set(frame) - set(LOGGED_FIELDS)
+        for name in sorted(unknown):
+            where = f"episode {self.episode_id!r} frame {index}"
+            if name in FIELDS:
+                raise DatasetError(f"{where}: field {name!r} is derived by the writer; do not pass it")
+            raise UnknownNameError("frame field", name, LOGGED_FIELDS, where=where)
+        if index == 0:
+            missing = REQUIRED_LOGGED - set(frame)
+            if missing:
+                raise DatasetError(
+                    f"episode {self.episode_id!r} frame 0: missing required fields {sorted(missing)}"
+                )
+            image = np.asarray(frame["image"])
+            if image.ndim != 3:
+                raise DatasetError(f"episode {self.episode_id!r} frame 0: image must be (H, W, 3)")
+            self._size = (int(image.shape[0]), int(image.shape[1]))
+            self._frames = {name: [] for name in frame}
+        elif set(frame) != set(self._frames):
+            raise DatasetError(
+                f"episode {self.episode_id!r} frame {index}: fields {sorted(frame)} differ from frame 0's "
+                f"{sorted(self._frames)}; every frame of an episode must have the same fields"
+            )
+        assert self._size is not None
+        converted = {}
+        for name, value in frame.items():
+            spec = FIELDS[name]
+            array = np.asarray(value)
+            if spec.shape == () and array.shape == (1,):  # the env's speed is (1,)
+                array = array.reshape(())
+            expected = spec.frame_shape(*self._size)
+            if array.shape != expected:
+                raise DatasetError(
+                    f"episode {self.episode_id!r} frame {index}: field {name!r}: expected shape {expected}, "
+                    f"got {array.shape}"
+                )
+            if name == "image" and array.dtype != np.uint8:
+                raise DatasetError(
+                    f"episode {self.episode_id!r} frame {index}: image: expected uint8, got {array.dtype}"
+                )
+            converted[name] = array.astype(spec.dtype, copy=True)
+        command = int(converted["command"])
+        if command not in {o.value for o in RoadOption}:
+            raise DatasetError(
+                f"episode {self.episode_id!r} frame {index}: command: expected a RoadOption value "
+                f"{[o.value for o in RoadOption]}, got {command}"
+            )
+        for name, array in converted.items():
+            self._frames[name].append(array)
+
+    def close(self, metadata: EpisodeMetadata) -> Path:
+        if self._closed:
+            raise DatasetError(f"episode {self.episode_id!r}: closed twice")
+        if len(self) == 0:
+            raise DatasetError(f"episode {self.episode_id!r}: no frames to write")
+        logged = {name: np.stack(values) for name, values in self._frames.items()}
+        arrays = {**logged, **derive_future(logged, metadata.frame_rate_hz)}
+        episodes = self.root / EPISODES_DIR
+        episodes.mkdir(parents=True, exist_ok=True)
+        tmp = episodes / f"{TEMP_PREFIX}{self.episode_id}.{os.getpid()}.{uuid.uuid4().hex[:8]}"
+        tmp.mkdir()
+        files: dict[str, dict[str, Any]] = {}
+        for name in sorted(arrays):
+            path = tmp / f"{name}.npy"
+            with open(path, "wb") as f:
+                np.save(f, np.ascontiguousarray(arrays[name], dtype=FIELDS[name].dtype))
+                f.flush()
+                os.fsync(f.fileno())
+            files[name] = {
+                "dtype": FIELDS[name].dtype,
+                "shape": list(arrays[name].shape),
+                "bytes": path.stat().st_size,
+                "sha256": sha256_file(path),
+            }
+        record = {
+            "schema_version": SCHEMA_VERSION,
+            "episode_id": self.episode_id,
+            "num_frames": len(self),
+            "fields": files,
+            "metadata": metadata.to_json(),
+            "written_at": time.time(),
+        }
+        _write_json_atomic(tmp / EPISODE_FILE, record)
+        if self.final_dir.exists():  # another process finished the same episode meanwhile: keep theirs
+            shutil.rmtree(tmp)
+            raise DatasetError(f"{self.final_dir}: episode {self.episode_id!r} is already finished")
+        os.replace(tmp, self.final_dir)
+        self._closed = True
+        self._frames = {}
+        logger.info("wrote episode %s (%d frames)", self.episode_id, record["num_frames"])
+        return self.final_dir
+
+
+@dataclass(frozen=True)
+class Episode:
+    """A finished episode opened for reading: its record and its arrays, memory-mapped."""
+
+    path: Path
+    record: dict[str, Any]
+
+    @property
+    def episode_id(self) -> str:
+        return str(self.record["episode_id"])
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.record["num_frames"])
+
+    @property
+    def fields(self) -> frozenset[str]:
+        return frozenset(self.record["fields"])
+
+    @property
+    def metadata(self) -> EpisodeMetadata:
+        return EpisodeMetadata.from_json(self.record["metadata"])
+
+    def array(self, name: str, mmap: bool = True) -> np.ndarray:
+        """The field's (N, ...) array; :class:`MissingFieldError` naming the episode when it is absent."""
+        if name not in self.record["fields"]:
+            if name not in FIELDS:
+                raise UnknownNameError("field", name, FIELDS, where=str(self.path / EPISODE_FILE))
+            raise MissingFieldError(
+                f"{self.path / EPISODE_FILE}: episode {self.episode_id!r} has no field {name!r} "
+                f"(its agent {self.record['metadata'].get('agent', '')!r} does not expose it); "
+                f"it has {sorted(self.record['fields'])}"
+            )
+        return np.load(self.path / f"{name}.npy", mmap_mode="r" if mmap else None)
+
+
+def load_episode(path: str | Path) -> Episode:
+    path = Path(path)
+    try:
+        record = json.loads((path / EPISODE_FILE).read_text())
+    except FileNotFoundError:
+        raise DatasetError(f"{path / EPISODE_FILE}: missing; not a finished episode") from None
+    if record.get("schema_version") != SCHEMA_VERSION:
+        raise DatasetError(
+            f"{path / EPISODE_FILE}: key 'schema_version': expected {SCHEMA_VERSION}, "
+            f"got {record.get('schema_version')!r}"
+        )
+    return Episode(path, record)
+
+
+def finished_episodes(root: str | Path) -> list[Episode]:
+    """The finished episodes under ``root``, in id order (reading only: no manifest is written)."""
+    episodes_dir = Path(root) / EPISODES_DIR
+    if not episodes_dir.is_dir():
+        raise DatasetError(f"{episodes_dir}: missing; {root} is not a dataset root")
+    return [
+        load_episode(p)
+        for p in sorted(episodes_dir.iterdir())
+        if p.is_dir() and not p.name.startswith(TEMP_PREFIX) and (p / EPISODE_FILE).is_file()
+    ]
+
+
+class DatasetRoot:
+    """A dataset folder: its finished episodes, its manifest and the provenance every writer must share.
+
+    ``provenance`` (expert checkpoint hash, suite hash, seeds, git SHA, package versions, ...) is recorded in
+    the manifest the first time; a later writer passing a different one is refused, so a resumed or parallel
+    collection cannot mix experts or suites.
+    """
+
+    def __init__(self, root: str | Path, provenance: Mapping[str, Any] | None = None) -> None:
+        self.root = Path(root)
+        self.episodes_dir = self.root / EPISODES_DIR
+        self.manifest_path = self.root / MANIFEST_FILE
+        self.episodes_dir.mkdir(parents=True, exist_ok=True)
+        with self._lock():
+            existing = self.read_manifest()
+            if existing is not None:
+                if existing.get("schema_version") != SCHEMA_VERSION:
+                    raise DatasetError(
+                        f"{self.manifest_path}: key 'schema_version': expected {SCHEMA_VERSION}, "
+                        f"got {existing.get('schema_version')!r}"
+                    )
+                stored = existing.get("provenance", {})
+                if provenance is not None and _jsonable(provenance) != stored:
+                    raise DatasetError(
+                        f"{self.manifest_path}: key 'provenance': expected {stored!r} (the dataset's), got "
+                        f"{_jsonable(provenance)!r}; write into a new root for another expert, suite or code"
+                    )
+                self.provenance: dict[str, Any] = stored
+            else:
+                self.provenance = _jsonable(provenance or {})
+                self._write_manifest()
+
+    def writer(self, episode_id: str | None = None) -> EpisodeWriter:
+        return EpisodeWriter(self.root, episode_id)
+
+    def finished_episode_ids(self) -> list[str]:
+        """Ids of fully written episodes (listed in the manifest or not yet): skip these on resume."""
+        return [episode.episode_id for episode in self.episodes()]
+
+    def episodes(self) -> list[Episode]:
+        return finished_episodes(self.root)
+
+    def temp_dirs(self) -> list[Path]:
+        return sorted(p for p in self.episodes_dir.iterdir() if p.name.startswith(TEMP_PREFIX))
+
+    def cleanup(self) -> list[Path]:
+        """Remove what killed writes left (temporary folders); finished episodes are untouched.
+
+        Call it when no writer is running on this root (e.g. at the start of a collection).
+        """
+        removed = self.temp_dirs()
+        for path in removed:
+            if path.is_dir():
+                shutil.rmtree(path)
+            else:
+                path.unlink()
+            logger.warning("removed an unfinished write: %s", path)
+        return removed
+
+    def read_manifest(self) -> dict[str, Any] | None:
+        if not self.manifest_path.is_file():
+            return None
+        try:
+            data: dict[str, Any] = json.loads(self.manifest_path.read_text())
+        except json.JSONDecodeError as e:
+            raise DatasetError(f"{self.manifest_path}: not valid JSON ({e})") from None
+        return data
+
+    def update_manifest(self) -> dict[str, Any]:
+        """Rescan the finished episodes (from any number of writers) and rewrite the manifest atomically."""
+        with self._lock():
+            return self._write_manifest()
+
+    def _write_manifest(self) -> dict[str, Any]:
+        episodes: dict[str, Any] = {}
+        field_counts: dict[str, int] = {}
+        for episode in self.episodes():
+            files = episode.record["fields"]
+            episodes[episode.episode_id] = {
+                "num_frames": episode.num_frames,
+                "bytes": int(sum(f["bytes"] for f in files.values())),
+                "fields": sorted(files),
+                "sha256": {name: f["sha256"] for name, f in files.items()},
+                "episode_json_sha256": sha256_file(episode.path / EPISODE_FILE),
+            }
+            for name in files:
+                field_counts[name] = field_counts.get(name, 0) + 1
+        manifest = {
+            "schema_version": SCHEMA_VERSION,
+            "provenance": self.provenance,
+            "num_episodes": len(episodes),
+            "num_frames": int(sum(e["num_frames"] for e in episodes.values())),
+            "total_bytes": int(sum(e["bytes"] for e in episodes.values())),
+            "field_counts": dict(sorted(field_counts.items())),
+            "episodes": episodes,
+            "updated_at": time.time(),
+        }
+        _write_json_atomic(self.manifest_path, manifest)
+        return manifest
+
+    @contextlib.contextmanager
+    def _lock(self) -> Iterator[None]:
+        """An exclusive lock on the manifest, so writers in several processes merge instead of racing."""
+        with open(self.root / ".manifest.lock", "a") as f:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+
+
+def _jsonable(data: Mapping[str, Any]) -> dict[str, Any]:
+    """The provenance as it reads back from JSON (tuples become lists), so comparisons are stable."""
+    result: dict[str, Any] = json.loads(json.dumps(dict(data), sort_keys=True, default=str))
+    return result

@@ -1,0 +1,345 @@
+"""The dataset: schema, atomic episode writer, manifest merge, verifier and the torch Dataset."""
+
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from dtcp_bench.data import (
+    DatasetError,
+    DatasetRoot,
+    EpisodeMetadata,
+    EpisodeWriter,
+    MissingFieldError,
+    load_episode,
+    verify,
+)
+from dtcp_bench.data.schema import EPISODES_DIR, TEMP_PREFIX, derive_future, ego_frame
+from dtcp_bench.errors import UnknownNameError
+from dtcp_bench.types import RoadOption
+
+H, W = 32, 32
+PROVENANCE = {"expert_sha256": "abc", "suite_sha256": "def", "seeds": [0, 1], "git_sha": "0123"}
+
+
+def metadata(route_id: str = "r0", agent: str = "roach") -> EpisodeMetadata:
+    return EpisodeMetadata(
+        route_id=route_id,
+        town="tiny_town",
+        weather="ClearNoon",
+        seeds={"env": 3, "agent": 0},
+        outcome="completed",
+        driving_score=87.5,
+        agent=agent,
+    )
+
+
+def make_frames(
+    n: int = 20, seed: int = 0, expert: bool = True, speed: float = 2.0, heading: float = 0.0
+) -> list[dict[str, Any]]:
+    """Frames at 10 Hz of an ego driving straight along ``heading`` at ``speed`` [m/s], random pixels."""
+    rng = np.random.default_rng(seed)
+    frames = []
+    for i in range(n):
+        t = i / 10.0
+        frame: dict[str, Any] = {
+            "image": rng.integers(0, 256, (H, W, 3), dtype=np.uint8),
+            "semantic": rng.integers(0, 14, (H, W), dtype=np.uint8),
+            "speed": np.array([speed], dtype=np.float32),
+            "command": [int(RoadOption.LANEFOLLOW), int(RoadOption.VOID), int(RoadOption.CHANGELANELEFT)][
+                i % 3
+            ],
+            "target_point": np.array([20.0, 1.0], dtype=np.float32),
+            "ego_pose": np.array(
+                [5.0 + speed * t * math.cos(heading), -3.0 + speed * t * math.sin(heading), heading]
+            ),
+            "action": np.array([0.5, 0.0, 0.01 * i], dtype=np.float32),
+        }
+        if expert:
+            frame |= {
+                "alpha": np.array([2.0 + i, 3.0], dtype=np.float32),
+                "beta": np.array([4.0, 5.0 + i], dtype=np.float32),
+                "value": float(i),
+                "latent": np.full(256, i, dtype=np.float32),
+            }
+        frames.append(frame)
+    return frames
+
+
+def write_episode(root: Path, episode_id: str, frames: list[dict[str, Any]], agent: str = "roach") -> Path:
+    writer = EpisodeWriter(root, episode_id)
+    for frame in frames:
+        writer.add(frame)
+    return writer.close(metadata(episode_id, agent))
+
+
+@pytest.fixture
+def dataset(tmp_path: Path) -> tuple[Path, dict[str, list[dict[str, Any]]]]:
+    """Two episodes: a Roach-like expert (all fields) and a rule-based one (no alpha/beta/value/latent)."""
+    root = tmp_path / "ds"
+    data_root = DatasetRoot(root, PROVENANCE)
+    frames = {"ep_roach": make_frames(20, 0, True), "ep_rule": make_frames(20, 1, False)}
+    write_episode(root, "ep_roach", frames["ep_roach"])
+    write_episode(root, "ep_rule", frames["ep_rule"], agent="rule_based")
+    data_root.update_manifest()
+    return root, frames
+
+
+def test_round_trip_is_exact(dataset: tuple[Path, dict[str, list[dict[str, Any]]]]) -> None:
+    root, frames = dataset
+    episode = load_episode(root / EPISODES_DIR / "ep_roach")
+    assert episode.num_frames == 20
+    assert episode.metadata == metadata("ep_roach")
+    image = episode.array("image")
+    assert isinstance(image, np.memmap) and image.dtype == np.uint8 and image.shape == (20, H, W, 3)
+    np.testing.assert_array_equal(image, np.stack([f["image"] for f in frames["ep_roach"]]))
+    np.testing.assert_array_equal(
+        episode.array("semantic"), np.stack([f["semantic"] for f in frames["ep_roach"]])
+    )
+    assert episode.array("speed").shape == (20,) and episode.array("command").dtype == np.int8
+    np.testing.assert_array_equal(episode.array("command")[:3], [4, -1, 5])
+    np.testing.assert_array_equal(episode.array("latent")[7], np.full(256, 7.0))
+    assert verify(root) == []
+
+
+def test_absent_fields_stay_absent(dataset: tuple[Path, dict[str, list[dict[str, Any]]]]) -> None:
+    root, _ = dataset
+    rule = load_episode(root / EPISODES_DIR / "ep_rule")
+    for name in (
+        "alpha",
+        "beta",
+        "value",
+        "latent",
+        "future_alpha",
+        "future_beta",
+        "future_latent",
+        "instance",
+    ):
+        assert name not in rule.fields
+        assert not (rule.path / f"{name}.npy").exists()
+    with pytest.raises(MissingFieldError, match=r"ep_rule.*episode\.json.*'latent'"):
+        rule.array("latent")
+    roach = load_episode(root / EPISODES_DIR / "ep_roach")
+    assert {"alpha", "beta", "value", "latent", "future_alpha", "future_latent"} <= roach.fields
+    manifest = json.loads((root / "manifest.json").read_text())
+    assert manifest["field_counts"]["latent"] == 1 and manifest["field_counts"]["image"] == 2
+
+
+def test_future_waypoints_straight_line() -> None:
+    """+x at 2 m/s, 10 Hz: waypoints every 5 frames are 1, 2, 3, 4 m ahead."""
+    poses = np.array([[2.0 * i / 10, 0.0, 0.0] for i in range(30)])
+    out = derive_future({"ego_pose": poses, "action": np.zeros((30, 3))}, frame_rate=10.0)
+    np.testing.assert_allclose(out["future_waypoints"][0], [[1, 0], [2, 0], [3, 0], [4, 0]], atol=1e-6)
+    np.testing.assert_allclose(out["future_waypoints"][9], [[1, 0], [2, 0], [3, 0], [4, 0]], atol=1e-6)
+    assert out["future_valid"][:10].all() and not out["future_valid"][10:].any()  # frame 9 + 20 = 29 is last
+    np.testing.assert_allclose(out["future_waypoints"][29], 0.0, atol=1e-6)  # padded with the last pose
+
+
+def test_future_waypoints_rotated_and_future_labels() -> None:
+    """Heading +90° (highway-env: +y): driving along +y is straight ahead; a point at +x is to the left."""
+    poses = np.array([[5.0, -3.0 + 2.0 * i / 10, math.pi / 2] for i in range(25)])
+    actions = np.arange(75, dtype=np.float32).reshape(25, 3)
+    out = derive_future({"ego_pose": poses, "action": actions}, frame_rate=10.0)
+    np.testing.assert_allclose(out["future_waypoints"][0], [[1, 0], [2, 0], [3, 0], [4, 0]], atol=1e-6)
+    np.testing.assert_allclose(ego_frame(np.array([6.0, -3.0]), poses[0]), [0.0, -1.0], atol=1e-9)
+    np.testing.assert_array_equal(out["future_action"][2], actions[[7, 12, 17, 22]])
+    # a 45° heading, diagonal motion and a lateral offset
+    pose = np.array([0.0, 0.0, math.pi / 4])
+    np.testing.assert_allclose(ego_frame(np.array([1.0, 1.0]), pose), [math.sqrt(2), 0.0], atol=1e-9)
+    np.testing.assert_allclose(ego_frame(np.array([-1.0, 1.0]), pose), [0.0, math.sqrt(2)], atol=1e-9)
+
+
+def test_rotated_episode_written(tmp_path: Path) -> None:
+    path = write_episode(tmp_path, "turned", make_frames(25, heading=math.pi / 2, expert=False))
+    waypoints = load_episode(path).array("future_waypoints")
+    np.testing.assert_allclose(waypoints[3], [[1, 0], [2, 0], [3, 0], [4, 0]], atol=1e-5)
+
+
+def test_writer_rejects_bad_frames(tmp_path: Path) -> None:
+    writer = EpisodeWriter(tmp_path, "bad")
+    frame = make_frames(1)[0]
+    with pytest.raises(UnknownNameError, match="Did you mean"):
+        writer.add({**frame, "latnet": np.zeros(256)})
+    with pytest.raises(DatasetError, match="derived"):
+        writer.add({**frame, "future_waypoints": np.zeros((4, 2))})
+    with pytest.raises(DatasetError, match=r"'latent': expected shape \(256,\)"):
+        writer.add({**frame, "latent": np.zeros(128)})
+    writer.add(frame)
+    with pytest.raises(DatasetError, match="same fields"):
+        writer.add({k: v for k, v in frame.items() if k != "latent"})
+    with pytest.raises(DatasetError, match="RoadOption"):
+        writer.add({**frame, "command": 9})
+    write_episode(tmp_path, "ok", make_frames(3))
+    with pytest.raises(DatasetError, match="already finished"):
+        EpisodeWriter(tmp_path, "ok")
+    with pytest.raises(DatasetError, match="episode_id"):
+        EpisodeWriter(tmp_path, "../escape")
+
+
+def test_killed_write_is_cleaned_up(dataset: tuple[Path, dict[str, list[dict[str, Any]]]]) -> None:
+    root, _ = dataset
+    before = {p: p.read_bytes() for p in (root / EPISODES_DIR / "ep_roach").iterdir()}
+    # a crash between writing the temp folder and the rename leaves exactly this behind
+    temp = root / EPISODES_DIR / f"{TEMP_PREFIX}ep_new.1234.abcd"
+    temp.mkdir()
+    np.save(temp / "image.npy", np.zeros((3, H, W, 3), dtype=np.uint8))
+    data_root = DatasetRoot(root, PROVENANCE)
+    assert data_root.finished_episode_ids() == ["ep_roach", "ep_rule"]
+    assert any(p.kind == "unfinished" for p in verify(root))
+    assert data_root.cleanup() == [temp]
+    assert not temp.exists()
+    assert {p: p.read_bytes() for p in (root / EPISODES_DIR / "ep_roach").iterdir()} == before
+    assert verify(root) == []
+    write_episode(root, "ep_new", make_frames(6))  # the resumed collection writes it again
+    assert "ep_new" in data_root.finished_episode_ids()
+
+
+def test_crash_during_close_leaves_only_a_temp_dir(
+    dataset: tuple[Path, dict[str, list[dict[str, Any]]]], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    root, _ = dataset
+    real_replace = os.replace
+
+    def crash_on_rename(src: Any, dst: Any) -> None:
+        if Path(src).is_dir():
+            raise KeyboardInterrupt("killed before the rename")
+        real_replace(src, dst)
+
+    monkeypatch.setattr("dtcp_bench.data.writer.os.replace", crash_on_rename)
+    with pytest.raises(KeyboardInterrupt):
+        write_episode(root, "ep_crash", make_frames(6))
+    monkeypatch.undo()
+    data_root = DatasetRoot(root)
+    assert data_root.finished_episode_ids() == ["ep_roach", "ep_rule"]
+    (temp,) = data_root.temp_dirs()
+    assert temp.name.startswith(f"{TEMP_PREFIX}ep_crash") and (temp / "image.npy").exists()
+    data_root.cleanup()
+    assert data_root.temp_dirs() == [] and verify(root) == []
+
+
+def test_verify_finds_a_corrupted_byte(dataset: tuple[Path, dict[str, list[dict[str, Any]]]]) -> None:
+    root, _ = dataset
+    image = root / EPISODES_DIR / "ep_roach" / "image.npy"
+    data = bytearray(image.read_bytes())
+    data[-100] ^= 0xFF
+    image.write_bytes(bytes(data))
+    problems = verify(root)
+    assert [(p.path, p.kind) for p in problems] == [(image, "checksum")]
+    assert verify(root, checksums=False) == []
+
+
+def test_verify_finds_truncated_and_missing_files(
+    dataset: tuple[Path, dict[str, list[dict[str, Any]]]],
+) -> None:
+    root, _ = dataset
+    latent = root / EPISODES_DIR / "ep_roach" / "latent.npy"
+    latent.write_bytes(latent.read_bytes()[:-1000])
+    speed = root / EPISODES_DIR / "ep_rule" / "speed.npy"
+    speed.unlink()
+    kinds = {(p.path, p.kind) for p in verify(root)}
+    assert (latent, "truncated") in kinds
+    assert (speed, "missing") in kinds
+    assert all(p.path in (latent, speed) for p in verify(root))
+
+
+def test_dataset_items(dataset: tuple[Path, dict[str, list[dict[str, Any]]]]) -> None:
+    import torch
+
+    from dtcp_bench.data.dataset import FrameDataset, FrameItem, Normalisation
+
+    root, frames = dataset
+    ds = FrameDataset(root)
+    assert len(ds) == 0  # 20 frames at 10 Hz: frame 0 + 2 s = frame 20, past the end
+    ds = FrameDataset(root, full_future_only=False)
+    assert len(ds) == 40
+    item = ds[21]  # ep_rule (second in id order), frame 1
+    assert isinstance(item, FrameItem)
+    assert item.image.shape == (3, H, W) and item.image.dtype == torch.float32
+    np.testing.assert_array_equal(Normalisation().invert(item.image), frames["ep_rule"][1]["image"])
+    assert item.command.tolist() == [0, 0, 0, 1, 0, 0]  # VOID -> LANEFOLLOW
+    assert ds[22].command.tolist() == [0, 0, 0, 0, 1, 0]  # CHANGELANELEFT
+    assert item.speed.shape == () and float(item.speed) == 2.0
+    assert item.target_point.shape == (2,) and item.action.shape == (3,)
+    assert item.future_waypoints.shape == (4, 2) and item.future_action.shape == (4, 3)
+    assert item.latent is None and item.alpha is None
+    with pytest.raises(MissingFieldError, match=r"ep_rule.*episode\.json.*'alpha'"):
+        FrameDataset(root, optional=("alpha", "beta"))
+    with pytest.raises(UnknownNameError):
+        FrameDataset(root, optional=("alfa",))
+
+
+def test_dataset_expert_targets_and_batches(tmp_path: Path) -> None:
+    import torch
+
+    from dtcp_bench.data.dataset import EXPERT_TARGETS, FrameDataset, collate_frames
+
+    root = tmp_path / "ds"
+    DatasetRoot(root, PROVENANCE)
+    write_episode(root, "a", make_frames(30, 0))
+    write_episode(root, "b", make_frames(25, 1))
+    flipped: list[int] = []
+
+    def augment(image: np.ndarray) -> np.ndarray:
+        flipped.append(1)
+        return image[:, ::-1]
+
+    ds = FrameDataset(root, optional=EXPERT_TARGETS, augment=augment)
+    assert len(ds) == 10 + 5  # frames with all 4 future labels inside the episode
+    item = ds[3]
+    assert item.latent is not None and item.latent.shape == (256,)
+    assert item.future_latent is not None and item.future_latent.shape == (4, 256)
+    assert item.future_latent[:, 0].tolist() == [8.0, 13.0, 18.0, 23.0]
+    assert item.alpha is not None and item.alpha.tolist() == [5.0, 3.0]
+    assert item.value is not None and float(item.value) == 3.0
+    np.testing.assert_allclose(item.future_waypoints.numpy(), [[1, 0], [2, 0], [3, 0], [4, 0]], atol=1e-5)
+    assert flipped
+    loader = torch.utils.data.DataLoader(ds, batch_size=4, shuffle=True, collate_fn=collate_frames)
+    batch = next(iter(loader))
+    assert batch.image.shape == (4, 3, H, W) and batch.command.shape == (4, 6)
+    assert batch.future_beta is not None and batch.future_beta.shape == (4, 4, 2)
+    with pytest.raises(IndexError):
+        ds[len(ds)]
+
+
+def _write_in_process(root: str, episode_id: str) -> None:
+    data_root = DatasetRoot(root, PROVENANCE)
+    write_episode(Path(root), episode_id, make_frames(8, seed=len(episode_id)))
+    data_root.update_manifest()
+
+
+def test_two_processes_merge_into_one_manifest(tmp_path: Path) -> None:
+    root = tmp_path / "ds"
+    ctx = multiprocessing.get_context("spawn")
+    procs = [ctx.Process(target=_write_in_process, args=(str(root), eid)) for eid in ("w0_ep", "w1_episode")]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(60)
+        assert p.exitcode == 0
+    manifest = DatasetRoot(root, PROVENANCE).update_manifest()
+    assert set(manifest["episodes"]) == {"w0_ep", "w1_episode"}
+    assert manifest["num_frames"] == 16 and manifest["num_episodes"] == 2
+    assert manifest["provenance"] == PROVENANCE
+    assert manifest["total_bytes"] == sum(p.stat().st_size for p in (root / EPISODES_DIR).rglob("*.npy"))
+    assert verify(root) == []
+
+
+def test_sequential_writers_and_provenance_guard(tmp_path: Path) -> None:
+    root = tmp_path / "ds"
+    first = DatasetRoot(root, PROVENANCE)
+    write_episode(root, "one", make_frames(5))
+    first.update_manifest()
+    second = DatasetRoot(root, PROVENANCE)  # a resumed collection
+    assert second.finished_episode_ids() == ["one"]
+    write_episode(root, "two", make_frames(5))
+    assert set(second.update_manifest()["episodes"]) == {"one", "two"}
+    with pytest.raises(DatasetError, match="provenance"):
+        DatasetRoot(root, {**PROVENANCE, "expert_sha256": "other"})
+    assert DatasetRoot(root).provenance == PROVENANCE  # a reader need not restate it
