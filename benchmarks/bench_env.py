@@ -22,6 +22,7 @@ import numpy as np
 from dtcp_bench.world.env import RouteDriveEnv
 
 SCENE = {"vehicles": 20, "cyclists": 2, "pedestrians": 12}
+HELD_OUT_TOWNS = ("town05_mixed", "town06_ring")
 
 
 def drive(env: RouteDriveEnv, steps: int, seed: int) -> float:
@@ -112,18 +113,20 @@ def main() -> None:
         f"  stock highway-env paths {sim['stock']:8.1f}   speed layer {sim['fast']:8.1f}"
         f"   ratio {sim['ratio']:.1f}x"
     )
-    cam = bench_camera(args.town, args.steps, args.repeats, args.seed)
-    print("Camera 128x128 on the same scene, frames/s:")
-    print(
-        f"  highway-env EnvViewer (RGB) {cam['envviewer_fps']:8.1f}"
-        f"   dtcp camera (RGB+semantic+instance+weather) {cam['camera_fps']:8.1f}   ratio {cam['ratio']:.1f}x"
-    )
+    cams = {}
+    for town in dict.fromkeys([args.town, *HELD_OUT_TOWNS]):
+        cam = cams[town] = bench_camera(town, args.steps, args.repeats, args.seed)
+        print(f"Camera 128x128 on the same kind of scene in {town}, inside the env loop, frames/s:")
+        print(
+            f"  highway-env EnvViewer (RGB) {cam['envviewer_fps']:8.1f}   dtcp camera "
+            f"(RGB+semantic+instance+weather) {cam['camera_fps']:8.1f}   ratio {cam['ratio']:.1f}x"
+        )
     full = bench_full_step(args.town, args.steps, args.repeats, args.seed)
     print(f"Full RouteDrive step with the camera observation: {full['steps_per_s']:.1f} steps/s")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(
-            json.dumps({"town": args.town, "simulation": sim, "camera": cam, "full_step": full})
+            json.dumps({"town": args.town, "simulation": sim, "camera": cams, "full_step": full}, indent=1)
         )
 
 
