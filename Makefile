@@ -15,11 +15,17 @@ SEEDS ?= 0-4
 WORKERS ?= 2
 OUT ?= runs/eval/$(notdir $(basename $(AGENT)))_$(notdir $(basename $(SUITE)))
 
-.PHONY: install test test-fast lint format type bench render clean evaluate expert
+.PHONY: install test test-fast lint format type bench render clean evaluate expert collect
 # `make expert`: where the Roach-style expert trains, for how many env steps, with which seed
 EXPERT_OUT ?= runs/roach
 EXPERT_STEPS ?= 200000
 EXPERT_SEED ?= 2021
+# `make collect`: expert spec, route suite, episodes, collection seed, dataset root (re-running resumes)
+COLLECT_AGENT ?= agents/rule_based.toml
+COLLECT_SUITE ?= routes/train.toml
+EPISODES ?= 28
+COLLECT_SEED ?= 0
+DATA ?= data/rule_based_train
 
 install:  ## create .venv, install torch (CPU build) first, then the project with its dev extras
 	$(PYTHON) -m venv $(VENV)
@@ -58,6 +64,10 @@ evaluate:  ## evaluate AGENT on SUITE x SEEDS with WORKERS processes; results in
 expert:  ## train the Roach-style PPO expert (resumes from EXPERT_OUT/checkpoints if present)
 	SDL_VIDEODRIVER=dummy $(BIN)/dtcp-bench expert train --out $(EXPERT_OUT) --total-timesteps $(EXPERT_STEPS) \
 		--seed $(EXPERT_SEED) $(if $(wildcard $(EXPERT_OUT)/checkpoints/*.zip),--resume,)
+
+collect:  ## record COLLECT_AGENT's demonstrations on COLLECT_SUITE into DATA (skips finished episodes)
+	SDL_VIDEODRIVER=dummy $(BIN)/dtcp-bench collect --agent $(COLLECT_AGENT) --suite $(COLLECT_SUITE) \
+		--episodes $(EPISODES) --seed $(COLLECT_SEED) --out $(DATA) --workers $(WORKERS)
 
 clean:
 	rm -rf .pytest_cache .mypy_cache .ruff_cache build dist *.egg-info

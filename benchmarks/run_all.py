@@ -13,6 +13,7 @@ BENCHMARKS = [
     ("bench_env.py", ["--json", str(OUT / "env.json")]),
     ("bench_camera.py", ["--town", "town06_ring"]),
     ("bench_fast_paths.py", []),
+    ("bench_loader.py", []),
     # the rule-based expert on the smoke suite: route runs long enough that worker start-up is not the
     # whole measurement, as in real evaluations
     (

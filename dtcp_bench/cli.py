@@ -99,6 +99,37 @@ def evaluate_cmd(
     typer.echo(f"results: {out / 'summary.json'}")
 
 
+@app.command("collect")
+def collect_cmd(
+    agent: Path = typer.Option(..., help="Agent spec (agents/NAME.toml) of the expert that drives."),
+    suite: str = typer.Option(..., help="Route suite: routes/NAME.toml, or a suite name."),
+    episodes: int = typer.Option(..., help="Episodes to record; episode k drives route k mod len(suite)."),
+    seed: int = typer.Option(0, help="Collection seed: episode k is seeded seed * 1000003 + k."),
+    out: Path = typer.Option(
+        ..., help="Dataset root (data/NAME): re-running resumes and skips finished episodes."
+    ),
+    workers: int = typer.Option(1, help="Parallel worker processes, each on its own episodes."),
+    semantic: bool = typer.Option(False, "--semantic", help="Also record semantic and instance maps."),
+    progress: bool = typer.Option(True, help="Show a progress bar."),
+) -> None:
+    """Record expert demonstrations (camera, measurements, expert actions and outputs) into a dataset."""
+    from dtcp_bench.data.collect import collect
+
+    try:
+        summary = collect(
+            agent, suite, episodes, seed, out, workers=workers, semantic=semantic, progress=progress
+        )
+    except DtcpBenchError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    ds = summary["mean_driving_score"]
+    typer.echo(
+        f"{summary['written']} episodes written, {summary['skipped']} already finished; "
+        f"{summary['frames']} frames, mean DS {ds if ds is None else round(ds, 1)}"
+    )
+    typer.echo(f"dataset: {out} ({summary['dataset_episodes']} episodes, {summary['dataset_frames']} frames)")
+
+
 def _mount_expert() -> None:
     from dtcp_bench.experts.roach.cli import app as expert_app
 

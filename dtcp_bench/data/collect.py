@@ -1,0 +1,319 @@
+"""Collect expert demonstrations: drive an agent over a route suite and record every frame into a dataset.
+
+Episode ``k`` (0-based) drives route ``k mod len(suite)`` with the env (and agent) seeded by
+:func:`collect_episode_seed` ``= seed * 1_000_003 + k``: every episode of a collection has its own seed, the
+same (seed, k) always replays the same episode, and two collection seeds never share an episode seed for
+``k < 1_000_003``. Its id is ``<route id>.s<episode seed>`` (:func:`episode_id`), so a re-run of the same
+command skips the episodes already finished (``DatasetRoot.finished_episode_ids``), after removing what a
+killed run left half-written (``DatasetRoot.cleanup``): a kill -9 loses at most the episodes in flight.
+
+Episodes end when the leaderboard scorer (:class:`~dtcp_bench.evaluate.scorer.RouteScorer`) says the route
+is over (completed, deviated, blocked, timed out); the outcome status and DS go into each episode's metadata.
+The manifest's provenance (agent spec hash, suite hash, seed, env config hash, git SHA, package versions)
+must match for a re-run to write into the same root.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import os
+import subprocess
+from collections.abc import Iterable
+from dataclasses import dataclass
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dtcp_bench.data.recorder import RecordingWrapper
+from dtcp_bench.data.writer import DatasetRoot, load_episode
+from dtcp_bench.errors import ConfigError, DtcpBenchError
+
+log = logging.getLogger(__name__)
+
+COLLECT_SEED_STRIDE = 1_000_003  # episode indices per collection seed
+EPISODE_SEED_RULE = f"episode_seed = seed * {COLLECT_SEED_STRIDE} + k; route = suite[k mod len(suite)]"
+THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+
+
+class CollectionError(DtcpBenchError):
+    """A collection cannot go on (an agent returned a malformed action, ...)."""
+
+
+def collect_episode_seed(seed: int, k: int) -> int:
+    """The env and agent seed of episode ``k`` of a collection with ``seed`` (see the module docstring)."""
+    if seed < 0:
+        raise ValueError(f"collection seeds are non-negative, got {seed}")
+    if not 0 <= k < COLLECT_SEED_STRIDE:
+        raise ValueError(f"episode index {k} outside [0, {COLLECT_SEED_STRIDE})")
+    return int(seed) * COLLECT_SEED_STRIDE + int(k)
+
+
+def episode_id(route_id: str, episode_seed: int) -> str:
+    """Deterministic id of the episode of ``route_id`` driven with ``episode_seed``."""
+    return f"{route_id}.s{int(episode_seed)}"
+
+
+def git_sha() -> str | None:
+    """``git rev-parse HEAD`` of the source tree, or None outside a git checkout (or without git)."""
+    try:
+        result = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            cwd=Path(__file__).resolve().parent,
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=False,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    if result.returncode != 0:
+        return None
+    return result.stdout.strip() or None
+
+
+@dataclass(frozen=True)
+class EpisodeTask:
+    k: int
+    route_index: int
+    route_id: str
+    request: Any  # RouteRequest
+    episode_seed: int
+
+    @property
+    def episode_id(self) -> str:
+        return episode_id(self.route_id, self.episode_seed)
+
+
+class Collector:
+    """One agent, one env, one recorder: drives episodes one after the other (one per worker process)."""
+
+    def __init__(self, spec_path: str | Path, root: Path, seed: int, semantic: bool) -> None:
+        from dtcp_bench.evaluate.agent_spec import load_agent
+        from dtcp_bench.world.env import RouteDriveEnv
+
+        self.spec, self.agent = load_agent(spec_path)
+        self.root = root
+        self.seed = seed
+        self.dataset = DatasetRoot(root)  # provenance already written by the parent
+        self.env = RecordingWrapper(
+            RouteDriveEnv(), root, agent=self.agent, semantic=semantic, agent_name=self.spec.name
+        )
+
+    def close(self) -> None:
+        self.env.close()
+
+    def run(self, task: EpisodeTask) -> dict[str, Any]:
+        from dtcp_bench.evaluate.runner import check_action
+        from dtcp_bench.evaluate.scorer import RouteScorer
+
+        env, unwrapped = self.env, self.env.unwrapped
+        seeds = {"env": task.episode_seed, "agent": task.episode_seed, "collect": self.seed, "k": task.k}
+        env.begin(task.episode_id, task.route_id, seeds, extra={"route_index": task.route_index})
+        try:
+            obs, _ = env.reset(seed=task.episode_seed, options={"route": task.request})
+            scorer = RouteScorer(unwrapped)
+            self.agent.reset(seed=task.episode_seed)
+            max_steps = scorer.max_steps(float(unwrapped.config["policy_frequency"]))  # type: ignore[attr-defined]
+            while not scorer.done and scorer.steps < max_steps:
+                agent_obs = dict(obs)
+                if self.spec.privileged:
+                    agent_obs["privileged"] = unwrapped.privileged(bev=self.spec.bev)  # type: ignore[attr-defined]
+                action = self.agent.act(agent_obs)
+                problem = check_action(action)
+                if problem is not None:
+                    raise CollectionError(f"episode {task.episode_id}, step {scorer.steps}: {problem}")
+                obs, _, _, _, info = env.step(np.asarray(action, dtype=np.float64))
+                scorer.update(info.get("events", ()))
+            score = scorer.finish(task.route_id, task.route_index)
+            path = env.end_episode(score.status, score.ds, extra={"route_completion": score.rc})
+        except BaseException:
+            env.discard()
+            raise
+        self.dataset.update_manifest()
+        return _episode_row(load_episode(path).record, written=True)
+
+
+def _episode_row(record: dict[str, Any], written: bool) -> dict[str, Any]:
+    meta = record["metadata"]
+    return {
+        "episode_id": record["episode_id"],
+        "route_id": meta["route_id"],
+        "episode_seed": meta["seeds"].get("env"),
+        "outcome": meta["outcome"],
+        "driving_score": meta["driving_score"],
+        "num_frames": record["num_frames"],
+        "written": written,
+    }
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Worker processes
+# ------------------------------------------------------------------------------------------------------------
+
+_WORKER: Collector | None = None
+_WORKER_ERROR: Exception | None = None
+
+
+def _init_worker(spec_path: str, root: str, seed: int, semantic: bool) -> None:
+    global _WORKER, _WORKER_ERROR
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+    try:
+        _WORKER = Collector(spec_path, Path(root), seed, semantic)
+    except Exception as exc:  # raised from the first task instead: a failing initializer respawns forever
+        _WORKER_ERROR = exc
+
+
+def _run_in_worker(task: EpisodeTask) -> dict[str, Any]:
+    if _WORKER_ERROR is not None:
+        raise _WORKER_ERROR
+    assert _WORKER is not None, "worker not initialised"
+    return _WORKER.run(task)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# The collection
+# ------------------------------------------------------------------------------------------------------------
+
+
+def provenance(spec: Any, suite: Any, seed: int, semantic: bool) -> dict[str, Any]:
+    """What the dataset is, for the manifest; a re-run must produce the same to write into the same root."""
+    from dtcp_bench.evaluate.results import canonical_hash, package_versions
+    from dtcp_bench.world.env import resolve_config
+    from dtcp_bench.world.suite import suite_hash
+
+    versions = package_versions()
+    try:
+        versions["torch"] = metadata.version("torch")
+    except metadata.PackageNotFoundError:
+        versions["torch"] = "unknown"
+    return {
+        "kind": "expert_demonstrations",
+        "agent": {"name": spec.name, "spec_hash": spec.spec_hash, "entry_point": spec.entry_point},
+        "suite": {"name": suite.name, "hash": suite_hash(suite), "n_routes": len(suite.routes)},
+        "seed": int(seed),
+        "episode_seed_rule": EPISODE_SEED_RULE,
+        "env_config_hash": canonical_hash(resolve_config({})),
+        "semantic": bool(semantic),
+        "git_sha": git_sha(),
+        "versions": versions,
+    }
+
+
+def plan(suite: Any, episodes: int, seed: int) -> list[EpisodeTask]:
+    """The episodes of a collection, in order (see the module docstring)."""
+    routes = list(suite.routes)
+    tasks = []
+    for k in range(episodes):
+        index = k % len(routes)
+        route_id, request = routes[index]
+        tasks.append(EpisodeTask(k, index, str(route_id), request, collect_episode_seed(seed, k)))
+    return tasks
+
+
+def collect(
+    agent_spec: str | Path,
+    suite: str | Path,
+    episodes: int,
+    seed: int,
+    out: str | Path,
+    workers: int = 1,
+    semantic: bool = False,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Record ``episodes`` episodes of the agent of ``agent_spec`` on ``suite`` into the dataset ``out``.
+
+    Resumes: finished episodes of the same plan are skipped and half-written ones removed first. Returns a
+    summary: counts (requested, written now, skipped), frames, mean DS and one row per planned episode.
+    """
+    from tqdm import tqdm
+
+    from dtcp_bench.evaluate.agent_spec import load_agent_spec
+    from dtcp_bench.world.suite import load_suite
+
+    if episodes < 1:
+        raise ConfigError(None, "episodes", "an integer >= 1", episodes)
+    if seed < 0:
+        raise ConfigError(None, "seed", "a non-negative integer", seed)
+    if workers < 1:
+        raise ConfigError(None, "workers", "an integer >= 1", workers)
+    spec = load_agent_spec(agent_spec)
+    loaded = load_suite(suite)
+    if not loaded.routes:
+        raise ConfigError(loaded.path, "routes", "at least one route", "none")
+    root = Path(out)
+    dataset = DatasetRoot(root, provenance(spec, loaded, seed, semantic))
+    removed = dataset.cleanup()
+    if removed:
+        log.warning("removed %d unfinished episode write(s) from a previous run", len(removed))
+    tasks = plan(loaded, episodes, seed)
+    finished = set(dataset.finished_episode_ids())
+    todo = [t for t in tasks if t.episode_id not in finished]
+    if len(todo) < len(tasks):
+        log.info("resume: %d of %d episodes already finished in %s", len(tasks) - len(todo), len(tasks), root)
+
+    rows: dict[str, dict[str, Any]] = {}
+    bar = tqdm(total=len(todo), unit="episode", desc=f"collect {spec.name}", disable=not progress)
+    try:
+        for row in _run(todo, spec.path, root, seed, semantic, workers):
+            rows[row["episode_id"]] = row
+            bar.update(1)
+            ds = row["driving_score"]
+            bar.set_postfix_str(f"{row['route_id']}: DS {ds:.1f} {row['outcome']}", refresh=False)
+    finally:
+        bar.close()
+        manifest = dataset.update_manifest()
+
+    for task in tasks:
+        if task.episode_id not in rows:
+            rows[task.episode_id] = _episode_row(
+                load_episode(root / "episodes" / task.episode_id).record, written=False
+            )
+    table = [rows[t.episode_id] for t in tasks]
+    scores = [r["driving_score"] for r in table if r["driving_score"] is not None]
+    return {
+        "root": str(root),
+        "requested": len(tasks),
+        "written": sum(r["written"] for r in table),
+        "skipped": sum(not r["written"] for r in table),
+        "removed_partial": len(removed),
+        "frames": int(sum(r["num_frames"] for r in table)),
+        "mean_driving_score": float(np.mean(scores)) if scores else None,
+        "dataset_episodes": manifest["num_episodes"],
+        "dataset_frames": manifest["num_frames"],
+        "episodes": table,
+    }
+
+
+def _run(
+    todo: list[EpisodeTask], spec_path: Path, root: Path, seed: int, semantic: bool, workers: int
+) -> Iterable[dict[str, Any]]:
+    if not todo:
+        return
+    if workers == 1 or len(todo) == 1:
+        collector = Collector(spec_path, root, seed, semantic)
+        try:
+            for task in todo:
+                yield collector.run(task)
+        finally:
+            collector.close()
+        return
+    ctx = mp.get_context("spawn")
+    saved = {var: os.environ.get(var) for var in THREAD_VARS}
+    os.environ.update(dict.fromkeys(THREAD_VARS, "1"))  # one numeric thread per worker process
+    try:
+        pool = ctx.Pool(
+            min(workers, len(todo)),
+            initializer=_init_worker,
+            initargs=(str(spec_path), str(root), seed, semantic),
+        )
+    finally:
+        for var, value in saved.items():
+            if value is None:
+                os.environ.pop(var, None)
+            else:
+                os.environ[var] = value
+    with pool:
+        yield from pool.imap_unordered(_run_in_worker, todo, chunksize=1)

@@ -1,0 +1,178 @@
+"""`dtcp-bench collect`: record episodes, read them back, resume without rewriting, recover from a crash."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from dtcp_bench.cli import app
+from dtcp_bench.data import collect as collect_module
+from dtcp_bench.data import verify
+from dtcp_bench.data.collect import collect, collect_episode_seed, episode_id
+from dtcp_bench.data.dataset import EXPERT_TARGETS, FrameDataset
+from dtcp_bench.data.schema import TEMP_PREFIX
+from dtcp_bench.data.writer import DatasetRoot, finished_episodes
+
+REPO = Path(__file__).resolve().parents[2]
+SMOKE = REPO / "routes" / "smoke.toml"
+RULE_BASED = REPO / "agents" / "rule_based.toml"
+SCRIPTED = REPO / "agents" / "scripted.py"
+
+EXPOSING_AGENT = f"""
+import importlib.util
+import numpy as np
+_spec = importlib.util.spec_from_file_location("scripted_for_collect", {str(SCRIPTED)!r})
+_mod = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(_mod)
+
+
+class Outputs:
+    def __init__(self, speed):
+        self.alpha = np.array([1.0 + speed, 2.0])
+        self.beta = np.array([3.0, 4.0])
+        self.value = 0.5 * speed
+        self.feature = np.full(256, speed)
+
+
+class Exposing(_mod.RouteFollower):
+    def reset(self, seed=None):
+        self.last_outputs = None
+
+    def act(self, obs):
+        self.last_outputs = Outputs(float(obs["speed"][0]))
+        return super().act(obs)
+"""
+
+
+@pytest.fixture(autouse=True)
+def fixed_git_sha(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A commit landing between two runs of one test must not change the provenance."""
+    monkeypatch.setattr(collect_module, "git_sha", lambda: "test-sha")
+
+
+def _mtimes(root: Path) -> dict[str, float]:
+    return {
+        str(p.relative_to(root)): p.stat().st_mtime for p in (root / "episodes").rglob("*") if p.is_file()
+    }
+
+
+def test_collect_read_back_resume_and_crash_recovery(tmp_path: Path) -> None:
+    out = tmp_path / "data"
+    summary = collect(RULE_BASED, SMOKE, 2, 3, out, progress=False)
+    assert summary["written"] == 2 and summary["skipped"] == 0
+    ids = [row["episode_id"] for row in summary["episodes"]]
+    assert ids == [
+        episode_id("smoke_town01_right", collect_episode_seed(3, 0)),
+        episode_id("smoke_town02_right", collect_episode_seed(3, 1)),
+    ]
+    assert verify(out) == []
+
+    manifest = json.loads((out / "manifest.json").read_text())
+    prov = manifest["provenance"]
+    assert prov["agent"]["name"] == "rule_based" and len(prov["agent"]["spec_hash"]) == 64
+    assert len(prov["suite"]["hash"]) == 64 and prov["seed"] == 3 and prov["git_sha"] == "test-sha"
+    assert "numpy" in prov["versions"] and manifest["num_episodes"] == 2
+
+    episodes = finished_episodes(out)
+    for episode in episodes:
+        meta = episode.metadata
+        assert meta.agent == "rule_based" and meta.town.startswith("town0") and meta.weather
+        assert meta.seeds["env"] == meta.seeds["agent"] and meta.seeds["collect"] == 3
+        assert meta.outcome and meta.driving_score is not None
+        # the rule-based expert exposes no distillation targets: the fields are absent, not zeros
+        assert not episode.fields & {"alpha", "beta", "value", "latent", "future_latent", "semantic"}
+        pose = np.asarray(episode.array("ego_pose"))
+        assert np.linalg.norm(pose[-1, :2] - pose[0, :2]) > 50.0  # it drove the route
+    dataset = FrameDataset(out)
+    assert len(dataset) == sum(int(e.array("future_valid").sum()) for e in episodes) > 100
+    item = dataset[0]
+    assert item.image.shape == (3, 128, 128) and item.action.shape == (3,) and item.alpha is None
+
+    # the same command again writes nothing
+    before = _mtimes(out)
+    again = collect(RULE_BASED, SMOKE, 2, 3, out, progress=False)
+    assert again["written"] == 0 and again["skipped"] == 2
+    assert _mtimes(out) == before
+    assert [r["driving_score"] for r in again["episodes"]] == [
+        r["driving_score"] for r in summary["episodes"]
+    ]
+
+    # a kill -9 during the second episode's write: its half-written temp folder stays, the episode is missing
+    second = out / "episodes" / ids[1]
+    partial = out / "episodes" / f"{TEMP_PREFIX}{ids[1]}.999.deadbeef"
+    second.rename(partial)
+    (partial / "image.npy").write_bytes(b"truncated")
+    (partial / "episode.json").unlink()
+    resumed = collect(RULE_BASED, SMOKE, 2, 3, out, progress=False)
+    assert resumed["removed_partial"] == 1 and resumed["written"] == 1 and resumed["skipped"] == 1
+    assert DatasetRoot(out).temp_dirs() == []
+    assert sorted(DatasetRoot(out).finished_episode_ids()) == sorted(ids)
+    assert verify(out) == []
+    # the re-recorded episode is the same episode (same seeds, same expert)
+    assert resumed["episodes"][1]["num_frames"] == summary["episodes"][1]["num_frames"]
+
+
+def test_collect_records_exposed_expert_outputs_and_semantic(tmp_path: Path) -> None:
+    (tmp_path / "exposing.py").write_text(EXPOSING_AGENT)
+    spec = tmp_path / "exposing.toml"
+    spec.write_text('name = "exposing"\nentry_point = "exposing.py:Exposing"\nprivileged = true\n')
+    out = tmp_path / "data"
+    summary = collect(spec, SMOKE, 1, 0, out, semantic=True, progress=False)
+    assert summary["written"] == 1
+    (episode,) = finished_episodes(out)
+    assert {"alpha", "beta", "value", "latent", "future_alpha", "semantic", "instance"} <= episode.fields
+    speed = np.asarray(episode.array("speed"))
+    np.testing.assert_allclose(np.asarray(episode.array("value")), 0.5 * speed, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(episode.array("latent"))[:, 0], speed, rtol=1e-6)
+    assert episode.array("semantic").shape == (episode.num_frames, 128, 128)
+    item = FrameDataset(out, optional=EXPERT_TARGETS)[0]
+    assert item.latent is not None and item.latent.shape == (256,)
+    assert item.future_alpha is not None and item.future_alpha.shape == (4, 2)
+    assert verify(out) == []
+
+
+def test_cli_collect_help_run_and_errors(tmp_path: Path) -> None:
+    runner = CliRunner()
+    result = runner.invoke(app, ["collect", "--help"])
+    assert result.exit_code == 0
+    for option in ("--agent", "--suite", "--episodes", "--seed", "--out", "--workers", "--semantic"):
+        assert option in result.output
+
+    spec = tmp_path / "follower.toml"
+    spec.write_text(f'name = "follower"\nentry_point = "{SCRIPTED}:RouteFollower"\nprivileged = true\n')
+    out = tmp_path / "data"
+    args = ["collect", "--agent", str(spec), "--suite", str(SMOKE), "--episodes", "1", "--out", str(out)]
+    result = runner.invoke(app, [*args, "--no-progress"])
+    assert result.exit_code == 0, result.output
+    assert "1 episodes written" in result.output
+    assert len(finished_episodes(out)) == 1
+
+    result = runner.invoke(app, [*args, "--no-progress", "--seed", "1"])  # another seed, same root
+    assert result.exit_code == 2 and "provenance" in result.output
+    missing = ["collect", "--agent", str(tmp_path / "nope.toml"), "--suite", str(SMOKE), "--episodes", "1"]
+    result = runner.invoke(app, [*missing, "--out", str(tmp_path / "other")])
+    assert result.exit_code == 2 and "error:" in result.output and "Traceback" not in result.output
+    result = runner.invoke(app, [*args[:-1], str(tmp_path / "zero"), "--episodes", "0"])
+    assert result.exit_code == 2 and "episodes" in result.output
+
+
+def test_collect_two_workers_merge_into_one_manifest(tmp_path: Path) -> None:
+    out = tmp_path / "data"
+    summary = collect(RULE_BASED, SMOKE, 4, 0, out, workers=2, progress=False)
+    assert summary["written"] == 4
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["num_episodes"] == 4 and sorted(manifest["episodes"]) == sorted(
+        r["episode_id"] for r in summary["episodes"]
+    )
+    assert verify(out) == []
+    single = collect(RULE_BASED, SMOKE, 4, 0, tmp_path / "single", progress=False)
+    for a, b in zip(summary["episodes"], single["episodes"], strict=True):
+        assert (a["episode_id"], a["num_frames"], a["driving_score"]) == (
+            b["episode_id"],
+            b["num_frames"],
+            b["driving_score"],
+        )
