@@ -204,6 +204,7 @@ class RouteDriveEnv(AbstractEnv):
         self._history: list[SceneSnapshot] = []
         self._frame_cache: tuple[int, Any] | None = None
         self._scene_cache: tuple[int, SceneSnapshot] | None = None
+        self._lane_status_cache: tuple[int, dict[str, bool]] | None = None
         self._next_actor_id = EGO_ID + 1
         self._constructing = True  # AbstractEnv.__init__ calls reset(); no episode is built until the user's
         super().__init__(config=None, render_mode=render_mode)
@@ -256,6 +257,7 @@ class RouteDriveEnv(AbstractEnv):
         self._history = []
         self._frame_cache = None
         self._scene_cache = None
+        self._lane_status_cache = None
         self._events_seen = 0
         self._build_episode(rng, route_opts)
         obs = self._observe()
@@ -692,6 +694,9 @@ class RouteDriveEnv(AbstractEnv):
         in_junction: the nearest lane is a junction connector, ring, entry or exit.
         """
         assert self.town is not None
+        cached = self._lane_status_cache
+        if cached is not None and cached[0] == self.steps:
+            return cached[1]  # the env's events and the evaluator's scorer both ask every step
         ego = self.road.ego
         index = self.road.network.get_closest_lane_index(ego.position, None)
         lane = self.road.network.get_lane(index)
@@ -702,7 +707,9 @@ class RouteDriveEnv(AbstractEnv):
         in_junction = info is not None and info.kind != "road"
         angle = abs((float(ego.heading) - lane.heading_at(s) + math.pi) % (2 * math.pi) - math.pi)
         wrong_way = bool(not in_junction and not off_road and angle > WRONG_WAY_ANGLE)
-        return {"off_road": off_road, "wrong_way": wrong_way, "in_junction": bool(in_junction)}
+        status = {"off_road": off_road, "wrong_way": wrong_way, "in_junction": bool(in_junction)}
+        self._lane_status_cache = (self.steps, status)
+        return status
 
     def _info(self, obs, action) -> dict[str, Any]:
         assert self.route is not None
