@@ -130,6 +130,59 @@ def collect_cmd(
     typer.echo(f"dataset: {out} ({summary['dataset_episodes']} episodes, {summary['dataset_frames']} frames)")
 
 
+data_app = typer.Typer(help="Datasets: check them, convert to and from Minari.", no_args_is_help=True)
+app.add_typer(data_app, name="data")
+
+
+@data_app.command("export-minari")
+def data_export_minari_cmd(
+    root: Path = typer.Option(..., help="Dataset root (data/NAME) to export."),
+    dataset_id: str = typer.Option(..., help="Minari dataset id, e.g. dtcp/roach-town1-v0."),
+    out: Path = typer.Option(..., help="Minari datasets folder (MINARI_DATASETS_PATH); written to OUT/ID."),
+) -> None:
+    """Write every episode of a dataset losslessly as a Minari (hdf5) dataset."""
+    from dtcp_bench.data.minari_io import export_minari
+
+    try:
+        path = export_minari(root, dataset_id, out)
+    except DtcpBenchError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(f"minari dataset: {path}")
+
+
+@data_app.command("import-minari")
+def data_import_minari_cmd(
+    source: str = typer.Option(..., help="Minari dataset folder, or a local id under MINARI_DATASETS_PATH."),
+    out: Path = typer.Option(..., help="Dataset root to write (data/NAME)."),
+) -> None:
+    """Read a Minari dataset written by export-minari back into a dataset root."""
+    from dtcp_bench.data.minari_io import import_minari
+
+    try:
+        path = import_minari(source, out)
+    except DtcpBenchError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(f"dataset: {path}")
+
+
+@data_app.command("verify")
+def data_verify_cmd(
+    root: Path = typer.Option(..., help="Dataset root (data/NAME)."),
+    checksums: bool = typer.Option(True, help="Also check every file's sha256."),
+) -> None:
+    """Check a dataset on disk; exit 1 listing the problems found."""
+    from dtcp_bench.data.verify import verify
+
+    problems = verify(root, checksums=checksums)
+    for problem in problems:
+        typer.echo(str(problem), err=True)
+    if problems:
+        raise typer.Exit(1)
+    typer.echo(f"{root}: ok")
+
+
 def _mount_expert() -> None:
     from dtcp_bench.experts.roach.cli import app as expert_app
 
