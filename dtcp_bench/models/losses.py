@@ -1,0 +1,108 @@
+"""TCP's training loss as named terms (spec §2) and DTCP's feature diversity loss (spec §5.2-5.3).
+
+One :func:`compute_losses` serves training and validation; the total is summed in one place.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import torch
+import torch.nn.functional as F
+from torch.distributions import Beta, kl_divergence
+
+from dtcp_bench.data.dataset import FrameItem
+from dtcp_bench.models.config import SPEED_SCALE, LossWeights
+from dtcp_bench.models.tcp import TCPOutputs
+
+# loss term -> the FrameItem targets it needs (always-present fields are not listed)
+TERM_TARGETS: dict[str, tuple[str, ...]] = {
+    "action": ("alpha", "beta"),
+    "future_action": ("future_alpha", "future_beta"),
+    "feature": ("latent",),
+    "future_feature": ("future_latent",),
+    "value": ("value",),
+}
+
+
+def feature_diversity_loss(maps: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
+    """DTCP's diversity loss of non-negative maps (B, C, H, W); in [−min(C, H·W), −1] per sample.
+
+    Per channel: a spatial softmax, scaled by the channel's mean over the max channel mean; then the
+    negative sum over positions of the max over channels, averaged over the batch. No detach, no temperature.
+    """
+    if maps.dim() != 4:
+        raise ValueError(f"feature_diversity_loss expects (B, C, H, W) maps, got shape {tuple(maps.shape)}")
+    flat = maps.flatten(2)  # (B, C, H·W)
+    means = flat.mean(dim=2)  # (B, C)
+    scale = means / (means.max(dim=1, keepdim=True).values + eps)
+    scaled = flat.softmax(dim=2) * scale.unsqueeze(2)
+    return -scaled.max(dim=1).values.sum(dim=1).mean()
+
+
+def beta_kl(
+    target_alpha: torch.Tensor, target_beta: torch.Tensor, alpha: torch.Tensor, beta: torch.Tensor
+) -> torch.Tensor:
+    """Mean of KL(expert Beta ‖ predicted Beta) over every element (batch, steps, action dims)."""
+    return kl_divergence(Beta(target_alpha, target_beta), Beta(alpha, beta)).mean()
+
+
+def _missing_targets(batch: FrameItem) -> set[str]:
+    off = set()
+    for term, fields in TERM_TARGETS.items():
+        absent = [name for name in fields if getattr(batch, name) is None]
+        if absent:
+            warnings.warn(
+                f"loss term '{term}' switched off: the batch has no {', '.join(absent)}",
+                stacklevel=3,
+            )
+            off.add(term)
+    return off
+
+
+def compute_losses(
+    outputs: TCPOutputs,
+    batch: FrameItem,
+    weights: LossWeights | None = None,
+    speed_scale: float = SPEED_SCALE,
+) -> dict[str, torch.Tensor]:
+    """Weighted loss terms by name, plus ``"total"``, their sum.
+
+    A term whose expert targets are None in the batch is left out (with a warning), never fit to zeros.
+    ``diversity``/``future_diversity`` appear only when ``weights.diversity`` > 0 (DTCP).
+    """
+    weights = weights or LossWeights()
+    off = _missing_targets(batch)
+    terms: dict[str, torch.Tensor] = {
+        "waypoints": weights.waypoints * F.l1_loss(outputs.waypoints, batch.future_waypoints),
+        "speed": weights.speed * F.l1_loss(outputs.speed, batch.speed / speed_scale),
+    }
+    if "action" not in off:
+        assert batch.alpha is not None and batch.beta is not None
+        terms["action"] = weights.action * beta_kl(batch.alpha, batch.beta, outputs.alpha, outputs.beta)
+    if "future_action" not in off:
+        assert batch.future_alpha is not None and batch.future_beta is not None
+        kl = beta_kl(batch.future_alpha, batch.future_beta, outputs.future_alpha, outputs.future_beta)
+        terms["future_action"] = weights.future_action * kl
+    if "feature" not in off:
+        assert batch.latent is not None
+        terms["feature"] = weights.feature * (
+            F.mse_loss(outputs.feature_traj, batch.latent) + F.mse_loss(outputs.feature_ctrl, batch.latent)
+        )
+    if "future_feature" not in off:
+        assert batch.future_latent is not None
+        terms["future_feature"] = weights.future_feature * F.mse_loss(
+            outputs.future_feature, batch.future_latent
+        )
+    if "value" not in off:
+        assert batch.value is not None
+        terms["value"] = weights.value * (
+            F.mse_loss(outputs.value_traj, batch.value) + F.mse_loss(outputs.value_ctrl, batch.value)
+        )
+    if weights.diversity > 0:
+        terms["diversity"] = weights.diversity * feature_diversity_loss(outputs.weighted_map)
+        future_maps = outputs.future_weighted_maps
+        per_step = [feature_diversity_loss(future_maps[:, t]) for t in range(future_maps.shape[1])]
+        terms["future_diversity"] = weights.diversity * torch.stack(per_step).mean()
+    terms["total"] = torch.stack(list(terms.values())).sum()
+    return terms

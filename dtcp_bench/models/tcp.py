@@ -1,0 +1,179 @@
+"""The TCP network (spec ``tcp_dtcp.md`` §1): image encoder, measurement encoder, trajectory branch and
+control branch with trajectory-guided attention. DTCP uses it unchanged (its loss reads the weighted maps).
+"""
+
+from __future__ import annotations
+
+import itertools
+from typing import NamedTuple
+
+import torch
+from torch import nn
+
+from dtcp_bench.models.config import TCPConfig
+from dtcp_bench.models.resnet import ResNetEncoder, feature_map_size
+
+__all__ = ["TCP", "TCPConfig", "TCPOutputs"]
+
+
+class TCPOutputs(NamedTuple):
+    """Everything the losses and the agent read. T = pred_len, C×H'×W' = the layer4 map."""
+
+    waypoints: torch.Tensor  # (B, T, 2) [m], same ego frame as the target point
+    alpha: torch.Tensor  # (B, 2) Beta concentration α of (acc, steer), current step
+    beta: torch.Tensor  # (B, 2) Beta concentration β
+    future_alpha: torch.Tensor  # (B, T, 2)
+    future_beta: torch.Tensor  # (B, T, 2)
+    value_traj: torch.Tensor  # (B,) value head on j_traj
+    value_ctrl: torch.Tensor  # (B,) value head on j_ctrl
+    feature_traj: torch.Tensor  # (B, feature_dim) j_traj, regressed to the expert latent
+    feature_ctrl: torch.Tensor  # (B, feature_dim) j_ctrl
+    future_feature: torch.Tensor  # (B, T, feature_dim) control features of the future steps
+    speed: torch.Tensor  # (B,) predicted speed / speed_scale (image only)
+    feature_map: torch.Tensor  # (B, C, H', W') layer4 map, non-negative
+    attention: torch.Tensor  # (B, H', W') init_att, softmax over positions
+    future_attention: torch.Tensor  # (B, T, H', W') wp_att per future step
+    weighted_map: torch.Tensor  # (B, C, H', W') feature_map ⊙ attention (DTCP's cnn_ctrl_weighted)
+    future_weighted_maps: torch.Tensor  # (B, T, C, H', W') feature_map ⊙ future_attention
+
+
+def _mlp(sizes: list[int], final_relu: bool = True) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i, (n_in, n_out) in enumerate(itertools.pairwise(sizes)):
+        layers.append(nn.Linear(n_in, n_out))
+        if final_relu or i < len(sizes) - 2:
+            layers.append(nn.ReLU(inplace=True))
+    return nn.Sequential(*layers)
+
+
+def _head(in_dim: int, hidden: int, out_dim: int, dropout: float) -> nn.Sequential:
+    """TCP's value/speed head: Linear, ReLU, Linear, Dropout, ReLU, Linear."""
+    return nn.Sequential(
+        nn.Linear(in_dim, hidden),
+        nn.ReLU(inplace=True),
+        nn.Linear(hidden, hidden),
+        nn.Dropout(dropout),
+        nn.ReLU(inplace=True),
+        nn.Linear(hidden, out_dim),
+    )
+
+
+class TCP(nn.Module):
+    """Trajectory-guided control prediction. ``forward(image, speed, target_point, command)``."""
+
+    def __init__(self, config: TCPConfig | None = None) -> None:
+        super().__init__()
+        self.config = cfg = config or TCPConfig()
+        self.map_size = feature_map_size(cfg.image_size, cfg.layer4_stride)
+        positions = self.map_size[0] * self.map_size[1]
+        feat, hidden, joint = cfg.feature_dim, cfg.head_hidden_dim, cfg.joint_hidden_dim
+        self.perception = ResNetEncoder(
+            cfg.resnet_depth, cfg.base_width, cfg.layer4_stride, cfg.image_embedding_dim
+        )
+        channels = self.perception.out_channels
+        self.measurements = _mlp([cfg.state_dim, cfg.measurement_dim, cfg.measurement_dim])
+        self.join_traj = _mlp([cfg.image_embedding_dim + cfg.measurement_dim, joint, joint, feat])
+        self.join_ctrl = _mlp([channels + cfg.measurement_dim, joint, joint, feat])
+        self.speed_branch = _head(cfg.image_embedding_dim, hidden, 1, cfg.dropout)
+        self.value_branch_traj = _head(feat, hidden, 1, cfg.dropout)
+        self.value_branch_ctrl = _head(feat, hidden, 1, cfg.dropout)
+        self.policy_head = nn.Sequential(
+            nn.Linear(feat, hidden),
+            nn.ReLU(inplace=True),
+            nn.Linear(hidden, hidden),
+            nn.Dropout(cfg.dropout),
+            nn.ReLU(inplace=True),
+        )
+        self.decoder_ctrl = nn.GRUCell(input_size=feat + 2 * cfg.action_dim, hidden_size=feat)
+        self.output_ctrl = _mlp([feat, feat, feat])
+        self.dist_alpha = nn.Sequential(nn.Linear(hidden, cfg.action_dim), nn.Softplus())
+        self.dist_beta = nn.Sequential(nn.Linear(hidden, cfg.action_dim), nn.Softplus())
+        self.decoder_traj = nn.GRUCell(input_size=4, hidden_size=feat)
+        self.output_traj = nn.Linear(feat, 2)
+        self.init_att = nn.Sequential(
+            *_mlp([cfg.measurement_dim, cfg.attention_hidden_dim, positions], final_relu=False),
+            nn.Softmax(dim=1),
+        )
+        self.wp_att = nn.Sequential(
+            *_mlp([2 * feat, cfg.attention_hidden_dim, positions], final_relu=False), nn.Softmax(dim=1)
+        )
+        self.merge = _mlp([feat + channels, joint, feat], final_relu=False)
+
+    def state(self, speed: torch.Tensor, target_point: torch.Tensor, command: torch.Tensor) -> torch.Tensor:
+        """The 9-d measurement vector: [speed / speed_scale, target x, target y, command one-hot]."""
+        return torch.cat([speed.reshape(-1, 1) / self.config.speed_scale, target_point, command], dim=1)
+
+    def _dist(self, feature: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        policy = self.policy_head(feature)
+        return self.dist_alpha(policy), self.dist_beta(policy)
+
+    def forward(
+        self,
+        image: torch.Tensor,  # (B, 3, H, W) normalised
+        speed: torch.Tensor,  # (B,) [m/s]
+        target_point: torch.Tensor,  # (B, 2) [m] ego frame
+        command: torch.Tensor,  # (B, num_commands) one-hot
+    ) -> TCPOutputs:
+        batch = image.shape[0]
+        embedding, feature_map = self.perception(image)
+        if tuple(feature_map.shape[2:]) != self.map_size:
+            raise ValueError(
+                f"image {tuple(image.shape[2:])} gives a {tuple(feature_map.shape[2:])} feature map; "
+                f"this TCP was built for image_size={self.config.image_size} (map {self.map_size})"
+            )
+        m = self.measurements(self.state(speed, target_point, command))
+
+        # trajectory branch: GRU over waypoints, the target point fed at every step
+        j_traj = self.join_traj(torch.cat([embedding, m], dim=1))
+        h_traj, position = j_traj, j_traj.new_zeros(batch, 2)
+        waypoints, traj_hidden = [], []
+        for _ in range(self.config.pred_len):
+            h_traj = self.decoder_traj(torch.cat([position, target_point], dim=1), h_traj)
+            position = position + self.output_traj(h_traj)
+            waypoints.append(position)
+            traj_hidden.append(h_traj)
+
+        # control branch, current step: attention from the measurements
+        attention = self.init_att(m).view(batch, 1, *self.map_size)
+        weighted_map = feature_map * attention
+        j_ctrl = self.join_ctrl(torch.cat([weighted_map.sum(dim=(2, 3)), m], dim=1))
+        alpha, beta = self._dist(j_ctrl)
+
+        # control branch, future steps: attention from control + trajectory GRU hidden states
+        x, step_alpha, step_beta = j_ctrl, alpha, beta
+        h_ctrl = j_ctrl.new_zeros(batch, self.config.feature_dim)
+        future: dict[str, list[torch.Tensor]] = {
+            "feature": [],
+            "alpha": [],
+            "beta": [],
+            "attention": [],
+            "weighted": [],
+        }
+        for t in range(self.config.pred_len):
+            h_ctrl = self.decoder_ctrl(torch.cat([x, step_alpha, step_beta], dim=1), h_ctrl)
+            att_t = self.wp_att(torch.cat([h_ctrl, traj_hidden[t]], dim=1)).view(batch, 1, *self.map_size)
+            weighted_t = feature_map * att_t
+            merged = self.merge(torch.cat([h_ctrl, weighted_t.sum(dim=(2, 3))], dim=1))
+            x = x + self.output_ctrl(merged)
+            step_alpha, step_beta = self._dist(x)
+            for key, value in zip(future, (x, step_alpha, step_beta, att_t[:, 0], weighted_t), strict=True):
+                future[key].append(value)
+
+        return TCPOutputs(
+            waypoints=torch.stack(waypoints, dim=1),
+            alpha=alpha,
+            beta=beta,
+            future_alpha=torch.stack(future["alpha"], dim=1),
+            future_beta=torch.stack(future["beta"], dim=1),
+            value_traj=self.value_branch_traj(j_traj).squeeze(1),
+            value_ctrl=self.value_branch_ctrl(j_ctrl).squeeze(1),
+            feature_traj=j_traj,
+            feature_ctrl=j_ctrl,
+            future_feature=torch.stack(future["feature"], dim=1),
+            speed=self.speed_branch(embedding).squeeze(1),
+            feature_map=feature_map,
+            attention=attention[:, 0],
+            future_attention=torch.stack(future["attention"], dim=1),
+            weighted_map=weighted_map,
+            future_weighted_maps=torch.stack(future["weighted"], dim=1),
+        )
