@@ -14,11 +14,11 @@ BENCHMARKS = [
     ("bench_camera.py", ["--town", "town06_ring"]),
     ("bench_fast_paths.py", []),
     ("bench_loader.py", []),
-    # the rule-based expert on the smoke suite: route runs long enough that worker start-up is not the
-    # whole measurement, as in real evaluations
+    # the rule-based expert on val x 2 seeds: real route lengths, so worker start-up (imports, town rasters)
+    # is amortised as in real evaluations; on the 200 m smoke routes it is 1.7-1.8x
     (
         "bench_evaluate.py",
-        ["--suite", "routes/smoke.toml", "--seeds", "0-7", "--agent", "agents/rule_based.toml"],
+        ["--suite", "routes/val.toml", "--seeds", "0-1", "--agent", "agents/rule_based.toml"],
     ),
 ]
 
