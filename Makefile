@@ -15,7 +15,7 @@ SEEDS ?= 0-4
 WORKERS ?= 2
 OUT ?= runs/eval/$(notdir $(basename $(AGENT)))_$(notdir $(basename $(SUITE)))
 
-.PHONY: install test test-fast lint format type bench render clean evaluate expert collect
+.PHONY: install test test-fast lint format type bench render clean evaluate expert collect train
 # `make expert`: where the Roach-style expert trains, for how many env steps, with which seed
 EXPERT_OUT ?= runs/roach
 EXPERT_STEPS ?= 200000
@@ -26,6 +26,11 @@ COLLECT_SUITE ?= routes/train.toml
 EPISODES ?= 28
 COLLECT_SEED ?= 0
 DATA ?= data/rule_based_train
+# `make train`: student (tcp or dtcp), seed, dataset root, run folder (re-running resumes from its last.pt)
+MODEL ?= dtcp
+TRAIN_SEED ?= 0
+TRAIN_DATA ?= data/rule_based_train
+TRAIN_OUT ?= runs/train/$(MODEL)_seed$(TRAIN_SEED)
 
 install:  ## create .venv, install torch (CPU build) first, then the project with its dev extras
 	$(PYTHON) -m venv $(VENV)
@@ -68,6 +73,9 @@ expert:  ## train the Roach-style PPO expert (resumes from EXPERT_OUT/checkpoint
 collect:  ## record COLLECT_AGENT's demonstrations on COLLECT_SUITE into DATA (skips finished episodes)
 	SDL_VIDEODRIVER=dummy $(BIN)/dtcp-bench collect --agent $(COLLECT_AGENT) --suite $(COLLECT_SUITE) \
 		--episodes $(EPISODES) --seed $(COLLECT_SEED) --out $(DATA) --workers $(WORKERS)
+
+train:  ## train MODEL (tcp or dtcp) on TRAIN_DATA with TRAIN_SEED into TRAIN_OUT (resumes from its last.pt)
+	$(BIN)/dtcp-bench train --model $(MODEL) --data $(TRAIN_DATA) --seed $(TRAIN_SEED) --out $(TRAIN_OUT)
 
 clean:
 	rm -rf .pytest_cache .mypy_cache .ruff_cache build dist *.egg-info

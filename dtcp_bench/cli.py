@@ -183,6 +183,39 @@ def data_verify_cmd(
     typer.echo(f"{root}: ok")
 
 
+@app.command("train")
+def train_cmd(
+    model: str = typer.Option("dtcp", help="Student to train: tcp, or dtcp (TCP + feature diversity loss)."),
+    data: Path = typer.Option(..., help="Dataset root (data/NAME)."),
+    seed: int = typer.Option(0, help="Seed of the model init, episode split, shuffling and dropout."),
+    out: Path = typer.Option(..., help="Run folder (runs/train/NAME): re-running resumes from its last.pt."),
+    epochs: int = typer.Option(60, help="Epochs in all (TCP: 60); a resumed run trains up to this many."),
+    batch_size: int = typer.Option(32, help="Frames per optimiser step (TCP: 32 per GPU)."),
+    workers: int = typer.Option(0, help="DataLoader worker processes."),
+    device: str = typer.Option("auto", help="auto (CUDA when present), cpu, cuda or cuda:N."),
+    amp: bool = typer.Option(False, "--amp", help="float16 mixed precision (CUDA only)."),
+) -> None:
+    """Train TCP or DTCP on a dataset; keeps the top-3 checkpoints by validation loss."""
+    from dtcp_bench.train import TrainConfig, train
+
+    try:
+        config = TrainConfig(
+            data=data,
+            model=model,  # type: ignore[arg-type]  # checked by TrainConfig
+            seed=seed,
+            epochs=epochs,
+            batch_size=batch_size,
+            num_workers=workers,
+            device=device,
+            amp=amp,
+        )
+        best = train(config, out)
+    except DtcpBenchError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(f"best checkpoint: {best}")
+
+
 def _mount_expert() -> None:
     from dtcp_bench.experts.roach.cli import app as expert_app
 

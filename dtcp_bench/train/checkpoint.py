@@ -1,0 +1,117 @@
+"""Checkpoint files of a training run: written atomically (tmp + os.replace), read back strictly.
+
+A checkpoint carries everything needed to rebuild the network from the file alone: its weights, the
+``TCPConfig`` it was built with, the train config, library versions, the epoch and the optimiser state.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+from dataclasses import asdict, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+import dtcp_bench
+from dtcp_bench.errors import DtcpBenchError
+from dtcp_bench.models import TCP, TCPConfig
+
+CHECKPOINT_KEYS = frozenset(
+    {
+        "model",
+        "model_config",
+        "train_config",
+        "versions",
+        "epoch",
+        "optimizer",
+        "scheduler",
+        "scaler",
+        "state",
+    }
+)
+
+
+class CheckpointError(DtcpBenchError):
+    """A checkpoint file that cannot be read or does not fit the network it describes."""
+
+    def __init__(self, path: str | Path, reason: str) -> None:
+        self.path = Path(path)
+        super().__init__(f"{self.path}: refused checkpoint: {reason}")
+
+
+def versions() -> dict[str, str]:
+    """Library versions saved with every checkpoint."""
+    return {
+        "dtcp_bench": dtcp_bench.__version__,
+        "torch": str(torch.__version__),
+        "numpy": str(np.__version__),
+        "python": platform.python_version(),
+    }
+
+
+def model_config_to_dict(config: TCPConfig) -> dict[str, Any]:
+    return asdict(config)
+
+
+def model_config_from_dict(data: dict[str, Any], path: str | Path) -> TCPConfig:
+    known = {f.name for f in fields(TCPConfig)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise CheckpointError(path, f"model_config has unknown keys {unknown}")
+    values = dict(data)
+    if "image_size" in values:
+        values["image_size"] = tuple(values["image_size"])
+    try:
+        return TCPConfig(**values)
+    except DtcpBenchError as exc:
+        raise CheckpointError(path, f"model_config is invalid: {exc}") from None
+
+
+def save_atomic(payload: dict[str, Any], path: Path) -> None:
+    """``torch.save`` to a temporary sibling, fsync, then ``os.replace``: a kill never leaves half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as handle:
+        torch.save(payload, handle)
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(tmp, path)
+
+
+def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """The checkpoint's dict, loaded with ``weights_only=True``; refuses a file missing required keys."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(path, "no such file")
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # torch raises many types for a corrupt or foreign file
+        raise CheckpointError(path, f"cannot be read ({type(exc).__name__}: {exc})") from None
+    if not isinstance(payload, dict):
+        raise CheckpointError(path, f"expected a dict, got {type(payload).__name__}")
+    missing = sorted(CHECKPOINT_KEYS - set(payload))
+    if missing:
+        raise CheckpointError(path, f"missing keys {missing}")
+    return payload
+
+
+def load_state_strict(model: torch.nn.Module, state: dict[str, Any], path: str | Path) -> None:
+    """``load_state_dict(strict=True)``; a missing, unexpected or misshapen key names the file."""
+    try:
+        model.load_state_dict(state, strict=True)
+    except RuntimeError as exc:
+        raise CheckpointError(path, f"weights do not fit the network: {exc}") from None
+
+
+def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tuple[TCP, dict[str, Any]]:
+    """Rebuild the network from the checkpoint's own config, load its weights strictly, onto ``device``.
+
+    Returns the network (in eval mode) and the checkpoint's dict (train config, versions, epoch, ...).
+    """
+    payload = read_checkpoint(path, map_location=device)
+    model = TCP(model_config_from_dict(payload["model_config"], path))
+    load_state_strict(model, payload["model"], path)
+    return model.to(device).eval(), payload
