@@ -14,6 +14,7 @@ BENCHMARKS = [
     ("bench_camera.py", ["--town", "town06_ring"]),
     ("bench_fast_paths.py", []),
     ("bench_loader.py", []),
+    ("bench_train.py", []),
     # the rule-based expert on val x 2 seeds: real route lengths, so worker start-up (imports, town rasters)
     # is amortised as in real evaluations; on the 200 m smoke routes it is 1.7-1.8x
     (
