@@ -28,7 +28,7 @@ from dtcp_bench.data.dataset import EXPERT_TARGETS, FrameDataset, FrameItem, col
 from dtcp_bench.data.writer import Episode, finished_episodes
 from dtcp_bench.errors import ConfigError, DtcpBenchError, UnknownNameError
 from dtcp_bench.models import MODEL_KINDS, TCP, LossWeights, ModelKind, TCPConfig, compute_losses
-from dtcp_bench.train.checkpoint import (
+from dtcp_bench.models.checkpoint import (
     CheckpointError,
     load_state_strict,
     model_config_from_dict,

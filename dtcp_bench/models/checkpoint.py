@@ -1,4 +1,6 @@
-"""Checkpoint files of a training run: written atomically (tmp + os.replace), read back strictly.
+"""Checkpoint files of a TCP/DTCP training run: written atomically (tmp + os.replace), read back strictly.
+
+Here (not in ``train``) so that the student agent (``policy``) can load one without importing training.
 
 A checkpoint carries everything needed to rebuild the network from the file alone: its weights, the
 ``TCPConfig`` it was built with, the train config, library versions, the epoch and the optimiser state.
@@ -17,7 +19,8 @@ import torch
 
 import dtcp_bench
 from dtcp_bench.errors import DtcpBenchError
-from dtcp_bench.models import TCP, TCPConfig
+from dtcp_bench.models.config import TCPConfig
+from dtcp_bench.models.tcp import TCP
 
 CHECKPOINT_KEYS = frozenset(
     {
