@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import os
 from pathlib import Path
+from typing import Any
 
 import typer
 
@@ -74,12 +75,16 @@ def evaluate_cmd(
     record_worst: int = typer.Option(0, help="Re-run the K lowest-DS route runs and write GIFs."),
     max_routes: int | None = typer.Option(None, help="Only the first N routes of the suite (debugging)."),
     progress: bool = typer.Option(True, help="Show a progress bar."),
+    tag: list[str] = typer.Option(
+        [], help="KEY=VALUE label stored in the manifest (repeatable), e.g. method=dtcp, train_seed=0."
+    ),
 ) -> None:
     """Evaluate an agent on every route x seed of a suite, scored as CARLA Leaderboard 1.0."""
     from dtcp_bench.evaluate import evaluate, parse_seeds
     from dtcp_bench.evaluate.tables import render_tables
 
     try:
+        tags = _parse_tags(tag)
         summary = evaluate(
             agent,
             suite,
@@ -91,12 +96,26 @@ def evaluate_cmd(
             overwrite=overwrite,
             max_routes=max_routes,
             progress=progress,
+            tags=tags,
         )
     except DtcpBenchError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
     typer.echo(render_tables(summary))
     typer.echo(f"results: {out / 'summary.json'}")
+
+
+def _parse_tags(items: list[str]) -> dict[str, Any]:
+    """``["method=dtcp", "train_seed=0"]`` → ``{"method": "dtcp", "train_seed": 0}`` (integers as int)."""
+    from dtcp_bench.errors import ConfigError
+
+    tags: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ConfigError(None, "--tag", "KEY=VALUE", item)
+        tags[key] = int(value) if value.lstrip("-").isdigit() else value
+    return tags
 
 
 @app.command("collect")

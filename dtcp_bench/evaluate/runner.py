@@ -401,8 +401,12 @@ def evaluate(
     max_routes: int | None = None,
     progress: bool = True,
     criteria: Criteria = DEFAULT_CRITERIA,
+    tags: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Evaluate one agent on every route x seed of a suite; returns the summary written to summary.json.
+
+    ``tags`` are free labels stored in the manifest and summary (the study writes ``method`` and
+    ``train_seed``; the report groups by them).
 
     ``suite_path`` is a suite name, a path, or a loaded RouteSuite. ``env_config`` overrides the RouteDrive
     config (its resolved form is hashed into the manifest). Files: see :mod:`dtcp_bench.evaluate.results`.
@@ -443,6 +447,7 @@ def evaluate(
         "criteria_version": criteria.version,
         "criteria": criteria_table_dict(criteria),
         "versions": versions,
+        "tags": dict(tags or {}),
     }
     _prepare_out_dir(out, manifest, resume, overwrite)
     write_json(out / MANIFEST_FILE, {**manifest, "wallclock": {"written_at": _now()}})
