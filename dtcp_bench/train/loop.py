@@ -14,7 +14,7 @@ import os
 import random
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -75,6 +75,7 @@ class TrainConfig:
     device: str = "auto"  # "auto" (CUDA when present), "cpu", "cuda", "cuda:1", ...
     amp: bool = False  # float16 autocast + GradScaler, CUDA only
     keep_top_k: int = 3  # checkpoints kept by validation loss
+    diversity_weight: float | None = None  # λ_div of DTCP; None: the preset's 5e-5 (the λ_div sweep sets it)
     network: TCPConfig = field(default_factory=TCPConfig)  # sizes of the network
 
     def __post_init__(self) -> None:
@@ -89,6 +90,16 @@ class TrainConfig:
             raise ConfigError(None, "val_fraction", "a fraction in [0, 1)", self.val_fraction)
         if self.num_workers < 0:
             raise ConfigError(None, "num_workers", "0 or more", self.num_workers)
+        if self.diversity_weight is not None:
+            if self.model != "dtcp":
+                raise ConfigError(
+                    None,
+                    "diversity_weight",
+                    "unset for --model tcp (TCP has no diversity loss)",
+                    self.diversity_weight,
+                )
+            if not self.diversity_weight >= 0.0:
+                raise ConfigError(None, "diversity_weight", "a non-negative number", self.diversity_weight)
 
     def to_dict(self) -> dict[str, Any]:
         data = asdict(self)
@@ -183,6 +194,8 @@ class _Run:
         self.device = resolve_device(config.device)
         self.use_amp = config.amp and self.device.type == "cuda"
         self.weights = LossWeights.for_model(config.model)
+        if config.diversity_weight is not None:
+            self.weights = replace(self.weights, diversity=config.diversity_weight)
 
         dataset = self._dataset(config.data)
         ids = [ep.episode_id for ep in dataset.episodes]

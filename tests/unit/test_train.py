@@ -229,3 +229,15 @@ def test_cli_builds_the_config(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) 
     assert seen["out"] == tmp_path
     result = CliRunner().invoke(app, ["train", "--model", "dtpc", "--data", "d", "--out", str(tmp_path)])
     assert result.exit_code == 2 and "Did you mean" in result.output
+
+
+def test_diversity_weight_overrides_the_dtcp_preset(data_root: Path) -> None:
+    from dtcp_bench.errors import ConfigError
+
+    run = loop._Run(_config(data_root, diversity_weight=5e-3), data_root / "unused")
+    assert run.weights.diversity == 5e-3
+    assert loop._Run(_config(data_root), data_root / "unused").weights.diversity == 5e-5
+    with pytest.raises(ConfigError, match="diversity_weight"):
+        _config(data_root, model="tcp", diversity_weight=5e-3)
+    with pytest.raises(ConfigError, match="diversity_weight"):
+        _config(data_root, diversity_weight=-1.0)
