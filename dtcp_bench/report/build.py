@@ -1,0 +1,227 @@
+"""``build_report``: results folders → report.md, tables (CSV + LaTeX), figures (PNG) and stats.json.
+
+Reads only results files (never simulates); the same folders, ``n_boot`` and ``seed`` give the same files.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from dtcp_bench.errors import ConfigError
+from dtcp_bench.report import plots, stats, tables
+from dtcp_bench.report.analysis import DEFAULT_BASELINE, DEFAULT_TREATMENT, Analysis, analyse, display_name
+from dtcp_bench.report.load import RunInfo, load_runs
+
+log = logging.getLogger(__name__)
+
+REPORT_FORMAT = "dtcp-report-v1"
+REPORT_FILE = "report.md"
+STATS_FILE = "stats.json"
+TABLES_DIR = "tables"
+FIGURES_DIR = "figures"
+
+
+def _clean(obj: Any) -> Any:
+    """JSON-ready: NaN/inf → None, numpy and pandas scalars → Python, tuples → lists."""
+    if isinstance(obj, dict):
+        return {str(k): _clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_clean(v) for v in obj]
+    if obj is pd.NA or obj is None:
+        return None
+    if hasattr(obj, "item") and not isinstance(obj, (str, bytes)):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def _records(table: pd.DataFrame) -> list[dict[str, Any]]:
+    return [_clean(r) for r in table.to_dict(orient="records")]
+
+
+def _runs_table(runs: Iterable[RunInfo]) -> pd.DataFrame:
+    rows = [
+        {
+            "Folder": r.folder,
+            "Method": display_name(r.method),
+            "Train seed": "expert" if r.train_seed is None else str(r.train_seed),
+            "Suite": r.suite,
+            "Eval seeds": ",".join(str(s) for s in r.eval_seeds),
+            "Finished": f"{r.n_finished} / {r.n_expected}",
+        }
+        for r in runs
+    ]
+    return pd.DataFrame(rows)
+
+
+def _section(title: str, body: str) -> str:
+    return f"## {title}\n\n{body.rstrip()}\n"
+
+
+def _write_table(out: Path, name: str, numeric: pd.DataFrame, shown: pd.DataFrame, caption: str) -> None:
+    (out / TABLES_DIR).mkdir(parents=True, exist_ok=True)
+    numeric.to_csv(out / TABLES_DIR / f"{name}.csv", index=False)
+    (out / TABLES_DIR / f"{name}.tex").write_text(tables.to_latex(shown, caption, f"tab:{name}"))
+
+
+def _render(
+    runs: tuple[RunInfo, ...],
+    analysis: Analysis,
+    shown: dict[str, pd.DataFrame],
+    figures: dict[str, str],
+    n_folders: int,
+) -> str:
+    c = analysis.comparison
+    la, lb = display_name(c.a), display_name(c.b)
+    parts = [
+        f"# {la} vs {lb}: evaluation report\n",
+        f"From {n_folders} results folder(s), read only (nothing was simulated). "
+        f"Bootstrap: {analysis.n_boot} replicates, seed {analysis.seed}.\n",
+        _section("Verdict", c.verdict.sentence),
+    ]
+    inputs = tables.to_markdown(shown["runs"])
+    incomplete = [r for r in runs if not r.complete]
+    if incomplete:
+        inputs += "\n**Incomplete folders** (fewer finished route runs than routes x evaluation seeds):\n\n"
+        inputs += "".join(f"- {r.folder}: {r.n_finished} of {r.n_expected}\n" for r in incomplete)
+    dropped = [(m.label, d) for m in analysis.methods for d in m.dropped]
+    if dropped:
+        inputs += "\n**Left out of the statistics** (they need a complete grid):\n\n"
+        inputs += "".join(f"- {label}: {d}\n" for label, d in dropped)
+    parts.append(_section("Inputs", inputs))
+    parts.append(
+        _section(
+            "Table 1: driving score, route completion, infraction penalty",
+            tables.to_markdown(shown["scores"]) + "\n" + tables.SPREAD_NOTE,
+        )
+    )
+    parts.append(
+        _section(
+            "Table 2: infractions per km",
+            tables.to_markdown(shown["infractions"]) + "\n" + tables.PER_KM_NOTE,
+        )
+    )
+    parts.append(_section("DS per town", tables.to_markdown(shown["ds_by_town"]) + "\n" + tables.SPREAD_NOTE))
+    parts.append(
+        _section("DS per weather", tables.to_markdown(shown["ds_by_weather"]) + "\n" + tables.SPREAD_NOTE)
+    )
+    method_notes = "".join(
+        f"- {line}\n"
+        for line in (
+            "Mean CIs: hierarchical bootstrap (training seeds, then routes, with replacement; evaluation "
+            f"seeds averaged within route), percentile, {analysis.n_boot} replicates.",
+            f"{la} − {lb}: per route, each method averaged over its training and evaluation seeds; bootstrap "
+            "over routes and, independently, each method's training seeds. Wilcoxon and t-test p treat "
+            "routes as the paired units and ignore training-seed spread.",
+            f"P({la} > {lb}): over all pairs of training runs (run mean DS), ties count 0.5 "
+            "(Agarwal et al. 2021).",
+            "Variance split: two-way random-effects ANOVA (method of moments, clipped at 0) of the mean DS "
+            "of each (training seed, evaluation seed).",
+            f"{stats.MDE_FORMULA}.",
+        )
+    )
+    if c.available:
+        method_notes = (
+            f"- {la} − {lb} is paired on the {len(c.routes)} route(s) both finished in every run.\n"
+            + method_notes
+        )
+    parts.append(_section("Statistics", tables.to_markdown(shown["statistics"]) + "\n" + method_notes))
+    figs = "".join(f"![{name}]({rel})\n\n" for name, rel in figures.items())
+    if not c.available:
+        figs += f"No paired-difference figure: {c.note}.\n"
+    parts.append(_section("Figures", figs))
+    return "\n".join(parts)
+
+
+def build_report(
+    folders: Iterable[str | Path],
+    out_dir: str | Path,
+    n_boot: int = stats.DEFAULT_N_BOOT,
+    seed: int = 0,
+    a: str = DEFAULT_TREATMENT,
+    b: str = DEFAULT_BASELINE,
+    confidence: float = stats.DEFAULT_CONFIDENCE,
+) -> Path:
+    """Write report.md, tables/*.csv, tables/*.tex, figures/*.png and stats.json under ``out_dir``.
+
+    Returns the path of report.md.
+
+    ``a`` − ``b`` is the compared pair (methods as grouped by :func:`dtcp_bench.report.load.load_runs`:
+    ``tags.method``, else the agent's name).
+    """
+    if n_boot < 1:
+        raise ConfigError(None, "n_boot", "an integer >= 1", n_boot)
+    if seed < 0:
+        raise ConfigError(None, "seed", "an integer >= 0", seed)
+    if not 0 < confidence < 1:
+        raise ConfigError(None, "confidence", "a number in (0, 1)", confidence)
+    folders = [Path(f) for f in folders]
+    results = load_runs(folders)
+    frame = results.frame
+    if frame.empty:
+        raise ConfigError(folders[0], "records.jsonl", "at least one finished route run", "none finished")
+    analysis = analyse(frame, a, b, n_boot, seed, confidence)
+
+    numeric = {
+        "scores": tables.scores_table(frame),
+        "infractions": tables.infractions_table(frame),
+        "ds_by_town": tables.breakdown_table(frame, "town"),
+        "ds_by_weather": tables.breakdown_table(frame, "weather"),
+        "statistics": tables.statistics_table(analysis),
+        "runs": _runs_table(results.runs),
+    }
+    shown = {
+        "scores": tables.format_scores_table(numeric["scores"]),
+        "infractions": tables.format_infractions_table(numeric["infractions"]),
+        "ds_by_town": tables.format_breakdown_table(numeric["ds_by_town"], "town"),
+        "ds_by_weather": tables.format_breakdown_table(numeric["ds_by_weather"], "weather"),
+        "statistics": numeric["statistics"],
+        "runs": numeric["runs"],
+    }
+    captions = {
+        "scores": f"Driving score, route completion, infraction penalty. {tables.SPREAD_NOTE}",
+        "infractions": tables.PER_KM_NOTE,
+        "ds_by_town": f"DS per town. {tables.SPREAD_NOTE}",
+        "ds_by_weather": f"DS per weather. {tables.SPREAD_NOTE}",
+        "statistics": f"Statistics of {display_name(a)} vs {display_name(b)}.",
+        "runs": "Results folders.",
+    }
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    for name in numeric:
+        _write_table(out, name, numeric[name], shown[name], captions[name])
+
+    fig_dir = out / FIGURES_DIR
+    figures = {
+        "scores": plots.plot_scores(analysis, fig_dir / "scores.png"),
+        "ds_by_town": plots.plot_breakdown(numeric["ds_by_town"], "town", fig_dir / "ds_by_town.png"),
+        "ds_by_weather": plots.plot_breakdown(
+            numeric["ds_by_weather"], "weather", fig_dir / "ds_by_weather.png"
+        ),
+    }
+    if analysis.comparison.available:
+        figures["paired_difference"] = plots.plot_paired_difference(
+            analysis, fig_dir / "paired_difference.png"
+        )
+    rel = {name: p.relative_to(out).as_posix() for name, p in figures.items()}
+
+    payload = {
+        "format": REPORT_FORMAT,
+        "inputs": [r.to_dict() for r in results.runs],
+        "analysis": analysis.to_dict(),
+        "tables": {name: _records(t) for name, t in numeric.items() if name not in ("statistics", "runs")},
+        "figures": rel,
+    }
+    (out / STATS_FILE).write_text(json.dumps(_clean(payload), indent=2, allow_nan=False) + "\n")
+    report = out / REPORT_FILE
+    report.write_text(_render(results.runs, analysis, shown, rel, len(folders)))
+    log.info("report written to %s", report)
+    return report

@@ -1,0 +1,583 @@
+"""Interpretability metrics of the DTCP paper (§4 "Interpretability", Tables 3 and 4, supplementary concept
+table): EigenCam saliency, Shared Interest (IoU, GTC, SC) against ground-truth masks, concept IoU, and the
+saliency–steering Pearson correlation compared between agents with Fisher's z.
+
+Pure functions over numpy arrays and a tidy per-frame table; imports neither torch nor gymnasium. The driver
+that collects the frames is :mod:`dtcp_bench.evaluate.interpret_run`. Every choice the paper leaves open is
+written down in :data:`DEFINITIONS` (copied into ``interpret.json``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass
+from typing import Any, Literal, NamedTuple
+
+import numpy as np
+import pandas as pd
+from scipy import stats as sps
+
+from dtcp_bench.errors import ConfigError
+from dtcp_bench.types import SemanticClass
+
+# ------------------------------------------------------------------------------------------------------------
+# Configuration and definitions
+# ------------------------------------------------------------------------------------------------------------
+
+# Infraction-related categories of Table 3 and the semantic classes whose pixels form each one
+CATEGORY_CLASSES: dict[str, tuple[SemanticClass, ...]] = {
+    "pedestrians": (SemanticClass.PEDESTRIAN,),
+    "cyclists": (SemanticClass.CYCLIST,),
+    "vehicles": (SemanticClass.VEHICLE,),
+    "traffic_lights": (SemanticClass.LIGHT_RED, SemanticClass.LIGHT_YELLOW, SemanticClass.LIGHT_GREEN),
+}
+OVERALL = "overall"  # the union of the categories' masks in a frame
+CATEGORIES: tuple[str, ...] = (*CATEGORY_CLASSES, OVERALL)
+# Driving concepts of the supplementary table: exact semantic pixels (a concept has no instances to box)
+CONCEPT_CLASSES: dict[str, SemanticClass] = {
+    "road": SemanticClass.ROAD,
+    "roadline": SemanticClass.ROADLINE,
+    "sidewalk": SemanticClass.SIDEWALK,
+}
+METRICS = ("iou", "gtc", "sc")
+METRIC_LABELS = {"iou": "IoU", "gtc": "GTC", "sc": "SC"}
+STATISTICS = ("lateral_centroid", "left_right_balance", "mass")
+SIGNALS = ("steer_ctrl", "steer_traj")
+MIN_PAIRS = 4  # Fisher's z needs n - 3 > 0; fewer pairs give no correlation at all
+
+MaskMode = Literal["box", "pixels"]
+Statistic = Literal["lateral_centroid", "left_right_balance", "mass"]
+
+
+@dataclass(frozen=True)
+class InterpretConfig:
+    """How saliency maps become masks and statistics (every field is written into ``interpret.json``)."""
+
+    # [-] a pixel is salient when its upsampled EigenCam value is >= threshold x the map's own maximum (and
+    # > 0): 0.5 keeps the half-maximum region. 0 keeps every positive pixel; 1 only the peak.
+    threshold: float = 0.5
+    # EigenCam on the raw activations (False: the EigenCAM paper), or after subtracting each channel's
+    # spatial mean (True: pytorch-grad-cam's get_2d_projection)
+    centre: bool = False
+    # ground truth of the object categories: "box" = each instance's axis-aligned bounding box in the image
+    # (the paper's masks), "pixels" = the renderer's exact pixels
+    gt_mask: MaskMode = "box"
+    # the per-frame saliency scalar of Table 4 shown first (all of STATISTICS are computed and stored)
+    statistic: Statistic = "lateral_centroid"
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.threshold, (int, float)) and 0.0 <= float(self.threshold) <= 1.0):
+            raise ConfigError(None, "threshold", "a fraction of the map's maximum in [0, 1]", self.threshold)
+        if self.gt_mask not in ("box", "pixels"):
+            raise ConfigError(None, "gt_mask", "'box' or 'pixels'", self.gt_mask)
+        if self.statistic not in STATISTICS:
+            raise ConfigError(None, "statistic", f"one of {list(STATISTICS)}", self.statistic)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+DEFINITIONS: dict[str, str] = {
+    "eigencam": (
+        "Layer-4 feature map (C, h, w) as an (h*w, C) matrix X, by default NOT mean-centred (the EigenCAM "
+        "paper, Muhammad & Yeasin 2020: the class-relevant direction is the first principal component of the "
+        "raw activations; pytorch-grad-cam centres each channel, selectable with centre=true). Projection "
+        "p = X v1 on the first right singular vector v1. Sign: v1 is oriented so that p has a positive inner "
+        "product with the channel-mean map X 1/C (equivalently sum(v1) > 0, since <Xv1, X1> = s1^2 <v1, 1>); "
+        "ties go to the largest-magnitude loading being positive. Then ReLU and division by the maximum (an "
+        "all-zero map stays zero). For non-negative (post-ReLU) maps v1 >= 0, so p >= 0 and the ReLU is "
+        "a no-op: the map follows where the dominant channel pattern is active."
+    ),
+    "upsample": (
+        "Bilinear to the image size with half-pixel centres and clamped edges (cv2.resize INTER_LINEAR, "
+        "torch interpolate align_corners=False, as pytorch-grad-cam resizes its maps)."
+    ),
+    "saliency_mask": (
+        "S = {pixels: cam_up > 0 and cam_up >= threshold * max(cam_up)}; threshold is a fraction of the "
+        "map's own maximum."
+    ),
+    "ground_truth": (
+        "From the renderer's exact semantic and instance maps. pedestrians = PEDESTRIAN, cyclists = CYCLIST, "
+        "vehicles = VEHICLE (not the ego, not static obstacles), traffic_lights = LIGHT_RED|YELLOW|GREEN "
+        "(signal head and the stop line painted in its colour). gt_mask=box: each (instance, class) pixel "
+        "set is replaced by its filled axis-aligned bounding box in the image, as the paper's masks are "
+        "made from bounding boxes; gt_mask=pixels: the exact pixels. overall = the union of the four "
+        "categories' masks. Concepts road, roadline, sidewalk are the exact semantic pixels of ROAD, "
+        "ROADLINE, SIDEWALK (crosswalks and stop markings are their own classes)."
+    ),
+    "shared_interest": (
+        "Boggust et al. 2022: IoU = |S∩G|/|S∪G|, GTC = |S∩G|/|G|, SC = |S∩G|/|S|. A frame whose G is empty "
+        "for a category is skipped for that category (all three undefined); a frame with non-empty G and an "
+        "empty S has IoU = GTC = 0 and an undefined SC, skipped for SC only. Aggregates are means over the "
+        "frames that define the metric (n_frames, n_sc); per category, overall and per town."
+    ),
+    "concept_iou": "IoU of S with each concept's pixels; frames without the concept skipped; mean of frames.",
+    "lateral_centroid": (
+        "Table 4's 'saliency mass' as a signed scalar: the horizontal centre of mass of the upsampled "
+        "EigenCam, sum(cam * x) / sum(cam), with x the pixel column's offset from the image centre divided "
+        "by half the width (-1 = left edge, +1 = right edge). The camera is ego-centred and heading-up, so "
+        "x > 0 is to the ego's right, the direction of positive steer. Undefined for an all-zero map. The "
+        "paper says only 'saliency mass'/'saliency magnitude'; a signed lateral statistic is what can "
+        "correlate with a signed steer."
+    ),
+    "left_right_balance": (
+        "(R - L) / (R + L), R and L the EigenCam mass right and left of the centre column (the centre column "
+        "of an odd width counts for neither). Undefined for an all-zero map."
+    ),
+    "mass": "Mean of the upsampled EigenCam over the image (unsigned 'saliency magnitude').",
+    "correlation": (
+        "Pearson r (scipy.stats.pearsonr) between a saliency statistic and the agent's own steer over the "
+        "sampled frames with both finite: steer_ctrl = the control branch's decoded steer, steer_traj = the "
+        "trajectory branch's PID steer. Undefined (NaN, with a reason) with fewer than 4 pairs or a constant "
+        "series."
+    ),
+    "fisher_z": (
+        "Each agent against the first (the baseline): z = (atanh r_agent - atanh r_baseline) / "
+        "sqrt(1/(n_agent-3) + 1/(n_baseline-3)), two-sided p = 2 * (1 - Phi(|z|)); R2 = r_agent^2 / "
+        "r_baseline^2 (the paper's relative explained variance). The test assumes independent samples: "
+        "here both agents are scored on the same frames and consecutive frames of a route are correlated, "
+        "so p is optimistic; it is the paper's statistic, reported as such."
+    ),
+}
+
+
+# ------------------------------------------------------------------------------------------------------------
+# EigenCam
+# ------------------------------------------------------------------------------------------------------------
+
+SIGN_TIE_TOLERANCE = 1e-12  # |sum(v1)| below this x sum(|v1|) is a tie of the sign rule
+
+
+def eigencam(feature_map: np.ndarray, centre: bool = False) -> np.ndarray:
+    """EigenCam of a (C, h, w) feature map as an (h, w) map in [0, 1] (see ``DEFINITIONS["eigencam"]``)."""
+    f = np.asarray(feature_map, dtype=np.float64)
+    if f.ndim != 3:
+        raise ValueError(f"feature map must be (C, h, w); got shape {f.shape}")
+    if not np.all(np.isfinite(f)):
+        raise ValueError("feature map has non-finite values")
+    c, h, w = f.shape
+    x = f.reshape(c, h * w).T  # (positions, channels)
+    if centre:
+        x = x - x.mean(axis=0, keepdims=True)
+    if not np.any(x):
+        return np.zeros((h, w))
+    _, _, vt = np.linalg.svd(x, full_matrices=False)
+    v = vt[0]
+    total = float(v.sum())
+    if abs(total) > SIGN_TIE_TOLERANCE * float(np.abs(v).sum()):
+        flip = total < 0
+    else:
+        flip = bool(v[int(np.argmax(np.abs(v)))] < 0)
+    if flip:
+        v = -v
+    cam = np.maximum(x @ v, 0.0).reshape(h, w)
+    peak = float(cam.max())
+    return cam / peak if peak > 0 else cam
+
+
+def _linear_weights(n_in: int, n_out: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Source indices (i0, i1) and weights of i1 for half-pixel-centre linear resampling."""
+    src = (np.arange(n_out, dtype=np.float64) + 0.5) * (n_in / n_out) - 0.5
+    src = np.clip(src, 0.0, n_in - 1)
+    i0 = np.floor(src).astype(np.intp)
+    i1 = np.minimum(i0 + 1, n_in - 1)
+    return i0, i1, src - i0
+
+
+def upsample(cam: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Bilinear resize of an (h, w) map to ``size`` = (H, W), half-pixel centres, edges clamped.
+
+    Written as ``a + t * (b - a)`` so a constant map stays exactly constant.
+    """
+    a = np.asarray(cam, dtype=np.float64)
+    if a.ndim != 2:
+        raise ValueError(f"map must be (h, w); got shape {a.shape}")
+    height, width = (int(s) for s in size)
+    if height < 1 or width < 1:
+        raise ValueError(f"size must be positive; got {size}")
+    r0, r1, tr = _linear_weights(a.shape[0], height)
+    rows = a[r0] + tr[:, None] * (a[r1] - a[r0])  # (H, w)
+    c0, c1, tc = _linear_weights(a.shape[1], width)
+    return rows[:, c0] + tc[None, :] * (rows[:, c1] - rows[:, c0])
+
+
+def saliency_mask(cam_up: np.ndarray, threshold: float) -> np.ndarray:
+    """Binary saliency set S: pixels > 0 and >= ``threshold`` x the map's maximum (empty for a zero map)."""
+    m = np.asarray(cam_up, dtype=np.float64)
+    peak = float(m.max()) if m.size else 0.0
+    if peak <= 0:
+        return np.zeros(m.shape, dtype=bool)
+    return (m > 0) & (m >= float(threshold) * peak)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Ground truth
+# ------------------------------------------------------------------------------------------------------------
+
+
+def boxes_of(pixels: np.ndarray, instance: np.ndarray) -> np.ndarray:
+    """Each instance's pixels in ``pixels`` replaced by its filled axis-aligned bounding box."""
+    out = np.zeros(pixels.shape, dtype=bool)
+    ids = instance[pixels]
+    for k in np.unique(ids):
+        rows, cols = np.nonzero(pixels & (instance == k))
+        out[rows.min() : rows.max() + 1, cols.min() : cols.max() + 1] = True
+    return out
+
+
+def category_masks(
+    semantic: np.ndarray, instance: np.ndarray, mode: MaskMode = "box"
+) -> dict[str, np.ndarray]:
+    """Ground-truth masks of the Table 3 categories and their union ``overall``."""
+    semantic = np.asarray(semantic)
+    instance = np.asarray(instance)
+    if semantic.shape != instance.shape or semantic.ndim != 2:
+        raise ValueError(f"semantic {semantic.shape} and instance {instance.shape} must be the same (H, W)")
+    masks: dict[str, np.ndarray] = {}
+    for name, classes in CATEGORY_CLASSES.items():
+        mask = np.zeros(semantic.shape, dtype=bool)
+        for cls in classes:  # boxes per (instance, class): one light's line and head share an instance id
+            pixels = semantic == int(cls)
+            if pixels.any():
+                mask |= boxes_of(pixels, instance) if mode == "box" else pixels
+        masks[name] = mask
+    masks[OVERALL] = np.logical_or.reduce([masks[name] for name in CATEGORY_CLASSES])
+    return masks
+
+
+def concept_masks(semantic: np.ndarray) -> dict[str, np.ndarray]:
+    """Exact pixel masks of the driving concepts (road, roadline, sidewalk)."""
+    semantic = np.asarray(semantic)
+    return {name: semantic == int(cls) for name, cls in CONCEPT_CLASSES.items()}
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Shared Interest
+# ------------------------------------------------------------------------------------------------------------
+
+
+class SharedInterest(NamedTuple):
+    iou: float  # |S∩G| / |S∪G|
+    gtc: float  # |S∩G| / |G|   (ground-truth coverage)
+    sc: float  # |S∩G| / |S|   (saliency coverage)
+
+
+def shared_interest(saliency: np.ndarray, truth: np.ndarray) -> SharedInterest:
+    """IoU, GTC, SC of one frame; all NaN when G is empty (the frame is skipped), SC NaN when S is empty."""
+    s = np.asarray(saliency, dtype=bool)
+    g = np.asarray(truth, dtype=bool)
+    if s.shape != g.shape:
+        raise ValueError(f"saliency {s.shape} and ground truth {g.shape} differ in shape")
+    n_g = int(g.sum())
+    if n_g == 0:
+        return SharedInterest(math.nan, math.nan, math.nan)
+    n_s = int(s.sum())
+    inter = int((s & g).sum())
+    union = n_s + n_g - inter
+    return SharedInterest(inter / union, inter / n_g, inter / n_s if n_s else math.nan)
+
+
+def iou(saliency: np.ndarray, truth: np.ndarray) -> float:
+    """|S∩G| / |S∪G|; NaN when G is empty (the frame is skipped)."""
+    return shared_interest(saliency, truth).iou
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Saliency statistics
+# ------------------------------------------------------------------------------------------------------------
+
+
+def _column_offsets(width: int) -> np.ndarray:
+    """Each pixel column's centre, relative to the image centre, in half-widths (-1 .. 1)."""
+    return (np.arange(width, dtype=np.float64) + 0.5 - width / 2.0) / (width / 2.0)
+
+
+def lateral_centroid(cam_up: np.ndarray) -> float:
+    """Signed horizontal centre of saliency mass in half-widths (> 0: right of centre); NaN for a zero map."""
+    m = np.asarray(cam_up, dtype=np.float64)
+    cols = m.sum(axis=0)
+    total = float(cols.sum())
+    if total <= 0:
+        return math.nan
+    return float((cols * _column_offsets(m.shape[1])).sum() / total)
+
+
+def left_right_balance(cam_up: np.ndarray) -> float:
+    """(R - L) / (R + L) of the saliency mass either side of the centre column; NaN without mass."""
+    m = np.asarray(cam_up, dtype=np.float64)
+    cols = m.sum(axis=0)
+    width = m.shape[1]
+    left = float(cols[: width // 2].sum())
+    right = float(cols[(width + 1) // 2 :].sum())
+    if left + right <= 0:
+        return math.nan
+    return (right - left) / (right + left)
+
+
+def saliency_statistics(cam_up: np.ndarray) -> dict[str, float]:
+    """Every per-frame saliency scalar of :data:`STATISTICS`."""
+    m = np.asarray(cam_up, dtype=np.float64)
+    return {
+        "lateral_centroid": lateral_centroid(m),
+        "left_right_balance": left_right_balance(m),
+        "mass": float(m.mean()) if m.size else math.nan,
+    }
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Correlation and Fisher's z
+# ------------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Correlation:
+    r: float  # Pearson's r, NaN when undefined
+    p: float  # two-sided p-value of r = 0
+    n: int  # finite pairs used
+    reason: str = ""  # why r is NaN ("" when defined)
+
+
+@dataclass(frozen=True)
+class FisherZ:
+    z: float  # (atanh r1 - atanh r2) / sqrt(1/(n1-3) + 1/(n2-3))
+    p: float  # two-sided
+    reason: str = ""
+
+
+def pearson(x: Sequence[float] | np.ndarray, y: Sequence[float] | np.ndarray) -> Correlation:
+    """Pearson r over the pairs where both are finite; NaN with a reason for n < 4 or a constant series."""
+    a = np.asarray(x, dtype=np.float64).reshape(-1)
+    b = np.asarray(y, dtype=np.float64).reshape(-1)
+    if a.shape != b.shape:
+        raise ValueError(f"x ({a.size}) and y ({b.size}) differ in length")
+    keep = np.isfinite(a) & np.isfinite(b)
+    a, b = a[keep], b[keep]
+    n = int(a.size)
+    if n < MIN_PAIRS:
+        return Correlation(math.nan, math.nan, n, f"fewer than {MIN_PAIRS} finite pairs (n={n})")
+    for name, v in (("x", a), ("y", b)):
+        if np.all(v == v[0]):
+            return Correlation(math.nan, math.nan, n, f"{name} is constant")
+    res = sps.pearsonr(a, b)
+    return Correlation(float(res.statistic), float(res.pvalue), n)
+
+
+def fisher_z(r1: float, n1: int, r2: float, n2: int) -> FisherZ:
+    """Fisher's z test of r1 = r2 for two independent samples (NaN with a reason when undefined)."""
+    for name, r, n in (("r1", r1, n1), ("r2", r2, n2)):
+        if not math.isfinite(r):
+            return FisherZ(math.nan, math.nan, f"{name} is undefined")
+        if abs(r) >= 1.0:
+            return FisherZ(math.nan, math.nan, f"|{name}| = 1 (atanh is infinite)")
+        if n < MIN_PAIRS:
+            return FisherZ(math.nan, math.nan, f"n for {name} is {n} < {MIN_PAIRS}")
+    z = (math.atanh(r1) - math.atanh(r2)) / math.sqrt(1.0 / (n1 - 3) + 1.0 / (n2 - 3))
+    return FisherZ(z, float(2.0 * sps.norm.sf(abs(z))))
+
+
+# ------------------------------------------------------------------------------------------------------------
+# One frame, many frames
+# ------------------------------------------------------------------------------------------------------------
+
+
+def frame_metrics(
+    cam_up: np.ndarray,
+    semantic: np.ndarray,
+    instance: np.ndarray,
+    config: InterpretConfig,
+    truth: Mapping[str, np.ndarray] | None = None,
+) -> dict[str, float]:
+    """Every metric of one agent on one frame as flat columns: ``{category}_{metric}``,
+    ``concept_{name}_iou``, the statistics and ``salient_fraction``. ``truth``: precomputed
+    :func:`category_masks` (shared by the agents of a frame)."""
+    s = saliency_mask(cam_up, config.threshold)
+    masks = truth if truth is not None else category_masks(semantic, instance, config.gt_mask)
+    row: dict[str, float] = {}
+    for name in CATEGORIES:
+        si = shared_interest(s, masks[name])
+        for metric, value in zip(METRICS, si, strict=True):
+            row[f"{name}_{metric}"] = value
+    for name, mask in concept_masks(semantic).items():
+        row[f"concept_{name}_iou"] = iou(s, mask)
+    row.update(saliency_statistics(cam_up))
+    row["salient_fraction"] = float(s.mean())
+    return row
+
+
+def _metric_block(rows: pd.DataFrame) -> dict[str, dict[str, Any]]:
+    out: dict[str, dict[str, Any]] = {}
+    for name in CATEGORIES:
+        cell: dict[str, Any] = {m: _mean(rows[f"{name}_{m}"]) for m in METRICS}
+        cell["n_frames"] = int(rows[f"{name}_iou"].notna().sum())
+        cell["n_sc"] = int(rows[f"{name}_sc"].notna().sum())
+        out[name] = cell
+    return out
+
+
+def _concept_block(rows: pd.DataFrame) -> dict[str, dict[str, Any]]:
+    return {
+        name: {
+            "iou": _mean(rows[f"concept_{name}_iou"]),
+            "n_frames": int(rows[f"concept_{name}_iou"].notna().sum()),
+        }
+        for name in CONCEPT_CLASSES
+    }
+
+
+def _mean(values: pd.Series) -> float:
+    v = values.dropna()
+    return float(v.mean()) if len(v) else math.nan
+
+
+def summarise(frames: pd.DataFrame, agents: Sequence[str]) -> dict[str, Any]:
+    """Aggregate a tidy table (one row per frame x agent: ``agent``, ``town``, ``steer_ctrl``, ``steer_traj``
+    and the :func:`frame_metrics` columns) into Table 3, the concept table and Table 4 (as nested dicts).
+
+    ``agents[0]`` is the baseline of the Fisher z comparisons.
+    """
+    missing = [a for a in agents if a not in set(frames["agent"])] if len(frames) else list(agents)
+    shared: dict[str, Any] = {}
+    concepts: dict[str, Any] = {}
+    correlation: dict[str, Any] = {}
+    for agent in agents:
+        rows = frames[frames["agent"] == agent] if len(frames) else frames
+        by_town = {str(t): g for t, g in rows.groupby("town", sort=True)} if len(rows) else {}
+        shared[agent] = {
+            "all": _metric_block(rows) if len(rows) else {},
+            "by_town": {t: _metric_block(g) for t, g in by_town.items()},
+        }
+        concepts[agent] = {
+            "all": _concept_block(rows) if len(rows) else {},
+            "by_town": {t: _concept_block(g) for t, g in by_town.items()},
+        }
+        correlation[agent] = {
+            stat: {
+                signal: asdict(
+                    pearson(rows[stat], rows[signal]) if len(rows) else pearson([], [])  # NaN with a reason
+                )
+                for signal in SIGNALS
+            }
+            for stat in STATISTICS
+        }
+    comparisons: list[dict[str, Any]] = []
+    base = agents[0] if agents else ""
+    for agent in agents[1:]:
+        for stat in STATISTICS:
+            for signal in SIGNALS:
+                cb, ca = correlation[base][stat][signal], correlation[agent][stat][signal]
+                fz = fisher_z(ca["r"], ca["n"], cb["r"], cb["n"])
+                r2 = ca["r"] ** 2 / cb["r"] ** 2 if math.isfinite(cb["r"]) and cb["r"] != 0 else math.nan
+                comparisons.append(
+                    {
+                        "baseline": base,
+                        "agent": agent,
+                        "statistic": stat,
+                        "signal": signal,
+                        "r_baseline": cb["r"],
+                        "r_agent": ca["r"],
+                        "n_baseline": cb["n"],
+                        "n_agent": ca["n"],
+                        "r2_ratio": r2,
+                        "z": fz.z,
+                        "p": fz.p,
+                        "reason": fz.reason,
+                    }
+                )
+    return {
+        "shared_interest": shared,
+        "concepts": concepts,
+        "correlation": correlation,
+        "comparisons": comparisons,
+        "agents_without_frames": missing,
+    }
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Tables
+# ------------------------------------------------------------------------------------------------------------
+
+ALL_TOWNS = "all"  # the row label of the pooled frames
+
+
+def _rows_by_town(block: Mapping[str, Any]) -> list[tuple[str, Mapping[str, Any]]]:
+    rows = [(t, b) for t, b in sorted(block["by_town"].items())]
+    return [*rows, (ALL_TOWNS, block["all"])] if block["all"] else rows
+
+
+def table_shared_interest(summary: Mapping[str, Any]) -> pd.DataFrame:
+    """Table 3: one row per (town, agent), IoU/GTC/SC per category and overall, and the frames counted."""
+    records: list[dict[str, Any]] = []
+    for agent, block in summary["shared_interest"].items():
+        for town, cells in _rows_by_town(block):
+            row: dict[str, Any] = {"town": town, "agent": agent}
+            for name in CATEGORIES:
+                for m in METRICS:
+                    row[f"{name} {METRIC_LABELS[m]}"] = cells[name][m]
+                row[f"{name} n"] = cells[name]["n_frames"]
+            records.append(row)
+    return _sorted_by_town(pd.DataFrame.from_records(records))
+
+
+def table_concepts(summary: Mapping[str, Any]) -> pd.DataFrame:
+    """The supplementary concept table: IoU with road, roadline, sidewalk per (town, agent)."""
+    records: list[dict[str, Any]] = []
+    for agent, block in summary["concepts"].items():
+        for town, cells in _rows_by_town(block):
+            row: dict[str, Any] = {"town": town, "agent": agent}
+            for name in CONCEPT_CLASSES:
+                row[f"{name} IoU"] = cells[name]["iou"]
+                row[f"{name} n"] = cells[name]["n_frames"]
+            records.append(row)
+    return _sorted_by_town(pd.DataFrame.from_records(records))
+
+
+def _sorted_by_town(df: pd.DataFrame) -> pd.DataFrame:
+    if df.empty:
+        return df
+    order = {t: (t == ALL_TOWNS, t) for t in df["town"]}
+    df = df.assign(_key=df["town"].map(order)).sort_values("_key", kind="stable").drop(columns="_key")
+    return df.reset_index(drop=True)
+
+
+def table_correlation(summary: Mapping[str, Any], statistic: str | None = None) -> pd.DataFrame:
+    """Table 4: per (statistic, signal) each agent's r and n, then each agent against the baseline (R2, z, p).
+
+    ``statistic`` first (the configured one); the others follow.
+    """
+    stats = list(STATISTICS)
+    if statistic is not None:
+        stats = [statistic, *(s for s in stats if s != statistic)]
+    comps = {(c["agent"], c["statistic"], c["signal"]): c for c in summary["comparisons"]}
+    records: list[dict[str, Any]] = []
+    for stat in stats:
+        for signal in SIGNALS:
+            row: dict[str, Any] = {"statistic": stat, "signal": signal}
+            for agent, block in summary["correlation"].items():
+                row[f"r {agent}"] = block[stat][signal]["r"]
+                row[f"n {agent}"] = block[stat][signal]["n"]
+            for (agent, s, sig), c in comps.items():
+                if s == stat and sig == signal:
+                    pair = f"{agent} vs {c['baseline']}"
+                    row[f"R2 {pair}"] = c["r2_ratio"]
+                    row[f"z {pair}"] = c["z"]
+                    row[f"p {pair}"] = c["p"]
+            records.append(row)
+    return pd.DataFrame.from_records(records)
+
+
+def to_markdown(df: pd.DataFrame, digits: int = 3) -> str:
+    """A GitHub markdown table; floats to ``digits`` places, NaN as 'NaN'; "(no rows)" when empty."""
+
+    def cell(v: Any) -> str:
+        if isinstance(v, (float, np.floating)):
+            return "NaN" if not math.isfinite(float(v)) else f"{float(v):.{digits}f}"
+        return str(v)
+
+    if df.empty:
+        return "(no rows)"
+    cols = [str(c) for c in df.columns]
+    lines = ["| " + " | ".join(cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
+    for row in df.itertuples(index=False):
+        lines.append("| " + " | ".join(cell(v) for v in row) + " |")
+    return "\n".join(lines)
