@@ -1,0 +1,365 @@
+"""The interpretability study (paper Tables 3 and 4, the EigenCam figure): drive routes, score every agent's
+EigenCam on the same frames against the renderer's exact masks, write JSON, tables and a figure.
+
+One driver moves the ego; every agent ``act``s on every observation (their PID and fusion states evolve as
+when they drive) and its ``debug`` feature map is scored on every ``stride``-th frame. By default the driver
+is the privileged rule-based expert (``agents/rule_based.toml``): neither student's mistakes shape the frames
+both are scored on, and the frames follow the expert's state distribution both students were trained on.
+``driver="first"`` lets the first agent drive instead (its own closed loop; the others ride along).
+
+Agents are loaded only through their spec's entry point; the metrics are :mod:`dtcp_bench.report.interpret`.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from dtcp_bench.errors import ConfigError, DtcpBenchError, did_you_mean
+from dtcp_bench.evaluate.agent_spec import AgentSpec, load_agent
+from dtcp_bench.evaluate.results import canonical_hash, episode_seed, package_versions, write_json
+from dtcp_bench.evaluate.runner import check_action
+from dtcp_bench.report import interpret as metrics
+from dtcp_bench.report.interpret import InterpretConfig
+from dtcp_bench.types import Agent
+
+log = logging.getLogger(__name__)
+
+INTERPRET_FORMAT = "dtcp-bench-interpret/1"
+INTERPRET_FILE = "interpret.json"
+FRAMES_FILE = "interpret_frames.csv"
+TABLES_MD = "interpret_tables.md"
+TABLE_FILES = {
+    "shared_interest": "table3_shared_interest.csv",
+    "concepts": "table_concepts.csv",
+    "correlation": "table4_correlation.csv",
+}
+FIGURE_FILE = "eigencam.png"
+DRIVERS = ("rule_based", "first")
+RULE_BASED_SPEC = Path("agents") / "rule_based.toml"
+REPO_ROOT = Path(__file__).resolve().parents[2]
+DEBUG_KEYS = ("feature_map", "steer_ctrl", "steer_traj")
+OVERLAY_ALPHA = 0.5  # [-] heatmap opacity over the camera image in the figure
+FIGURE_CELL = 2.4  # [in] side of one image in the figure
+
+
+class InterpretError(DtcpBenchError):
+    """The interpretability run cannot go on as asked (an agent without a feature map, stale frames, ...)."""
+
+
+@dataclass
+class _Loaded:
+    spec: AgentSpec
+    agent: Agent
+
+
+@dataclass
+class _FigureFrame:
+    label: str
+    image: np.ndarray  # (H, W, 3) uint8
+    truth: np.ndarray  # (H, W) bool, the overall ground-truth mask
+    cams: dict[str, np.ndarray]  # agent -> (h, w) EigenCam
+    steers: dict[str, tuple[float, float]]  # agent -> (steer_ctrl, steer_traj)
+
+
+def resolve_driver(driver: str) -> Path | None:
+    """None for "first"; the rule-based spec (./agents, else the repository's) or any spec path."""
+    if driver == "first":
+        return None
+    if driver == "rule_based":
+        for base in (Path.cwd(), REPO_ROOT):
+            if (base / RULE_BASED_SPEC).is_file():
+                return base / RULE_BASED_SPEC
+        raise ConfigError(None, "driver", f"{RULE_BASED_SPEC} in . or {REPO_ROOT}", "no such file")
+    path = Path(driver)
+    if path.suffix == ".toml":
+        return path
+    expected = f"one of {list(DRIVERS)} or an agent spec (.toml)"
+    raise ConfigError(None, "driver", expected, driver, did_you_mean(driver, DRIVERS))
+
+
+def _agent_obs(obs: dict[str, Any], spec: AgentSpec, unwrapped: Any) -> dict[str, Any]:
+    agent_obs = dict(obs)
+    if spec.privileged:
+        agent_obs["privileged"] = unwrapped.privileged(bev=spec.bev)
+    return agent_obs
+
+
+def _debug(loaded: _Loaded) -> dict[str, Any]:
+    debug = getattr(loaded.agent, "debug", None)
+    missing = [k for k in DEBUG_KEYS if not isinstance(debug, dict) or k not in debug]
+    if missing or not isinstance(debug, dict):
+        raise ConfigError(
+            loaded.spec.path,
+            "entry_point",
+            f"an agent whose debug dict has {list(DEBUG_KEYS)} after act (TCPAgent)",
+            f"{type(loaded.agent).__name__} without {missing}",
+        )
+    return debug
+
+
+def interpret(
+    agent_specs: Sequence[str | Path],
+    suite: str | Path,
+    out_dir: str | Path,
+    seeds: Sequence[int] = (0,),
+    max_routes: int | None = None,
+    max_steps: int = 300,
+    stride: int = 10,
+    config: InterpretConfig | None = None,
+    *,
+    driver: str = "rule_based",
+    env_config: dict[str, Any] | None = None,
+    figure_frames: int = 6,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Score every agent's EigenCam on the same frames; returns what ``out_dir/interpret.json`` holds.
+
+    ``driver``: "rule_based" (default), "first" (the first agent drives) or an agent spec path.
+    ``env_config`` overrides the RouteDrive config (e.g. ``{"camera": {"width": 64, "height": 64}}`` for
+    students trained on 64 x 64 images). Files: interpret.json (every number, per-frame rows included),
+    interpret_frames.csv, interpret_tables.md, the table CSVs and eigencam.png.
+    """
+    from dtcp_bench.world.env import RouteDriveEnv, resolve_config
+    from dtcp_bench.world.suite import load_suite, suite_hash
+
+    config = config or InterpretConfig()
+    seeds = [int(s) for s in seeds]
+    if not agent_specs:
+        raise ConfigError(None, "agents", "at least one agent spec", list(agent_specs))
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        raise ConfigError(None, "seeds", "distinct non-negative integers", seeds)
+    for key, value in (("max_steps", max_steps), ("stride", stride)):
+        if int(value) < 1:
+            raise ConfigError(None, key, "an integer >= 1", value)
+    if max_routes is not None and max_routes < 1:
+        raise ConfigError(None, "max_routes", "an integer >= 1", max_routes)
+    if figure_frames < 0:
+        raise ConfigError(None, "figure_frames", "an integer >= 0", figure_frames)
+
+    driver_path = resolve_driver(driver)
+    loaded_suite = load_suite(suite)
+    routes = [(str(rid), req) for rid, req in loaded_suite.routes]
+    routes = routes[:max_routes] if max_routes is not None else routes
+    env_resolved = resolve_config(dict(env_config or {}))
+    if not env_resolved["render_camera"]:
+        raise ConfigError(None, "render_camera", "true (the agents see the camera)", False)
+
+    students = [_Loaded(*load_agent(p)) for p in agent_specs]
+    names = [s.spec.name for s in students]
+    if len(set(names)) != len(names):
+        raise ConfigError(None, "agents", "agent specs with distinct names", names)
+    driving = students[0] if driver_path is None else _Loaded(*load_agent(driver_path))
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rows: list[dict[str, Any]] = []
+    figure: list[_FigureFrame] = []
+    from tqdm import tqdm
+
+    env = RouteDriveEnv(config=dict(env_resolved))
+    bar = tqdm(
+        total=len(routes) * len(seeds) * max_steps, unit="step", desc="interpret", disable=not progress
+    )
+    try:
+        for index, (route_id, request) in enumerate(routes):
+            for seed in seeds:
+                frames = _drive_route(
+                    env, index, route_id, request, seed, students, driving, max_steps, stride, config, bar
+                )
+                for frame_rows, fig in frames:
+                    rows.extend(frame_rows)
+                    figure.append(fig)
+    finally:
+        bar.close()
+        env.close()
+
+    table = pd.DataFrame.from_records(rows)
+    summary = metrics.summarise(table, names)
+    tables = {
+        "shared_interest": metrics.table_shared_interest(summary),
+        "concepts": metrics.table_concepts(summary),
+        "correlation": metrics.table_correlation(summary, config.statistic),
+    }
+    result: dict[str, Any] = {
+        "format": INTERPRET_FORMAT,
+        "config": config.to_dict(),
+        "definitions": metrics.DEFINITIONS,
+        "agents": [s.spec.identity() for s in students],
+        "driver": {"mode": "first" if driver_path is None else driver, **driving.spec.identity()},
+        "suite": {
+            "name": loaded_suite.name,
+            "hash": suite_hash(loaded_suite),
+            "path": str(loaded_suite.path) if loaded_suite.path is not None else None,
+            "n_routes": len(routes),
+        },
+        "seeds": seeds,
+        "max_steps": max_steps,
+        "stride": stride,
+        "env_config": env_resolved,
+        "env_config_hash": canonical_hash(env_resolved),
+        "versions": package_versions(),
+        "n_frames": len(table) // max(len(names), 1),
+        **summary,
+        "frames": rows,
+    }
+    write_json(out / INTERPRET_FILE, result)
+    table.to_csv(out / FRAMES_FILE, index=False)
+    for key, df in tables.items():
+        df.to_csv(out / TABLE_FILES[key], index=False)
+    (out / TABLES_MD).write_text(render_tables(tables, config) + "\n")
+    _write_figure(out / FIGURE_FILE, _pick(figure, figure_frames), names, config)
+    return result
+
+
+def _drive_route(
+    env: Any,
+    index: int,
+    route_id: str,
+    request: Any,
+    seed: int,
+    students: list[_Loaded],
+    driving: _Loaded,
+    max_steps: int,
+    stride: int,
+    config: InterpretConfig,
+    bar: Any,
+) -> list[tuple[list[dict[str, Any]], _FigureFrame]]:
+    """Drive one route run; per sampled frame, one row per agent and the figure's material."""
+    es = episode_seed(index, seed)
+    obs, _ = env.reset(seed=es, options={"route": request})
+    unwrapped = env.unwrapped
+    separate_driver = all(driving is not s for s in students)
+    for loaded in [*students, driving] if separate_driver else students:
+        loaded.agent.reset(seed=es)
+    town = unwrapped.town.name if unwrapped.town is not None else ""
+    weather = unwrapped.weather.value
+    out: list[tuple[list[dict[str, Any]], _FigureFrame]] = []
+    steps = 0
+    while steps < max_steps:
+        actions = {s.spec.name: s.agent.act(_agent_obs(obs, s.spec, unwrapped)) for s in students}
+        if steps % stride == 0:
+            out.append(_score_frame(obs, unwrapped, students, config, route_id, seed, steps, town, weather))
+        if separate_driver:
+            action = driving.agent.act(_agent_obs(obs, driving.spec, unwrapped))
+        else:
+            action = actions[driving.spec.name]
+        problem = check_action(action)
+        if problem is not None:
+            raise InterpretError(f"driver {driving.spec.name!r} on route {route_id}: {problem}")
+        obs, _, terminated, truncated, _ = env.step(np.asarray(action, dtype=np.float64))
+        steps += 1
+        bar.update(1)
+        if terminated or truncated:
+            break
+    bar.total -= max_steps - steps  # a route that ended early counts only its steps
+    bar.refresh()
+    return out
+
+
+def _score_frame(
+    obs: dict[str, Any],
+    unwrapped: Any,
+    students: list[_Loaded],
+    config: InterpretConfig,
+    route_id: str,
+    seed: int,
+    step: int,
+    town: str,
+    weather: str,
+) -> tuple[list[dict[str, Any]], _FigureFrame]:
+    frame = unwrapped.camera_frame()
+    if not np.array_equal(frame.rgb, obs["image"]):
+        raise InterpretError(f"route {route_id} step {step}: the camera frame is not the observed image")
+    size = frame.semantic.shape
+    truth = metrics.category_masks(frame.semantic, frame.instance, config.gt_mask)
+    base = {"route_id": route_id, "seed": seed, "step": step, "town": town, "weather": weather}
+    rows: list[dict[str, Any]] = []
+    cams: dict[str, np.ndarray] = {}
+    steers: dict[str, tuple[float, float]] = {}
+    for loaded in students:
+        debug = _debug(loaded)
+        name = loaded.spec.name
+        cam = metrics.eigencam(np.asarray(debug["feature_map"]), centre=config.centre)
+        cam_up = metrics.upsample(cam, size)
+        steer = (float(debug["steer_ctrl"]), float(debug["steer_traj"]))
+        row = {**base, "agent": name, "steer_ctrl": steer[0], "steer_traj": steer[1]}
+        row.update(metrics.frame_metrics(cam_up, frame.semantic, frame.instance, config, truth))
+        rows.append(row)
+        cams[name] = cam.astype(np.float32)
+        steers[name] = steer
+    label = f"{route_id} s{seed} t{step} ({town}, {weather})"
+    return rows, _FigureFrame(label, np.asarray(frame.rgb).copy(), truth[metrics.OVERALL], cams, steers)
+
+
+def _pick(frames: list[_FigureFrame], k: int) -> list[_FigureFrame]:
+    """``k`` frames evenly spread over the run, from those with an infraction-related object when enough."""
+    with_objects = [f for f in frames if f.truth.any()]
+    pool = with_objects if len(with_objects) >= k else frames
+    if k <= 0 or not pool:
+        return []
+    idx = np.unique(np.linspace(0, len(pool) - 1, min(k, len(pool))).round().astype(int))
+    return [pool[i] for i in idx]
+
+
+def render_tables(tables: dict[str, pd.DataFrame], config: InterpretConfig) -> str:
+    """The markdown of Table 3, the concept table and Table 4."""
+    parts = [
+        f"## Table 3: Shared Interest (mean over frames; saliency >= {config.threshold} x max, "
+        f"ground truth: {config.gt_mask})",
+        "",
+        metrics.to_markdown(tables["shared_interest"]),
+        "",
+        "## Concept IoU (road, roadline, sidewalk)",
+        "",
+        metrics.to_markdown(tables["concepts"]),
+        "",
+        f"## Table 4: saliency-steering Pearson correlation (primary statistic: {config.statistic})",
+        "",
+        metrics.to_markdown(tables["correlation"]),
+    ]
+    return "\n".join(parts)
+
+
+def _write_figure(path: Path, frames: list[_FigureFrame], agents: list[str], config: InterpretConfig) -> None:
+    """Rows = frames; columns = the camera image (ground truth outlined), then each agent's EigenCam overlay
+    (its saliency mask outlined)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n_rows, n_cols = max(len(frames), 1), 1 + len(agents)
+    fig, axes = plt.subplots(
+        n_rows, n_cols, figsize=(FIGURE_CELL * n_cols, FIGURE_CELL * n_rows + 0.4), squeeze=False
+    )
+    for ax in axes.ravel():
+        ax.set_axis_off()
+    if not frames:
+        axes[0, 0].text(0.5, 0.5, "no frames sampled", ha="center", va="center")
+    for r, f in enumerate(frames):
+        ax = axes[r, 0]
+        ax.imshow(f.image)
+        if f.truth.any():
+            ax.contour(f.truth.astype(float), levels=[0.5], colors="cyan", linewidths=0.8)
+        ax.set_title(f.label, fontsize=6)
+        for c, name in enumerate(agents, start=1):
+            ax = axes[r, c]
+            cam_up = metrics.upsample(f.cams[name], f.image.shape[:2])
+            ax.imshow(f.image)
+            ax.imshow(cam_up, cmap="jet", alpha=OVERLAY_ALPHA, vmin=0.0, vmax=1.0)
+            mask = metrics.saliency_mask(cam_up, config.threshold)
+            if mask.any() and not mask.all():
+                ax.contour(mask.astype(float), levels=[0.5], colors="white", linewidths=0.6)
+            ctrl, traj = f.steers[name]
+            ax.set_title(f"{name}: steer ctrl {ctrl:+.2f} traj {traj:+.2f}", fontsize=6)
+    fig.suptitle("EigenCam (layer 4); cyan: ground truth, white: saliency mask", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -1,0 +1,355 @@
+"""Interpretability metrics with exact values (EigenCam against a numpy SVD reference, Shared Interest on
+hand-made masks, Pearson and Fisher's z by hand) and a smoke run of the driver with two tiny students."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy import stats as sps
+
+from dtcp_bench.errors import ConfigError
+from dtcp_bench.report import interpret as m
+from dtcp_bench.report.interpret import InterpretConfig
+from dtcp_bench.types import SemanticClass
+
+REPO = Path(__file__).resolve().parents[2]
+
+# ---------------------------------------------------------------------------------------------- EigenCam
+
+
+def _reference(feature_map: np.ndarray, centre: bool) -> np.ndarray:
+    """EigenCam as DEFINITIONS says, from numpy's SVD: the sign is the one whose projection correlates
+    positively with the channel-mean map (written independently of the implementation's sum(v1) rule)."""
+    c, h, w = feature_map.shape
+    x = feature_map.reshape(c, h * w).T.astype(np.float64)
+    if centre:
+        x = x - x.mean(axis=0)
+    _, _, vt = np.linalg.svd(x)
+    p = x @ vt[0]
+    if p @ x.mean(axis=1) < 0:
+        p = -p
+    p = np.maximum(p, 0)
+    return (p / p.max()).reshape(h, w)
+
+
+@pytest.mark.parametrize("centre", [False, True])
+def test_eigencam_matches_a_numpy_svd_reference(centre: bool) -> None:
+    rng = np.random.default_rng(0)
+    for f in (rng.normal(size=(16, 5, 7)), np.maximum(rng.normal(size=(32, 4, 4)), 0)):
+        cam = m.eigencam(f, centre=centre)
+        assert cam.shape == f.shape[1:] and cam.min() >= 0 and cam.max() == 1.0
+        np.testing.assert_allclose(cam, _reference(f, centre), atol=1e-12)
+
+
+def test_eigencam_of_a_rank_one_map_is_its_spatial_factor() -> None:
+    rng = np.random.default_rng(1)
+    u = rng.uniform(0.1, 2.0, 12)  # channel loadings
+    v = rng.uniform(0.0, 3.0, (4, 6))  # spatial pattern
+    cam = m.eigencam(u[:, None, None] * v[None])
+    np.testing.assert_allclose(cam, v / v.max(), atol=1e-12)
+    # loadings of mixed sign but positive sum: the map still follows v (the channel mean is mean(u) * v)
+    u2 = np.array([3.0, -1.0, 0.5])
+    np.testing.assert_allclose(m.eigencam(u2[:, None, None] * v[None]), v / v.max(), atol=1e-12)
+
+
+def test_eigencam_sign_is_anchored_to_the_data_not_to_the_svd() -> None:
+    rng = np.random.default_rng(2)
+    f = rng.normal(size=(8, 6, 6))
+    cam = m.eigencam(f)
+    assert np.array_equal(m.eigencam(3.0 * f), cam) or np.allclose(m.eigencam(3.0 * f), cam, atol=1e-12)
+    np.testing.assert_allclose(m.eigencam(f[::-1]), cam, atol=1e-12)  # channel order is irrelevant
+    # negating the map negates the projection (v1 is unchanged: sum(v1) > 0 still), so the saliency moves
+    # exactly to where it was not: disjoint supports that cover every position with a non-zero projection
+    neg = m.eigencam(-f)
+    assert not np.any((cam > 0) & (neg > 0))
+    assert np.all((cam > 0) | (neg > 0))
+    # a non-negative rank-one map negated has no positively activated position at all
+    v = rng.uniform(0.5, 1.0, (3, 3))
+    np.testing.assert_array_equal(m.eigencam(-(np.ones(4)[:, None, None] * v[None])), np.zeros((3, 3)))
+
+
+def test_eigencam_degenerate_maps() -> None:
+    np.testing.assert_array_equal(m.eigencam(np.zeros((4, 3, 3))), np.zeros((3, 3)))
+    np.testing.assert_array_equal(m.eigencam(np.full((4, 3, 3), 2.0)), np.ones((3, 3)))
+    np.testing.assert_array_equal(m.eigencam(np.full((4, 3, 3), 2.0), centre=True), np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="non-finite"):
+        m.eigencam(np.full((2, 2, 2), np.nan))
+    with pytest.raises(ValueError, match=r"\(C, h, w\)"):
+        m.eigencam(np.zeros((3, 3)))
+
+
+# ------------------------------------------------------------------------------------------- upsample, mask
+
+
+def test_upsample_is_exact_on_constants_and_uses_half_pixel_centres() -> None:
+    for value in (0.7, 1.0 / 3.0, 0.1):
+        up = m.upsample(np.full((4, 4), value), (64, 48))
+        assert up.shape == (64, 48) and np.all(up == value)
+    # [0, 1] to 4 columns: sources at -0.25 (clamped), 0.25, 0.75, 1.25 (clamped), as cv2.resize
+    np.testing.assert_array_equal(m.upsample(np.array([[0.0, 1.0]]), (1, 4)), [[0.0, 0.25, 0.75, 1.0]])
+    np.testing.assert_array_equal(m.upsample(np.array([[2.0], [4.0]]), (4, 1))[:, 0], [2.0, 2.5, 3.5, 4.0])
+    a = np.arange(12.0).reshape(3, 4)
+    np.testing.assert_array_equal(m.upsample(a, (3, 4)), a)  # same size: identity
+
+
+def test_saliency_mask_threshold_is_a_fraction_of_the_maximum() -> None:
+    cam = np.array([[0.0, 0.2, 0.4], [0.5, 0.8, 0.9]])
+    # 0.5 x 0.9 = 0.45; 0.6 x 0.9 = 0.54; the same fractions of a map scaled by 1/2
+    np.testing.assert_array_equal(m.saliency_mask(cam, 0.5), [[False, False, False], [True, True, True]])
+    np.testing.assert_array_equal(m.saliency_mask(cam, 0.6), [[False, False, False], [False, True, True]])
+    np.testing.assert_array_equal(m.saliency_mask(cam / 2, 0.6), m.saliency_mask(cam, 0.6))
+    np.testing.assert_array_equal(m.saliency_mask(cam, 0.0), cam > 0)
+    np.testing.assert_array_equal(m.saliency_mask(cam, 1.0), cam == 0.9)
+    assert not m.saliency_mask(np.zeros((2, 2)), 0.0).any()
+    assert InterpretConfig().threshold == 0.5
+    with pytest.raises(ConfigError, match="threshold"):
+        InterpretConfig(threshold=1.5)
+    with pytest.raises(ConfigError, match="statistic"):
+        InterpretConfig(statistic="centroid")  # type: ignore[arg-type]
+
+
+# ------------------------------------------------------------------------------------------ Shared Interest
+
+
+def _masks() -> tuple[np.ndarray, np.ndarray]:
+    s = np.zeros((4, 4), dtype=bool)
+    g = np.zeros((4, 4), dtype=bool)
+    s[0, 0:4] = True
+    s[1, 0] = True  # |S| = 5
+    g[0, 2:4] = True
+    g[2, 2] = True  # |G| = 3, |S∩G| = 2, |S∪G| = 6
+    return s, g
+
+
+def test_shared_interest_exact_values() -> None:
+    s, g = _masks()
+    si = m.shared_interest(s, g)
+    assert si == (2 / 6, 2 / 3, 2 / 5)
+    assert m.iou(s, g) == 2 / 6
+    assert all(math.isnan(v) for v in m.shared_interest(s, np.zeros_like(g)))  # empty G: skipped
+    empty_s = m.shared_interest(np.zeros_like(s), g)
+    assert empty_s.iou == 0.0 and empty_s.gtc == 0.0 and math.isnan(empty_s.sc)
+    assert m.shared_interest(g, g) == (1.0, 1.0, 1.0)
+
+
+def test_ground_truth_boxes_pixels_and_concepts() -> None:
+    sem = np.zeros((6, 6), dtype=np.uint8)
+    inst = np.zeros((6, 6), dtype=np.int32)
+    sem[1, 1] = sem[1, 2] = sem[2, 1] = SemanticClass.PEDESTRIAN  # an L-shaped walker, id 7
+    inst[1, 1] = inst[1, 2] = inst[2, 1] = 7
+    sem[4, 4] = SemanticClass.LIGHT_RED  # a light's line and head, one instance id
+    sem[5, 5] = SemanticClass.LIGHT_RED
+    inst[4, 4] = inst[5, 5] = 100003
+    sem[0, 5] = SemanticClass.EGO
+    sem[3, :] = SemanticClass.ROAD
+    sem[5, 0] = SemanticClass.SIDEWALK
+    boxes = m.category_masks(sem, inst, "box")
+    assert boxes["pedestrians"].sum() == 4 and boxes["pedestrians"][1:3, 1:3].all()
+    assert boxes["traffic_lights"].sum() == 4 and boxes["traffic_lights"][4:6, 4:6].all()
+    assert not boxes["vehicles"].any() and not boxes["cyclists"].any()
+    np.testing.assert_array_equal(boxes["overall"], boxes["pedestrians"] | boxes["traffic_lights"])
+    pixels = m.category_masks(sem, inst, "pixels")
+    assert pixels["pedestrians"].sum() == 3 and pixels["traffic_lights"].sum() == 2
+    concepts = m.concept_masks(sem)
+    assert concepts["road"].sum() == 6 and concepts["sidewalk"].sum() == 1 and not concepts["roadline"].any()
+    # saliency on rows 3-5: road IoU 6/18, sidewalk 1/18
+    s = np.zeros((6, 6))
+    s[3:, :] = 1.0
+    row = m.frame_metrics(s, sem, inst, InterpretConfig(gt_mask="box"))
+    assert row["concept_road_iou"] == 6 / 18 and row["concept_sidewalk_iou"] == 1 / 18
+    assert math.isnan(row["concept_roadline_iou"]) and math.isnan(row["vehicles_iou"])
+    assert row["traffic_lights_gtc"] == 1.0 and row["traffic_lights_sc"] == 4 / 18
+    assert row["pedestrians_gtc"] == 0.0 and row["salient_fraction"] == 0.5
+
+
+def test_summary_skips_empty_ground_truth_and_groups_by_town() -> None:
+    def row(agent: str, town: str, iou: float, steer: float, stat: float) -> dict[str, float | str]:
+        r: dict[str, float | str] = {"agent": agent, "town": town, "steer_ctrl": steer, "steer_traj": -steer}
+        for name in m.CATEGORIES:
+            for metric in m.METRICS:
+                r[f"{name}_{metric}"] = math.nan
+        r["vehicles_iou"] = r["vehicles_gtc"] = r["vehicles_sc"] = iou
+        for name in m.CONCEPT_CLASSES:
+            r[f"concept_{name}_iou"] = iou
+        r.update({"lateral_centroid": stat, "left_right_balance": stat, "mass": 0.5, "salient_fraction": 0.1})
+        return r
+
+    rows = [
+        row("tcp", "a", 0.2, 0.1, 0.3),
+        row("tcp", "a", math.nan, 0.2, 0.1),  # no vehicle in view: skipped
+        row("tcp", "b", 0.6, 0.3, 0.4),
+        row("tcp", "b", 0.1, 0.4, 0.0),
+    ]
+    summary = m.summarise(pd.DataFrame(rows), ["tcp"])
+    veh = summary["shared_interest"]["tcp"]
+    assert veh["all"]["vehicles"]["iou"] == pytest.approx(0.3) and veh["all"]["vehicles"]["n_frames"] == 3
+    assert veh["by_town"]["a"]["vehicles"]["iou"] == 0.2 and veh["by_town"]["a"]["vehicles"]["n_frames"] == 1
+    assert veh["by_town"]["b"]["vehicles"]["iou"] == pytest.approx(0.35)
+    assert math.isnan(veh["all"]["pedestrians"]["iou"]) and veh["all"]["pedestrians"]["n_frames"] == 0
+    corr = summary["correlation"]["tcp"]["lateral_centroid"]["steer_ctrl"]
+    expected = sps.pearsonr([0.3, 0.1, 0.4, 0.0], [0.1, 0.2, 0.3, 0.4]).statistic
+    assert corr["n"] == 4 and corr["r"] == pytest.approx(expected)
+    assert math.isnan(summary["correlation"]["tcp"]["mass"]["steer_ctrl"]["r"])  # constant statistic
+    table = m.table_shared_interest(summary)
+    assert list(table["town"]) == ["a", "b", "all"]
+    assert "| town | agent |" in m.to_markdown(m.table_concepts(summary))
+
+
+# ---------------------------------------------------------------------------------------------- statistics
+
+
+def test_lateral_statistics() -> None:
+    cam = np.zeros((2, 4))
+    cam[:, 3] = 1.0  # all mass in the rightmost column: centre at +0.75 half-widths
+    assert m.lateral_centroid(cam) == 0.75 and m.left_right_balance(cam) == 1.0
+    cam[:, 0] = 1.0
+    assert m.lateral_centroid(cam) == 0.0 and m.left_right_balance(cam) == 0.0
+    odd = np.array([[1.0, 5.0, 3.0]])  # the centre column counts for neither side
+    assert m.left_right_balance(odd) == (3 - 1) / (3 + 1)
+    assert m.lateral_centroid(odd) == pytest.approx((1 * -2 / 3 + 3 * 2 / 3) / 9)
+    zero = np.zeros((2, 2))
+    assert math.isnan(m.lateral_centroid(zero)) and math.isnan(m.left_right_balance(zero))
+    assert m.saliency_statistics(np.full((2, 2), 0.25))["mass"] == 0.25
+
+
+def test_pearson_and_fisher_z_by_hand() -> None:
+    x = [1.0, 2.0, 3.0, 4.0, 5.0]
+    y = [2.0, 1.0, 4.0, 3.0, 5.0]
+    # cov = 8/4, var = 10/4 each → r = 0.8
+    c = m.pearson(x, y)
+    assert c.r == pytest.approx(0.8, abs=1e-12) and c.n == 5 and c.reason == ""
+    assert c.p == pytest.approx(sps.pearsonr(x, y).pvalue)
+    c_nan = m.pearson([*x, math.nan], [*y, 1.0])  # the non-finite pair is dropped
+    assert c_nan.n == 5 and c_nan.r == pytest.approx(0.8, abs=1e-12)
+    f = m.fisher_z(0.5, 103, 0.3, 103)
+    z = (math.atanh(0.5) - math.atanh(0.3)) / math.sqrt(2 / 100)
+    assert f.z == pytest.approx(z, abs=1e-12) and f.p == pytest.approx(2 * (1 - sps.norm.cdf(z)), abs=1e-12)
+    # the paper's steer-ctrl row: +0.122 against -0.223 → z = 7.84 at n ≈ 8000 frames each (not given)
+    assert m.fisher_z(0.122, 8000, -0.223, 8000).z > 7
+
+
+def test_degenerate_correlations_are_nan_with_a_reason() -> None:
+    assert m.pearson([1.0, 2.0, 3.0], [1.0, 2.0, 4.0]).reason.startswith("fewer than 4")
+    assert math.isnan(m.pearson([1.0, 2.0, 3.0], [1.0, 2.0, 4.0]).r)
+    const = m.pearson([1.0, 1.0, 1.0, 1.0], [1.0, 2.0, 3.0, 4.0])
+    assert math.isnan(const.r) and const.reason == "x is constant"
+    assert m.pearson([1.0, 2.0, 3.0, 4.0], [0.0] * 4).reason == "y is constant"
+    assert math.isnan(m.fisher_z(math.nan, 10, 0.2, 10).z)
+    assert m.fisher_z(1.0, 10, 0.2, 10).reason.startswith("|r1| = 1")
+    assert m.fisher_z(0.1, 3, 0.2, 10).reason == "n for r1 is 3 < 4"
+
+
+def test_report_interpret_imports_neither_torch_nor_gymnasium() -> None:
+    code = (
+        "import sys, dtcp_bench.report.interpret; "
+        "print(sorted(m for m in ('torch', 'gymnasium', 'highway_env') if m in sys.modules))"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert done.stdout.strip() == "[]"
+
+
+# ---------------------------------------------------------------------------------------------- driver smoke
+
+
+SIZE = 64
+
+
+def _student(tmp_path: Path, name: str) -> Path:
+    from dataclasses import asdict
+
+    import torch
+
+    from dtcp_bench.models import TCP, TCPConfig
+    from dtcp_bench.models.checkpoint import save_atomic, versions
+
+    torch.manual_seed(len(name))
+    cfg = TCPConfig(image_size=(SIZE, SIZE), base_width=8, layer4_stride=1)
+    ckpt = tmp_path / f"{name}.pt"
+    save_atomic(
+        {
+            "model": TCP(cfg).state_dict(),
+            "model_config": asdict(cfg),
+            "train_config": {"model": name, "seed": 0},
+            "versions": versions(),
+            "epoch": 1,
+            "optimizer": {},
+            "scheduler": {},
+            "scaler": None,
+            "state": {},
+        },
+        ckpt,
+    )
+    spec = tmp_path / f"{name}.toml"
+    spec.write_text(
+        f'name = "{name}"\nentry_point = "dtcp_bench.policy.agent:TCPAgent"\ncheckpoint = "{ckpt.name}"\n'
+    )
+    return spec
+
+
+@pytest.mark.parametrize("driver", ["first", "rule_based"])
+def test_driver_smoke_writes_every_output_for_both_agents(tmp_path: Path, driver: str) -> None:
+    from dtcp_bench.evaluate.interpret_run import (
+        FIGURE_FILE,
+        INTERPRET_FILE,
+        TABLE_FILES,
+        TABLES_MD,
+        interpret,
+    )
+
+    specs = [_student(tmp_path, "tcp"), _student(tmp_path, "dtcp")]
+    out = tmp_path / "out"
+    result = interpret(
+        specs,
+        "smoke",
+        out,
+        seeds=[0],
+        max_routes=1,
+        max_steps=30,
+        stride=10,
+        driver=driver,
+        env_config={"camera": {"width": SIZE, "height": SIZE}},
+        progress=False,
+    )
+    for name in (INTERPRET_FILE, TABLES_MD, FIGURE_FILE, *TABLE_FILES.values()):
+        assert (out / name).is_file(), name
+    saved = json.loads((out / INTERPRET_FILE).read_text())
+    assert [a["name"] for a in saved["agents"]] == ["tcp", "dtcp"] and saved["n_frames"] == 3
+    assert set(saved["shared_interest"]) == {"tcp", "dtcp"} and set(saved["correlation"]) == {"tcp", "dtcp"}
+    assert saved["driver"]["mode"] == driver
+    assert saved["driver"]["name"] == ("tcp" if driver == "first" else "rule_based")
+    assert {f["step"] for f in saved["frames"]} == {0, 10, 20} and len(saved["frames"]) == 6
+    assert result["comparisons"][0]["baseline"] == "tcp" and result["comparisons"][0]["agent"] == "dtcp"
+    assert all(0.0 <= f["salient_fraction"] <= 1.0 for f in saved["frames"])
+    assert "Table 4" in (out / TABLES_MD).read_text()
+
+
+def test_cli_interpret_help_and_errors(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from dtcp_bench.cli import app
+
+    runner = CliRunner()
+    shown = runner.invoke(app, ["interpret", "--help"])
+    assert shown.exit_code == 0
+    for option in ("--agents", "--suite", "--max-steps", "--stride", "--threshold", "--driver"):
+        assert option in shown.output
+    spec = _student(tmp_path, "tcp")
+    args = ["interpret", "--agents", str(spec), "--suite", "smoke", "--out", str(tmp_path / "o")]
+    bad = runner.invoke(app, [*args, "--driver", "rule_base"])
+    assert bad.exit_code == 2 and 'Did you mean "rule_based"?' in bad.output and "Traceback" not in bad.output
+    assert runner.invoke(app, [*args, "--threshold", "2"]).exit_code == 2
+
+
+def test_driver_refuses_an_agent_without_a_feature_map(tmp_path: Path) -> None:
+    from dtcp_bench.evaluate.interpret_run import interpret
+
+    expert = REPO / "agents" / "rule_based.toml"
+    with pytest.raises(ConfigError, match="debug dict has"):
+        interpret([expert], "smoke", tmp_path, max_routes=1, max_steps=2, stride=1, progress=False)
