@@ -15,7 +15,10 @@ SEEDS ?= 0-4
 WORKERS ?= 2
 OUT ?= runs/eval/$(notdir $(basename $(AGENT)))_$(notdir $(basename $(SUITE)))
 
-.PHONY: install test test-fast lint format type bench render clean evaluate expert collect train
+.PHONY: install test test-fast lint format type bench render clean evaluate expert collect train compare study
+# `make compare` / `make study`: the study profile (smoke, quick, paper) and its folder (re-running resumes)
+PROFILE ?= quick
+STUDY_OUT ?= runs/study/$(PROFILE)
 # `make expert`: where the Roach-style expert trains, for how many env steps, with which seed
 EXPERT_OUT ?= runs/roach
 EXPERT_STEPS ?= 200000
@@ -76,6 +79,12 @@ collect:  ## record COLLECT_AGENT's demonstrations on COLLECT_SUITE into DATA (s
 
 train:  ## train MODEL (tcp or dtcp) on TRAIN_DATA with TRAIN_SEED into TRAIN_OUT (resumes from its last.pt)
 	$(BIN)/dtcp-bench train --model $(MODEL) --data $(TRAIN_DATA) --seed $(TRAIN_SEED) --out $(TRAIN_OUT)
+
+compare:  ## the TCP vs DTCP study, quick profile (~half an hour on 2 cores): expert -> data -> 5 seeds x 2 -> report
+	SDL_VIDEODRIVER=dummy $(BIN)/dtcp-bench study --profile quick --out runs/study/quick --workers $(WORKERS)
+
+study:  ## the study of PROFILE (smoke, quick or paper) into STUDY_OUT
+	SDL_VIDEODRIVER=dummy $(BIN)/dtcp-bench study --profile $(PROFILE) --out $(STUDY_OUT) --workers $(WORKERS)
 
 clean:
 	rm -rf .pytest_cache .mypy_cache .ruff_cache build dist *.egg-info

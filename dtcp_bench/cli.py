@@ -213,6 +213,9 @@ def train_cmd(
     workers: int = typer.Option(0, help="DataLoader worker processes."),
     device: str = typer.Option("auto", help="auto (CUDA when present), cpu, cuda or cuda:N."),
     amp: bool = typer.Option(False, "--amp", help="float16 mixed precision (CUDA only)."),
+    diversity_weight: float | None = typer.Option(
+        None, help="DTCP's λ_div (default 5e-5); only with --model dtcp."
+    ),
 ) -> None:
     """Train TCP or DTCP on a dataset; keeps the top-3 checkpoints by validation loss."""
     from dtcp_bench.train import TrainConfig, train
@@ -227,12 +230,117 @@ def train_cmd(
             num_workers=workers,
             device=device,
             amp=amp,
+            diversity_weight=diversity_weight,
         )
         best = train(config, out)
     except DtcpBenchError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
     typer.echo(f"best checkpoint: {best}")
+
+
+@app.command("study")
+def study_cmd(
+    profile: str = typer.Option(
+        "quick", help="smoke (CI, minutes), quick (2 cores, ~half an hour) or paper."
+    ),
+    out: Path | None = typer.Option(
+        None, help="Study folder (default runs/study/PROFILE); re-running resumes."
+    ),
+    workers: int | None = typer.Option(None, help="Processes for evaluation and training (profile: 2)."),
+    set_: list[str] = typer.Option(
+        [], "--set", help="Override a profile field, KEY=VALUE (JSON values), e.g. --set epochs=5."
+    ),
+    progress: bool = typer.Option(True, help="Show progress bars."),
+) -> None:
+    """Expert -> dataset -> TCP and DTCP x training seeds -> selection -> held-out evaluation -> report."""
+    import time
+
+    from dtcp_bench.study import get_profile, parse_overrides, run_study
+
+    start = time.perf_counter()
+    try:
+        overrides = parse_overrides(set_)
+        if workers is not None:
+            overrides["workers"] = workers
+        prof = get_profile(profile, overrides)
+        ledger = run_study(prof, out or Path("runs/study") / prof.name, progress=progress, echo=typer.echo)
+    except DtcpBenchError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    folder = out or Path("runs/study") / prof.name
+    report = ledger["steps"].get("report", {}).get("outputs", {}).get("report")
+    if report and Path(report).exists():
+        typer.echo(Path(report).read_text())
+    typer.echo(
+        f"study {prof.name}: {time.perf_counter() - start:.0f} s this run "
+        f"({ledger['wall_s_total']:.0f} s of steps in all); ledger {folder / 'study.json'}"
+    )
+
+
+@app.command("report")
+def report_cmd(
+    results: list[Path] = typer.Argument(
+        ..., help="Results folders of `dtcp-bench evaluate` (manifest.json + records.jsonl), one per run."
+    ),
+    out: Path = typer.Option(..., help="Writes report.md, tables/ (CSV, LaTeX), figures/, stats.json."),
+    n_boot: int = typer.Option(10_000, help="Bootstrap replicates of every confidence interval."),
+    seed: int = typer.Option(0, help="Seed of the bootstrap: the same seed gives the same report."),
+) -> None:
+    """Tables (DS/RC/IP, infractions per km, per town/weather), DTCP − TCP statistics and plots.
+
+    Runs are grouped by the manifest's tags (method, train_seed), else by agent name. Reads results only.
+    """
+    from dtcp_bench.report.build import build_report
+
+    try:
+        path = build_report(results, out, n_boot=n_boot, seed=seed)
+    except DtcpBenchError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(path.read_text())
+    typer.echo(f"report: {path}")
+
+
+@app.command("interpret")
+def interpret_cmd(
+    agents: str = typer.Option(..., help="Agent specs, comma-separated: agents/tcp.toml,agents/dtcp.toml."),
+    suite: str = typer.Option(..., help="Route suite: routes/NAME.toml, or a suite name."),
+    out: Path = typer.Option(..., help="Folder: interpret.json, tables (md, CSV), eigencam.png."),
+    seeds: str = typer.Option("0", help="Evaluation seeds: '0-4', '0,2,5' or '3'."),
+    max_routes: int | None = typer.Option(None, help="Only the first N routes of the suite."),
+    max_steps: int = typer.Option(300, help="Policy steps per route at most (10 Hz)."),
+    stride: int = typer.Option(10, help="Score every K-th frame."),
+    threshold: float = typer.Option(0.5, help="Saliency mask: pixels >= this fraction of the map's max."),
+    driver: str = typer.Option(
+        "rule_based", help="Who drives: rule_based (the expert), first (the first agent) or a spec path."
+    ),
+    progress: bool = typer.Option(True, help="Show a progress bar."),
+) -> None:
+    """EigenCam of every agent on the same frames: Shared Interest (Table 3), concept IoU, saliency-steering
+    correlation with Fisher's z (Table 4) and a figure."""
+    from dtcp_bench.evaluate import parse_seeds
+    from dtcp_bench.evaluate.interpret_run import TABLES_MD, interpret
+    from dtcp_bench.report.interpret import InterpretConfig
+
+    try:
+        interpret(
+            [Path(p.strip()) for p in agents.split(",") if p.strip()],
+            suite,
+            out,
+            seeds=parse_seeds(seeds),
+            max_routes=max_routes,
+            max_steps=max_steps,
+            stride=stride,
+            config=InterpretConfig(threshold=threshold),
+            driver=driver,
+            progress=progress,
+        )
+    except DtcpBenchError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo((out / TABLES_MD).read_text())
+    typer.echo(f"results: {out / 'interpret.json'}")
 
 
 def _mount_expert() -> None:

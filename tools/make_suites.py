@@ -1,4 +1,4 @@
-"""Generate the shipped route suites ``routes/{smoke,train,val,lav,lav-hard}.toml``.
+"""Generate the shipped route suites ``routes/{smoke,train,val,lav,lav-hard,lav-quick}.toml``.
 
 The generated TOML is what ships (and what the evaluator hashes); this script only records how it was made.
 Re-run from the repository root after changing a town or the placement rules, then review the diff:
@@ -437,6 +437,28 @@ def make_lav(hard: bool) -> str:
     return "\n".join(lines) + "\n"
 
 
+def make_lav_quick() -> str:
+    """The four lav paths once each, one weather per path (the quick study's held-out suite)."""
+    built = [build(p) for p in LAV_PATHS]
+    scenarios = [lav_scenarios(b) for b in built]
+    km = sum(b.length for b in built) / 1000.0
+    what = "LB 1.0 Scenarios 1, 3 and 4 (obstacle in lane, occluded pedestrian, cyclist after a turn)"
+    comment = (
+        f"Quick held-out suite: the 4 lav paths once each, weathers rotated = 4 route runs ({km:.1f} km),\n"
+        f"town05_mixed and town06_ring only, with {what}.\n"
+        f"Scenario runs: {summary(count(scenarios))}."
+    )
+    lines = header(
+        "lav-quick",
+        f"The 4 lav paths once each (one weather per path): the quick study's held-out suite, {what}.",
+        {"vehicles": 20, "cyclists": 2, "pedestrians": 12},
+        comment,
+    )
+    for b, scs, weather in zip(built, scenarios, WEATHERS, strict=True):
+        lines += route_block(b, scs, {"weather": weather})
+    return "\n".join(lines) + "\n"
+
+
 def make_smoke() -> str:
     built = [build(p) for p in SMOKE_PATHS]
     obstacle: list[Placed] = []
@@ -515,6 +537,7 @@ def main(argv: list[str] | None = None) -> int:
         "val": val,
         "lav": make_lav(hard=False),
         "lav-hard": make_lav(hard=True),
+        "lav-quick": make_lav_quick(),
     }
     stale = []
     for name, text in texts.items():

@@ -143,7 +143,13 @@ def load_agent_spec(spec_path: str | Path) -> AgentSpec:
     if parsed.checkpoint is not None:
         checkpoint = _resolve(path, parsed.checkpoint)
         if not checkpoint.exists():
-            raise ConfigError(path, "checkpoint", "an existing file (relative to the spec)", str(checkpoint))
+            raise ConfigError(
+                path,
+                "checkpoint",
+                "an existing file (relative to the spec)",
+                str(checkpoint),
+                "Train it first (agents/tcp.toml and agents/dtcp.toml point at `make compare`'s runs).",
+            )
     return AgentSpec(
         name=parsed.name,
         entry_point=parsed.entry_point,

@@ -1,0 +1,551 @@
+"""The whole study in one command: qualified expert → dataset → TCP and DTCP × training seeds → closed-loop
+checkpoint selection → evaluation on the held-out suite × evaluation seeds → report.
+
+``dtcp-bench study --profile smoke|quick|paper --out runs/study/NAME`` (``make compare``). Every step is a
+stage function the CLI also exposes (``expert qualify``, ``collect``, ``train``, ``evaluate``, ``report``),
+called with the profile's settings. Each stage resumes by itself (finished episodes, epochs and route runs
+are kept), and the study writes a ledger, ``OUT/study.json``, with each step's inputs hash, outputs and wall
+time: a step whose outputs exist with a matching hash is skipped, so an interrupted study continues where it
+stopped, and a changed profile is refused rather than mixed with old outputs.
+
+Seeds are separate and recorded: the expert's (its checkpoint JSON), collection (``collect_seed``), student
+training (``train_seeds``), evaluation (``eval_seeds``); ``OUT/study.json`` holds all of them.
+
+Layout::
+
+    OUT/study.json                    profile, seeds, steps (hash, wall time, outputs)
+    OUT/data/                         the demonstrations (a dataset root)
+    OUT/train/{method}_s{seed}/       training runs (checkpoints/, tensorboard/, selected.pt, selection.json)
+    OUT/select/{method}_s{seed}/...   closed-loop evaluation of each run's top-k checkpoints on the val suite
+    OUT/agents/{method}_s{seed}.toml  the selected student as an agent spec
+    OUT/eval/{name}/                  evaluation results on the held-out suite (students and experts)
+    OUT/report/                       tables (md, tex, csv), figures, stats.json
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import os
+import shutil
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from dtcp_bench.errors import ConfigError, DtcpBenchError, UnknownNameError
+
+log = logging.getLogger(__name__)
+
+STUDY_FILE = "study.json"
+STUDY_FORMAT = "dtcp-study-v1"
+STUDENT_ENTRY_POINT = "dtcp_bench.policy.agent:TCPAgent"
+
+
+class StudyError(DtcpBenchError):
+    """A study cannot go on as asked (an unqualified expert, a changed profile in an existing folder)."""
+
+
+@dataclass(frozen=True)
+class StudyProfile:
+    """Everything a study is made of. Frozen; its hash guards the output folder."""
+
+    name: str
+    description: str
+    # --- expert
+    expert: str = "agents/roach.toml"  # agent spec of the demonstrator
+    qualify_suite: str = "train"
+    qualify_max_routes: int | None = None  # None: the whole suite
+    qualify_threshold: float = 80.0  # [DS]
+    # --- collection
+    collect_suite: str = "train"
+    collect_episodes: int = 28
+    collect_seed: int = 0
+    # --- students
+    methods: tuple[str, ...] = ("tcp", "dtcp")
+    train_seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
+    epochs: int = 60
+    batch_size: int = 32
+    lr: float = 1e-4
+    keep_top_k: int = 3
+    network: dict[str, Any] = field(default_factory=dict)  # TCPConfig overrides
+    diversity_weights: tuple[float, ...] = ()  # λ_div sweep: extra DTCP runs "dtcp_l{λ}" (paper supplement)
+    # --- closed-loop checkpoint selection (the paper keeps the best of the top-3 on a validation suite)
+    select_suite: str = "val"
+    select_max_routes: int | None = None
+    select_seeds: tuple[int, ...] = (0,)
+    # --- evaluation
+    eval_suite: str = "lav"
+    eval_max_routes: int | None = None
+    eval_seeds: tuple[int, ...] = (0, 1, 2)
+    expert_rows: tuple[str, ...] = ("agents/rule_based.toml", "agents/roach.toml")  # Table 1's expert rows
+    # --- interpretability (Tables 3–4)
+    interpret: bool = True
+    interpret_max_routes: int | None = 2
+    interpret_max_steps: int = 600
+    interpret_stride: int = 10
+    # --- machine
+    workers: int = 2  # processes: evaluation routes in parallel, training runs in parallel
+    n_boot: int = 10_000
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def runs(self) -> list[tuple[str, str, int, float | None]]:
+        """(run name, model, training seed, λ_div override) of every student training run."""
+        out: list[tuple[str, str, int, float | None]] = [
+            (f"{m}_s{s}", m, s, None) for m in self.methods for s in self.train_seeds
+        ]
+        for lam in self.diversity_weights:
+            out += [(f"dtcp_l{lam:g}_s{s}", "dtcp", s, float(lam)) for s in self.train_seeds]
+        return out
+
+
+PROFILES: dict[str, StudyProfile] = {
+    "smoke": StudyProfile(
+        name="smoke",
+        description="CI: every stage on a toy budget (minutes); its numbers mean nothing.",
+        qualify_suite="smoke",
+        qualify_max_routes=1,
+        qualify_threshold=0.0,
+        collect_suite="smoke",
+        collect_episodes=2,
+        train_seeds=(0, 1),
+        epochs=2,
+        batch_size=16,
+        keep_top_k=2,
+        network={"base_width": 8},
+        select_suite="smoke",
+        select_max_routes=1,
+        eval_suite="smoke",
+        eval_seeds=(0,),
+        expert_rows=("agents/rule_based.toml",),
+        interpret_max_routes=1,
+        interpret_max_steps=40,
+        n_boot=500,
+    ),
+    "quick": StudyProfile(
+        name="quick",
+        description=(
+            "The README's main command: the whole design (5 training seeds per method, closed-loop "
+            "selection, held-out towns) at a budget that fits 2 CPU cores in about half an hour. Students "
+            "trained on this little data drive poorly; the report says what this budget can and cannot "
+            "resolve."
+        ),
+        qualify_max_routes=None,
+        collect_episodes=8,
+        epochs=3,
+        keep_top_k=2,
+        select_max_routes=1,
+        eval_suite="lav-quick",
+        eval_seeds=(0,),
+        interpret_max_routes=1,
+        interpret_max_steps=400,
+    ),
+    "paper": StudyProfile(
+        name="paper",
+        description=(
+            "Full scale (a GPU or a cluster): every training route, TCP's 60 epochs, top-3 selection on the "
+            "whole val suite, lav × 3 evaluation seeds."
+        ),
+        collect_episodes=112,
+        interpret_max_routes=None,
+        interpret_max_steps=2000,
+    ),
+}
+
+
+def get_profile(name: str, overrides: dict[str, Any] | None = None) -> StudyProfile:
+    """A named profile with ``overrides`` (any StudyProfile field) applied and checked."""
+    if name not in PROFILES:
+        raise UnknownNameError("profile", name, list(PROFILES))
+    profile = PROFILES[name]
+    if overrides:
+        names = {f.name for f in dataclasses.fields(StudyProfile)}
+        for key in overrides:
+            if key not in names:
+                from dtcp_bench.errors import did_you_mean
+
+                raise ConfigError(None, key, "a StudyProfile field", key, did_you_mean(key, sorted(names)))
+        typed: dict[str, Any] = {}
+        for key, value in overrides.items():
+            current = getattr(profile, key)
+            typed[key] = tuple(value) if isinstance(current, tuple) and isinstance(value, list) else value
+        profile = dataclasses.replace(profile, **typed)
+    for method in profile.methods:
+        if method not in ("tcp", "dtcp"):
+            raise ConfigError(None, "methods", "tcp and/or dtcp", method)
+    if not profile.train_seeds or len(set(profile.train_seeds)) != len(profile.train_seeds):
+        raise ConfigError(None, "train_seeds", "distinct seeds", profile.train_seeds)
+    return profile
+
+
+def _hash(obj: Any) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _file_hash(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for chunk in iter(lambda: handle.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+class Ledger:
+    """``OUT/study.json``: which steps are done, with what inputs, how long they took. Written atomically."""
+
+    def __init__(self, out: Path, profile: StudyProfile) -> None:
+        self.path = out / STUDY_FILE
+        self.profile = profile
+        data: dict[str, Any] = {}
+        if self.path.exists():
+            try:
+                data = json.loads(self.path.read_text())
+            except json.JSONDecodeError as exc:
+                raise StudyError(f"{self.path}: not valid JSON ({exc}); delete it to start over") from None
+            if data.get("profile_hash") != _hash(profile.to_dict()):
+                old = data.get("profile", {}).get("name")
+                raise StudyError(
+                    f"{out} holds a study of another profile (profile {old!r}, hash "
+                    f"{data.get('profile_hash')}); use another --out, or delete {self.path} to start over"
+                )
+        self.data = data or {
+            "format": STUDY_FORMAT,
+            "profile": profile.to_dict(),
+            "profile_hash": _hash(profile.to_dict()),
+            "seeds": {
+                "collect": profile.collect_seed,
+                "train": list(profile.train_seeds),
+                "select": list(profile.select_seeds),
+                "eval": list(profile.eval_seeds),
+            },
+            "steps": {},
+        }
+
+    def done(self, step: str, inputs: Any) -> dict[str, Any] | None:
+        entry = self.data["steps"].get(step)
+        if entry and entry.get("inputs_hash") == _hash(inputs) and entry.get("status") == "done":
+            return dict(entry)
+        return None
+
+    def record(self, step: str, inputs: Any, outputs: dict[str, Any], seconds: float) -> None:
+        self.data["steps"][step] = {
+            "status": "done",
+            "inputs_hash": _hash(inputs),
+            "outputs": outputs,
+            "wall_s": round(seconds, 1),
+        }
+        self.save()
+
+    def save(self) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.path.with_name(f".{self.path.name}.tmp")
+        tmp.write_text(json.dumps(self.data, indent=2, default=str) + "\n")
+        os.replace(tmp, self.path)
+
+
+def _step(
+    ledger: Ledger, name: str, inputs: Any, fn: Callable[[], dict[str, Any]], echo: Callable[[str], None]
+) -> dict[str, Any]:
+    """Run ``fn`` unless the ledger has ``name`` done with the same inputs; record outputs and wall time."""
+    found = ledger.done(name, inputs)
+    if found is not None:
+        echo(f"[study] {name}: done earlier ({found['wall_s']} s), skipped")
+        return dict(found["outputs"])
+    echo(f"[study] {name} ...")
+    start = time.perf_counter()
+    outputs = fn()
+    seconds = time.perf_counter() - start
+    ledger.record(name, inputs, outputs, seconds)
+    echo(f"[study] {name}: {seconds:.0f} s")
+    return outputs
+
+
+# ------------------------------------------------------------------------------------------------ steps
+
+
+def _spec_identity(spec_path: str) -> dict[str, Any]:
+    from dtcp_bench.evaluate.agent_spec import load_agent_spec
+
+    spec = load_agent_spec(spec_path)
+    return {"name": spec.name, "spec_hash": spec.spec_hash}
+
+
+def qualify_expert(profile: StudyProfile, out: Path) -> dict[str, Any]:
+    """The expert's qualification verdict: reused from ``<checkpoint>.qualification.json`` when it covers
+    this spec (same spec hash), suite and threshold on the whole suite; otherwise evaluated now."""
+    from dtcp_bench.evaluate.agent_spec import load_agent_spec
+    from dtcp_bench.experts.roach.qualify import QUALIFICATION_SUFFIX, qualify
+
+    spec = load_agent_spec(profile.expert)
+    anchor = spec.checkpoint if spec.checkpoint is not None else spec.path
+    stored = anchor.with_name(anchor.name + QUALIFICATION_SUFFIX)
+    if stored.exists():
+        verdict = json.loads(stored.read_text())
+        covers = (
+            verdict.get("agent", {}).get("spec_hash") == spec.spec_hash
+            and Path(str(verdict.get("suite"))).stem == Path(profile.qualify_suite).stem
+            and float(verdict.get("threshold_ds", -1)) >= profile.qualify_threshold
+            and (verdict.get("max_routes") is None or verdict.get("max_routes") == profile.qualify_max_routes)
+        )
+        if covers:
+            if not verdict.get("ready"):
+                raise StudyError(f"{profile.expert}: not qualified ({verdict.get('message')}); see {stored}")
+            return {"ready": True, "global_ds": verdict["global_ds"], "source": str(stored), "reused": True}
+    ready, verdict = qualify(
+        spec.path,
+        profile.qualify_suite,
+        [0],
+        profile.qualify_threshold,
+        out_dir=out / "qualify",
+        workers=profile.workers,
+        max_routes=profile.qualify_max_routes,
+    )
+    if not ready:
+        raise StudyError(f"{profile.expert}: {verdict['message']}")
+    return {"ready": True, "global_ds": verdict["global_ds"], "source": str(out / "qualify"), "reused": False}
+
+
+def collect_data(profile: StudyProfile, out: Path, progress: bool) -> dict[str, Any]:
+    from dtcp_bench.data.collect import collect
+
+    summary = collect(
+        profile.expert,
+        profile.collect_suite,
+        profile.collect_episodes,
+        profile.collect_seed,
+        out / "data",
+        workers=profile.workers,
+        progress=progress,
+    )
+    keep = ("episodes", "frames", "mean_driving_score")
+    return {"root": str(out / "data"), **{k: summary[k] for k in keep if k in summary}}
+
+
+def _train_one(args: tuple[dict[str, Any], str]) -> str:
+    """One training run in a worker process (one torch thread, so two runs share two cores)."""
+    import torch
+
+    from dtcp_bench.train import TrainConfig, train
+
+    torch.set_num_threads(1)
+    config_dict, out = args
+    config = TrainConfig.from_dict(config_dict)
+    return str(train(config, out))
+
+
+def train_students(profile: StudyProfile, out: Path, progress: bool) -> dict[str, Any]:
+    from dtcp_bench.models.checkpoint import model_config_to_dict
+    from dtcp_bench.models.config import TCPConfig
+    from dtcp_bench.train import TrainConfig
+
+    jobs = []
+    for run, model, seed, lam in profile.runs():
+        config = TrainConfig(
+            data=out / "data",
+            model=model,  # type: ignore[arg-type]
+            seed=seed,
+            epochs=profile.epochs,
+            batch_size=profile.batch_size,
+            lr=profile.lr,
+            keep_top_k=profile.keep_top_k,
+            device="cpu",
+            diversity_weight=lam,
+            network=TCPConfig(**profile.network),
+        )
+        data = config.to_dict()
+        data["network"] = model_config_to_dict(config.network)
+        jobs.append((data, str(out / "train" / run)))
+    workers = max(1, min(profile.workers, len(jobs)))
+    if workers == 1:
+        best = [_train_one(job) for job in jobs]
+    else:
+        from tqdm import tqdm
+
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            best = list(
+                tqdm(pool.map(_train_one, jobs), total=len(jobs), desc="training runs", disable=not progress)
+            )
+    return {"runs": {run: path for (run, *_), path in zip(profile.runs(), best, strict=True)}}
+
+
+def write_student_spec(path: Path, name: str, checkpoint: Path, description: str) -> Path:
+    """An agent spec for a student checkpoint (relative path, so the folder can move)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rel = os.path.relpath(checkpoint, path.parent)
+    path.write_text(
+        f'name = "{name}"\n'
+        f'entry_point = "{STUDENT_ENTRY_POINT}"\n'
+        f'checkpoint = "{rel}"\n'
+        f'description = "{description}"\n'
+    )
+    return path
+
+
+def select_checkpoints(profile: StudyProfile, out: Path, progress: bool) -> dict[str, Any]:
+    """Closed-loop selection: each run's top-k checkpoints (by validation loss) are driven on the select
+    suite; the best global DS wins (ties: the lower validation loss). Writes ``selected.pt`` and
+    ``selection.json`` in the run folder and ``OUT/agents/{run}.toml``."""
+    from dtcp_bench.evaluate import evaluate
+    from dtcp_bench.experts.roach.qualify import global_driving_score
+
+    chosen: dict[str, Any] = {}
+    for run, model, seed, lam in profile.runs():
+        run_dir = out / "train" / run
+        index = json.loads((run_dir / "checkpoints" / "index.json").read_text())
+        candidates = []
+        for entry in index["top"]:
+            ckpt = run_dir / "checkpoints" / entry["file"]
+            stem = Path(entry["file"]).stem
+            spec = write_student_spec(
+                out / "select" / run / f"{stem}.toml", f"{run}_{stem}", ckpt, f"{run} candidate {stem}"
+            )
+            summary = evaluate(
+                spec,
+                profile.select_suite,
+                list(profile.select_seeds),
+                out / "select" / run / stem,
+                workers=profile.workers,
+                resume=True,
+                max_routes=profile.select_max_routes,
+                progress=progress,
+                tags={"method": model, "train_seed": seed, "role": "candidate"},
+            )
+            candidates.append(
+                {
+                    **entry,
+                    "global_ds": global_driving_score(summary),
+                    "results": str(out / "select" / run / stem),
+                }
+            )
+        best = sorted(candidates, key=lambda c: (-c["global_ds"], c["val_loss"], c["epoch"]))[0]
+        shutil.copyfile(run_dir / "checkpoints" / best["file"], run_dir / "selected.pt")
+        selection = {
+            "selected": best["file"],
+            "rule": "highest global DS on the select suite; ties: lower validation loss, then earlier epoch",
+            "select_suite": profile.select_suite,
+            "select_max_routes": profile.select_max_routes,
+            "select_seeds": list(profile.select_seeds),
+            "candidates": candidates,
+            "sha256": _file_hash(run_dir / "selected.pt"),
+        }
+        (run_dir / "selection.json").write_text(json.dumps(selection, indent=2) + "\n")
+        label = model if lam is None else f"dtcp λ={lam:g}"
+        write_student_spec(
+            out / "agents" / f"{run}.toml", run, run_dir / "selected.pt", f"{label}, training seed {seed}"
+        )
+        chosen[run] = {"selected": best["file"], "global_ds": best["global_ds"]}
+    return chosen
+
+
+def evaluate_all(profile: StudyProfile, out: Path, progress: bool) -> dict[str, Any]:
+    from dtcp_bench.evaluate import evaluate
+    from dtcp_bench.experts.roach.qualify import global_driving_score
+
+    results: dict[str, Any] = {}
+    entries: list[tuple[str, str, dict[str, Any]]] = []
+    for spec_path in profile.expert_rows:
+        ident = _spec_identity(spec_path)
+        entries.append((f"expert_{ident['name']}", spec_path, {"method": ident["name"], "role": "expert"}))
+    for run, model, seed, lam in profile.runs():
+        method = model if lam is None else f"dtcp_l{lam:g}"
+        tags = {"method": method, "train_seed": seed, "role": "student"}
+        if lam is not None:
+            tags["diversity_weight"] = lam
+        entries.append((run, str(out / "agents" / f"{run}.toml"), tags))
+    for name, spec_path, tags in entries:
+        summary = evaluate(
+            spec_path,
+            profile.eval_suite,
+            list(profile.eval_seeds),
+            out / "eval" / name,
+            workers=profile.workers,
+            resume=True,
+            max_routes=profile.eval_max_routes,
+            progress=progress,
+            tags=tags,
+        )
+        results[name] = {"results": str(out / "eval" / name), "global_ds": global_driving_score(summary)}
+    return results
+
+
+def run_interpret(profile: StudyProfile, out: Path) -> dict[str, Any]:
+    from dtcp_bench.evaluate.interpret_run import interpret
+
+    specs = [str(out / "agents" / f"{m}_s{profile.train_seeds[0]}.toml") for m in profile.methods]
+    summary = interpret(
+        specs,
+        profile.eval_suite,
+        out / "interpret",
+        seeds=list(profile.eval_seeds[:1]),
+        max_routes=profile.interpret_max_routes,
+        max_steps=profile.interpret_max_steps,
+        stride=profile.interpret_stride,
+    )
+    return {"out": str(out / "interpret"), "keys": sorted(summary)[:20]}
+
+
+def make_report(profile: StudyProfile, out: Path, eval_outputs: dict[str, Any]) -> dict[str, Any]:
+    from dtcp_bench.report.build import build_report
+
+    folders = [Path(v["results"]) for v in eval_outputs.values()]
+    path = build_report(folders, out / "report", n_boot=profile.n_boot, seed=0)
+    return {"report": str(path)}
+
+
+def run_study(
+    profile: StudyProfile,
+    out: str | Path,
+    progress: bool = True,
+    echo: Callable[[str], None] = print,
+) -> dict[str, Any]:
+    """Run (or resume) the study of ``profile`` into ``out``; returns the ledger."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    ledger = Ledger(out, profile)
+    ledger.save()
+    start = time.perf_counter()
+    p = profile.to_dict()
+    expert_id = _spec_identity(profile.expert)
+    _step(ledger, "qualify", [p["expert"], expert_id, p["qualify_suite"], p["qualify_threshold"]],
+          lambda: qualify_expert(profile, out), echo)  # fmt: skip
+    collect_inputs = [expert_id, p["collect_suite"], p["collect_episodes"], p["collect_seed"]]
+    _step(ledger, "collect", collect_inputs, lambda: collect_data(profile, out, progress), echo)
+    train_inputs = [collect_inputs, profile.runs(), p["epochs"], p["batch_size"], p["lr"], p["network"]]
+    _step(ledger, "train", train_inputs, lambda: train_students(profile, out, progress), echo)
+    select_inputs = [train_inputs, p["select_suite"], p["select_max_routes"], p["select_seeds"]]
+    _step(ledger, "select", select_inputs, lambda: select_checkpoints(profile, out, progress), echo)
+    eval_inputs = [select_inputs, p["eval_suite"], p["eval_max_routes"], p["eval_seeds"], p["expert_rows"]]
+    evaluated = _step(ledger, "evaluate", eval_inputs, lambda: evaluate_all(profile, out, progress), echo)
+    if profile.interpret:
+        interp_inputs = [
+            select_inputs,
+            p["interpret_max_routes"],
+            p["interpret_max_steps"],
+            p["interpret_stride"],
+        ]
+        _step(ledger, "interpret", interp_inputs, lambda: run_interpret(profile, out), echo)
+    _step(ledger, "report", [eval_inputs, p["n_boot"]], lambda: make_report(profile, out, evaluated), echo)
+    ledger.data["wall_s_this_invocation"] = round(time.perf_counter() - start, 1)
+    ledger.data["wall_s_total"] = round(sum(s["wall_s"] for s in ledger.data["steps"].values()), 1)
+    ledger.save()
+    return ledger.data
+
+
+def parse_overrides(items: Sequence[str]) -> dict[str, Any]:
+    """``["epochs=2", "train_seeds=[0,1]"]`` → values parsed as JSON where they parse, else strings."""
+    overrides: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ConfigError(None, "--set", "KEY=VALUE", item)
+        try:
+            overrides[key] = json.loads(value)
+        except json.JSONDecodeError:
+            overrides[key] = value
+    return overrides

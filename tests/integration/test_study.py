@@ -1,0 +1,75 @@
+"""The study: profiles and overrides, the resume ledger, and the smoke study end to end."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from dtcp_bench.errors import ConfigError, UnknownNameError
+from dtcp_bench.study import Ledger, StudyError, _step, get_profile, parse_overrides, run_study
+
+
+def test_profiles_and_overrides() -> None:
+    quick = get_profile("quick")
+    assert quick.train_seeds == (0, 1, 2, 3, 4) and quick.methods == ("tcp", "dtcp")
+    assert len(quick.runs()) == 10
+    changed = get_profile("quick", parse_overrides(["epochs=5", "train_seeds=[0,1]", "eval_suite=lav"]))
+    assert changed.epochs == 5 and changed.train_seeds == (0, 1) and changed.eval_suite == "lav"
+    sweep = get_profile("smoke", {"diversity_weights": [5e-1, 5e-6]})
+    names = [r[0] for r in sweep.runs()]
+    assert "dtcp_l0.5_s0" in names and "dtcp_l5e-06_s1" in names
+    assert dict((r[0], r[3]) for r in sweep.runs())["dtcp_l0.5_s0"] == 0.5
+    with pytest.raises(UnknownNameError):
+        get_profile("huge")
+    with pytest.raises(ConfigError, match="epoch"):
+        get_profile("quick", {"epoch": 3})
+    with pytest.raises(ConfigError, match="methods"):
+        get_profile("quick", {"methods": ["tcp", "lav"]})
+    with pytest.raises(ConfigError, match="--set"):
+        parse_overrides(["epochs"])
+
+
+def test_ledger_skips_done_steps_and_refuses_another_profile(tmp_path: Path) -> None:
+    profile = get_profile("smoke")
+    ledger = Ledger(tmp_path, profile)
+    calls: list[int] = []
+
+    def work() -> dict[str, int]:
+        calls.append(1)
+        return {"n": len(calls)}
+
+    assert _step(ledger, "collect", ["a"], work, echo=lambda _: None) == {"n": 1}
+    assert _step(ledger, "collect", ["a"], work, echo=lambda _: None) == {"n": 1}  # skipped
+    assert _step(Ledger(tmp_path, profile), "collect", ["a"], work, echo=lambda _: None) == {"n": 1}
+    assert _step(ledger, "collect", ["b"], work, echo=lambda _: None) == {"n": 2}  # inputs changed: rerun
+    assert len(calls) == 2
+    with pytest.raises(StudyError, match="another profile"):
+        Ledger(tmp_path, get_profile("smoke", {"epochs": 9}))
+
+
+@pytest.mark.slow
+def test_smoke_study_end_to_end_and_resume(tmp_path: Path) -> None:
+    out = tmp_path / "study"
+    ledger = run_study(get_profile("smoke"), out, progress=False, echo=lambda _: None)
+    steps = ledger["steps"]
+    assert set(steps) == {"qualify", "collect", "train", "select", "evaluate", "interpret", "report"}
+    assert all(s["status"] == "done" for s in steps.values())
+    # separate seeds, recorded
+    assert ledger["seeds"] == {"collect": 0, "train": [0, 1], "select": [0], "eval": [0]}
+    runs = ["tcp_s0", "tcp_s1", "dtcp_s0", "dtcp_s1"]
+    for run in runs:
+        selection = json.loads((out / "train" / run / "selection.json").read_text())
+        assert len(selection["candidates"]) == 2 and selection["selected"].startswith("epoch_")
+        assert (out / "agents" / f"{run}.toml").exists()
+        manifest = json.loads((out / "eval" / run / "manifest.json").read_text())
+        assert manifest["tags"]["method"] == run.split("_")[0]
+        assert manifest["tags"]["train_seed"] == int(run[-1])
+    report = out / "report" / "report.md"
+    text = report.read_text()
+    assert "TCP" in text and "DTCP" in text and "erdict" in text
+    assert (out / "interpret" / "interpret.json").exists()
+    # a second run finds everything done and redoes nothing
+    again = run_study(get_profile("smoke"), out, progress=False, echo=lambda _: None)
+    assert {k: v["wall_s"] for k, v in again["steps"].items()} == {k: v["wall_s"] for k, v in steps.items()}
