@@ -494,7 +494,8 @@ def make_report(profile: StudyProfile, out: Path, eval_outputs: dict[str, Any]) 
     from dtcp_bench.report.build import build_report
 
     folders = [Path(v["results"]) for v in eval_outputs.values()]
-    path = build_report(folders, out / "report", n_boot=profile.n_boot, seed=0)
+    interpret_dir = out / "interpret" if profile.interpret else None
+    path = build_report(folders, out / "report", n_boot=profile.n_boot, seed=0, interpret_dir=interpret_dir)
     return {"report": str(path)}
 
 
@@ -530,7 +531,8 @@ def run_study(
             p["interpret_stride"],
         ]
         _step(ledger, "interpret", interp_inputs, lambda: run_interpret(profile, out), echo)
-    _step(ledger, "report", [eval_inputs, p["n_boot"]], lambda: make_report(profile, out, evaluated), echo)
+    report_inputs = [eval_inputs, p["n_boot"], p["interpret"]]
+    _step(ledger, "report", report_inputs, lambda: make_report(profile, out, evaluated), echo)
     ledger.data["wall_s_this_invocation"] = round(time.perf_counter() - start, 1)
     ledger.data["wall_s_total"] = round(sum(s["wall_s"] for s in ledger.data["steps"].values()), 1)
     ledger.save()

@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import re
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -26,6 +27,7 @@ REPORT_FILE = "report.md"
 STATS_FILE = "stats.json"
 TABLES_DIR = "tables"
 FIGURES_DIR = "figures"
+DTCP_PRESET_LAMBDA = 5e-5  # dtcp_bench.models.config.DTCP_DIVERSITY_WEIGHT (not imported: it pulls torch)
 
 
 def _clean(obj: Any) -> Any:
@@ -134,11 +136,76 @@ def _render(
             + method_notes
         )
     parts.append(_section("Statistics", tables.to_markdown(shown["statistics"]) + "\n" + method_notes))
+    if "diversity_sweep" in shown:
+        parts.append(
+            _section(
+                "λ_div sweep (DTCP's diversity weight; TCP is λ = 0)",
+                tables.to_markdown(shown["diversity_sweep"]) + "\n" + tables.SPREAD_NOTE,
+            )
+        )
     figs = "".join(f"![{name}]({rel})\n\n" for name, rel in figures.items())
     if not c.available:
         figs += f"No paired-difference figure: {c.note}.\n"
     parts.append(_section("Figures", figs))
     return "\n".join(parts)
+
+
+SWEEP_METHOD = re.compile(r"^dtcp_l(?P<lam>[0-9.eE+-]+)$")
+
+
+def diversity_sweep_table(scores: pd.DataFrame) -> pd.DataFrame | None:
+    """Rows of Table 1 that belong to the λ_div sweep (methods ``dtcp_l{λ}``, plus ``dtcp`` at the preset
+    5e-5 and ``tcp`` at 0), sorted by λ; None when the results hold no sweep run."""
+    rows = []
+    for _, row in scores.iterrows():
+        method = str(row["method"])
+        match = SWEEP_METHOD.match(method)
+        if match:
+            lam = float(match.group("lam"))
+        elif method == "dtcp":
+            lam = DTCP_PRESET_LAMBDA
+        elif method == "tcp":
+            lam = 0.0
+        else:
+            continue
+        rows.append({"lambda_div": lam, **{k: row[k] for k in scores.columns}})
+    if not any(SWEEP_METHOD.match(str(m)) for m in scores["method"]):
+        return None
+    return pd.DataFrame(rows).sort_values("lambda_div", ascending=False).reset_index(drop=True)
+
+
+def format_diversity_sweep(sweep: pd.DataFrame) -> pd.DataFrame:
+    return pd.DataFrame(
+        {
+            "λ_div": [f"{v:g}" for v in sweep["lambda_div"]],
+            "Method": sweep["label"],
+            "DS": [f"{m:.2f} ± {s:.2f}" for m, s in zip(sweep["ds_mean"], sweep["ds_std"], strict=True)],
+            "RC": [f"{m:.2f} ± {s:.2f}" for m, s in zip(sweep["rc_mean"], sweep["rc_std"], strict=True)],
+            "IP": [f"{m:.3f} ± {s:.3f}" for m, s in zip(sweep["ip_mean"], sweep["ip_std"], strict=True)],
+            "Runs": sweep["runs"],
+        }
+    )
+
+
+def _interpret_section(folder: Path, out: Path) -> str:
+    """The interpretability tables of ``dtcp-bench interpret``'s output, and its figure copied beside the
+    report's own."""
+    import shutil
+
+    tables_md = folder / "interpret_tables.md"
+    if not tables_md.exists():
+        return _section(
+            "Interpretability", f"No interpretability results in {folder} (no interpret_tables.md)."
+        )
+    body = tables_md.read_text()
+    # demote its headings below this section's
+    body = "\n".join(("##" + line) if line.startswith("#") else line for line in body.splitlines())
+    figure = folder / "eigencam.png"
+    if figure.exists():
+        (out / FIGURES_DIR).mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(figure, out / FIGURES_DIR / "eigencam.png")
+        body += f"\n\n![eigencam]({FIGURES_DIR}/eigencam.png)\n"
+    return _section("Interpretability (the paper's Tables 3 and 4)", body)
 
 
 def build_report(
@@ -149,10 +216,12 @@ def build_report(
     a: str = DEFAULT_TREATMENT,
     b: str = DEFAULT_BASELINE,
     confidence: float = stats.DEFAULT_CONFIDENCE,
+    interpret_dir: str | Path | None = None,
 ) -> Path:
     """Write report.md, tables/*.csv, tables/*.tex, figures/*.png and stats.json under ``out_dir``.
 
-    Returns the path of report.md.
+    Returns the path of report.md. ``interpret_dir`` (the output of ``dtcp-bench interpret``) adds its
+    tables (Shared Interest, concept IoU, saliency–steering correlation) and EigenCam figure, read as is.
 
     ``a`` − ``b`` is the compared pair (methods as grouped by :func:`dtcp_bench.report.load.load_runs`:
     ``tags.method``, else the agent's name).
@@ -178,6 +247,9 @@ def build_report(
         "statistics": tables.statistics_table(analysis),
         "runs": _runs_table(results.runs),
     }
+    sweep = diversity_sweep_table(numeric["scores"])
+    if sweep is not None:
+        numeric["diversity_sweep"] = sweep
     shown = {
         "scores": tables.format_scores_table(numeric["scores"]),
         "infractions": tables.format_infractions_table(numeric["infractions"]),
@@ -186,6 +258,8 @@ def build_report(
         "statistics": numeric["statistics"],
         "runs": numeric["runs"],
     }
+    if sweep is not None:
+        shown["diversity_sweep"] = format_diversity_sweep(sweep)
     captions = {
         "scores": f"Driving score, route completion, infraction penalty. {tables.SPREAD_NOTE}",
         "infractions": tables.PER_KM_NOTE,
@@ -193,6 +267,7 @@ def build_report(
         "ds_by_weather": f"DS per weather. {tables.SPREAD_NOTE}",
         "statistics": f"Statistics of {display_name(a)} vs {display_name(b)}.",
         "runs": "Results folders.",
+        "diversity_sweep": "DS, RC and IP against DTCP's diversity weight (TCP is 0).",
     }
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -222,6 +297,9 @@ def build_report(
     }
     (out / STATS_FILE).write_text(json.dumps(_clean(payload), indent=2, allow_nan=False) + "\n")
     report = out / REPORT_FILE
-    report.write_text(_render(results.runs, analysis, shown, rel, len(folders)))
+    text = _render(results.runs, analysis, shown, rel, len(folders))
+    if interpret_dir is not None:
+        text += "\n" + _interpret_section(Path(interpret_dir), out)
+    report.write_text(text)
     log.info("report written to %s", report)
     return report

@@ -342,3 +342,23 @@ def test_report_needs_neither_torch_nor_gymnasium(tmp_path: Path) -> None:
     )
     subprocess.run([sys.executable, "-c", code], check=True)
     assert (tmp_path / "report.md").is_file()
+
+
+def test_diversity_sweep_table_orders_lambda_and_matches_the_model_preset() -> None:
+    import pandas as pd
+
+    from dtcp_bench.models.config import DTCP_DIVERSITY_WEIGHT
+    from dtcp_bench.report.build import DTCP_PRESET_LAMBDA, diversity_sweep_table, format_diversity_sweep
+
+    assert DTCP_PRESET_LAMBDA == DTCP_DIVERSITY_WEIGHT
+    row = {"label": "x", "runs": 2, "ds_mean": 50.0, "ds_std": 1.0, "rc_mean": 60.0, "rc_std": 2.0}
+    row |= {"ip_mean": 0.8, "ip_std": 0.01}
+    scores = pd.DataFrame([{"method": m, **row} for m in ("rule_based", "tcp", "dtcp")])
+    assert diversity_sweep_table(scores) is None  # no sweep run: no table
+    scores = pd.DataFrame([{"method": m, **row} for m in ("tcp", "dtcp", "dtcp_l0.5", "dtcp_l5e-06")])
+    sweep = diversity_sweep_table(scores)
+    assert sweep is not None
+    assert sweep["lambda_div"].tolist() == [0.5, 5e-5, 5e-6, 0.0]
+    shown = format_diversity_sweep(sweep)
+    assert shown["λ_div"].tolist() == ["0.5", "5e-05", "5e-06", "0"]
+    assert shown["DS"][0] == "50.00 ± 1.00"
