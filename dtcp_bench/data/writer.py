@@ -41,6 +41,9 @@ from dtcp_bench.errors import UnknownNameError
 from dtcp_bench.types import RoadOption
 
 logger = logging.getLogger(__name__)
+# provenance keys that may change when a collection is resumed (recorded in the manifest's "resumed_with"):
+# a new commit of the code; everything that decides what an episode contains must match
+RESUMABLE_PROVENANCE = frozenset({"git_sha"})
 
 _HASH_CHUNK = 1 << 20  # [bytes] read size when hashing a file
 
@@ -272,14 +275,25 @@ class DatasetRoot:
                         f"got {existing.get('schema_version')!r}"
                     )
                 stored = existing.get("provenance", {})
-                if provenance is not None and _jsonable(provenance) != stored:
-                    raise DatasetError(
-                        f"{self.manifest_path}: key 'provenance': expected {stored!r} (the dataset's), got "
-                        f"{_jsonable(provenance)!r}; write into a new root for another expert, suite or code"
-                    )
                 self.provenance: dict[str, Any] = stored
+                self.resumed_with: list[dict[str, Any]] = list(existing.get("resumed_with", []))
+                if provenance is not None:
+                    new = _jsonable(provenance)
+                    differs = sorted(k for k in set(new) | set(stored) if new.get(k) != stored.get(k))
+                    if [k for k in differs if k not in RESUMABLE_PROVENANCE]:
+                        raise DatasetError(
+                            f"{self.manifest_path}: key 'provenance': expected {stored!r} (the dataset's), "
+                            f"got {new!r}; write into a new root for another expert, suite or code"
+                        )
+                    if differs:  # a new commit only: the episodes already written stay; the manifest says so
+                        logger.warning(
+                            "%s: resuming with %s changed (recorded)", self.root, ", ".join(differs)
+                        )
+                        self.resumed_with.append({k: new.get(k) for k in differs})
+                        self._write_manifest()
             else:
                 self.provenance = _jsonable(provenance or {})
+                self.resumed_with = []
                 self._write_manifest()
 
     def writer(self, episode_id: str | None = None) -> EpisodeWriter:
@@ -340,6 +354,7 @@ class DatasetRoot:
         manifest = {
             "schema_version": SCHEMA_VERSION,
             "provenance": self.provenance,
+            "resumed_with": self.resumed_with,
             "num_episodes": len(episodes),
             "num_frames": int(sum(e["num_frames"] for e in episodes.values())),
             "total_bytes": int(sum(e["bytes"] for e in episodes.values())),

@@ -343,3 +343,15 @@ def test_sequential_writers_and_provenance_guard(tmp_path: Path) -> None:
     with pytest.raises(DatasetError, match="provenance"):
         DatasetRoot(root, {**PROVENANCE, "expert_sha256": "other"})
     assert DatasetRoot(root).provenance == PROVENANCE  # a reader need not restate it
+
+
+def test_resume_after_a_new_commit_keeps_episodes_and_records_the_sha(tmp_path: Path) -> None:
+    root = tmp_path / "ds"
+    DatasetRoot(root, PROVENANCE)
+    write_episode(root, "one", make_frames(5))
+    resumed = DatasetRoot(root, {**PROVENANCE, "git_sha": "4567"})  # only the code moved on
+    assert resumed.finished_episode_ids() == ["one"]
+    manifest = resumed.update_manifest()
+    assert manifest["provenance"] == PROVENANCE  # what the first episodes were made with
+    assert manifest["resumed_with"] == [{"git_sha": "4567"}]
+    assert DatasetRoot(root).resumed_with == [{"git_sha": "4567"}]
