@@ -11,10 +11,13 @@ HERE = Path(__file__).resolve().parent
 OUT = HERE.parent / "runs" / "bench"
 BENCHMARKS = [
     ("bench_env.py", ["--json", str(OUT / "env.json")]),
+    ("bench_camera.py", ["--town", "town05_mixed"]),
     ("bench_camera.py", ["--town", "town06_ring"]),
     ("bench_fast_paths.py", []),
     ("bench_loader.py", []),
     ("bench_train.py", []),
+    # PPO env-steps/s of the Roach expert's training, two independent runs on the two cores
+    ("bench_ppo.py", ["--processes", "2", "--json", str(OUT / "ppo.json")]),
     # the rule-based expert on val x 2 seeds: real route lengths, so worker start-up (imports, town rasters)
     # is amortised as in real evaluations; on the 200 m smoke routes it is 1.7-1.8x
     (
