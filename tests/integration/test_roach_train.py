@@ -78,7 +78,7 @@ def test_train_expert_checkpoints_and_resumes(tmp_path) -> None:
         progress_bar=False,
         env=RoachEnvConfig(suite="smoke"),
         ppo=PPOConfig(n_steps=128, batch_size=64, n_epochs=1),
-        bc=BCConfig(steps=100, epochs=1, batch_size=64),
+        bc=BCConfig(steps=100, epochs=1, batch_size=64, dagger_rounds=1, dagger_steps=50),
     )
     final = train_expert(config)
     assert final.name == "roach_expert.zip" and final.with_suffix(".toml").is_file()
@@ -86,7 +86,9 @@ def test_train_expert_checkpoints_and_resumes(tmp_path) -> None:
     assert latest is not None and latest.name == "ckpt_000000256.zip"
     assert not list((tmp_path / "run" / "checkpoints").glob(".*tmp*"))  # atomic writes leave no temporaries
     agent = RoachAgent(final)
-    assert agent.meta["num_timesteps"] == 256 and "bc" in agent.meta
+    assert agent.meta["num_timesteps"] == 256
+    assert agent.meta["bc"]["bc_samples"] == 150 and agent.meta["bc"]["bc_dagger_rounds"] == 1  # 100 + 50
+    assert (tmp_path / "run" / "checkpoints" / "ckpt_000000000.zip").is_file()  # the warm start, kept
 
     longer = TrainConfig(**{**config.__dict__, "total_timesteps": 384})
     resumed = train_expert(longer, resume=True)

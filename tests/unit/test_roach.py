@@ -189,3 +189,46 @@ def test_qualification_refuses_untrained_policy(untrained_checkpoint, tmp_path) 
     assert not ready and "refused" in verdict["message"]
     written = json.loads(path.with_name(path.name + QUALIFICATION_SUFFIX).read_text())
     assert written["ready"] is False and written["global_ds"] < 80.0
+
+
+def test_behaviour_clone_weights_braking_and_fits_the_demonstrations(roach_env) -> None:
+    """Cloning raises the likelihood of the expert's actions; braking frames get brake_share of the weight."""
+    import numpy as np
+    import torch as th
+
+    from dtcp_bench.experts.roach.train import BCConfig, behaviour_clone
+
+    rng = np.random.default_rng(0)
+    n = 256
+    bev = rng.integers(0, 2, (n, 15, 64, 64), dtype=np.uint8) * 255
+    meas = rng.uniform(0, 1, (n, 6)).astype(np.float32)
+    acc = np.where(np.arange(n) < 32, -0.8, 0.6).astype(np.float32)  # 1 frame in 8 brakes
+    demos = {
+        "bev": bev,
+        "measurements": meas,
+        "actions": np.stack([acc, np.full(n, 0.1, np.float32)], axis=1),
+        "returns": rng.normal(0, 1, n).astype(np.float32),
+    }
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from dtcp_bench.experts.roach.distributions import BetaActorCriticPolicy
+    from dtcp_bench.experts.roach.train import policy_kwargs
+
+    model = PPO(
+        BetaActorCriticPolicy, DummyVecEnv([lambda: roach_env]), policy_kwargs=policy_kwargs(), seed=0
+    )
+    policy = model.policy
+
+    def nll() -> float:
+        with th.no_grad():
+            _, log_prob, _ = policy.evaluate_actions(
+                {"bev": th.as_tensor(bev), "measurements": th.as_tensor(meas)},
+                th.as_tensor(demos["actions"]).clamp(-0.98, 0.98),
+            )
+        return float(-log_prob.mean())
+
+    before = nll()
+    stats = behaviour_clone(policy, demos, BCConfig(epochs=3, batch_size=32), seed=0)
+    assert stats["bc_braking_frames"] == 32 and stats["bc_samples"] == n
+    assert nll() < before - 0.5

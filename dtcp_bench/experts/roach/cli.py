@@ -29,7 +29,9 @@ def train(
     n_steps: int = typer.Option(1024, help="PPO rollout length per env per update."),
     learning_rate: float = typer.Option(1e-4, help="Adam learning rate."),
     bc_steps: int = typer.Option(0, help="Behaviour-cloning warm start: rule-based expert steps (0: off)."),
-    bc_epochs: int = typer.Option(5, help="Behaviour-cloning epochs over the demonstrations."),
+    bc_epochs: int = typer.Option(8, help="Behaviour-cloning epochs over the demonstrations."),
+    dagger_rounds: int = typer.Option(0, help="DAgger rounds after the first cloning fit (0: plain BC)."),
+    dagger_steps: int = typer.Option(5000, help="Env steps driven by the policy per DAgger round."),
     config: Path | None = typer.Option(None, help="A JSON TrainConfig (overrides every option above)."),
     resume: bool = typer.Option(False, "--resume", help="Continue from the newest checkpoint in --out."),
     progress: bool = typer.Option(True, help="Show a progress bar."),
@@ -51,7 +53,16 @@ def train(
                 progress_bar=progress,
                 env=RoachEnvConfig(suite=suite, routes="random" if random_routes else "suite"),
                 ppo=PPOConfig(n_steps=n_steps, learning_rate=learning_rate),
-                bc=BCConfig(steps=bc_steps, epochs=bc_epochs) if bc_steps > 0 else None,
+                bc=(
+                    BCConfig(
+                        steps=bc_steps,
+                        epochs=bc_epochs,
+                        dagger_rounds=dagger_rounds,
+                        dagger_steps=dagger_steps,
+                    )
+                    if bc_steps > 0
+                    else None
+                ),
             )
         path = train_expert(cfg, resume=resume)
     except DtcpBenchError as exc:

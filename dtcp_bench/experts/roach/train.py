@@ -63,13 +63,28 @@ class BCConfig:
     """Warm start: fit the policy's Beta log-likelihood (and the value) to rule-based expert driving."""
 
     steps: int = 5000  # [env steps] of demonstrations collected inside RoachEnv
-    epochs: int = 5
-    batch_size: int = 256
+    epochs: int = 8
+    batch_size: int = 64  # small batches: more gradient steps per demonstration collected
     learning_rate: float = 3e-4
+    max_grad_norm: float = 1.0
     action_margin: float = (
         0.02  # targets clipped into ±(1 - margin): a Beta with α, β > 1 has zero density at ±1
     )
     value_weight: float = 0.5  # × MSE(value, discounted return to go)
+    # DAgger (Ross et al. 2011): after the first fit, ``dagger_rounds`` times drive ``dagger_steps`` steps
+    # with the current policy (the expert's action with probability ``dagger_expert_share``), label each state
+    # with the rule-based expert's action, add them to the demonstrations and fit again. Fixes the states
+    # plain cloning never sees (recovering from its own drift).
+    # Causal confusion (de Haan et al. 2019): the measurements carry the previous step's control, and a
+    # cloned policy learns to repeat it (it never starts again after a stop). The cloning fit sees those
+    # entries replaced by uniform noise over their ranges, so it must act from the BEV and the speed.
+    randomise_previous_control: bool = True
+    # braking is rare but decides every infraction: frames where the expert brakes get this share of the
+    # total weight in the likelihood (0: the frames' own share)
+    brake_share: float = 0.3
+    dagger_rounds: int = 0
+    dagger_steps: int = 5000  # [env steps] per round
+    dagger_expert_share: float = 0.2  # [-] probability of executing the expert's action
 
 
 @dataclass(frozen=True)
@@ -231,25 +246,41 @@ def write_agent_spec(checkpoint: Path, name: str = "roach") -> Path:
 # ------------------------------------------------------------------------------------------------------------
 
 
-def collect_demonstrations(env: RoachEnv, steps: int, gamma: float) -> dict[str, np.ndarray]:
-    """Drive ``steps`` steps with the rule-based expert inside ``env``: obs, (acc, steer), return to go."""
+def collect_demonstrations(
+    env: RoachEnv,
+    steps: int,
+    gamma: float,
+    policy: Any = None,
+    expert_share: float = 1.0,
+    seed: int = 0,
+) -> dict[str, np.ndarray]:
+    """Drive ``steps`` steps inside ``env``: obs, the rule-based expert's (acc, steer), return to go.
+
+    With ``policy`` (DAgger) the executed action is the policy's deterministic one, or the expert's with
+    probability ``expert_share``; the label is always the expert's.
+    """
     if env.config.desired_speed != "rule_based":
         raise ConfigError(
             None, "env.desired_speed", "'rule_based' for a BC warm start", env.config.desired_speed
         )
+    rng = np.random.default_rng(seed)
     bevs, meas, acts, rewards, ends = [], [], [], [], []
     obs, _ = env.reset()
     for _ in range(steps):
         assert env.expert_action is not None
-        action = env.expert_action.copy()
+        label = env.expert_action.copy()
         bevs.append(obs["bev"])
         meas.append(obs["measurements"])
-        acts.append(action)
+        acts.append(label)
+        action = label
+        if policy is not None and rng.random() >= expert_share:
+            action, _ = policy.predict(obs, deterministic=True)
         obs, r, terminated, truncated, _ = env.step(action)
         rewards.append(r)
         ends.append(terminated or truncated)
         if terminated or truncated:
             obs, _ = env.reset()
+    ends[-1] = True  # the return to go of the last, unfinished episode is cut here
     returns = np.zeros(len(rewards), dtype=np.float32)
     g = 0.0
     for i in range(len(rewards) - 1, -1, -1):
@@ -263,8 +294,27 @@ def collect_demonstrations(env: RoachEnv, steps: int, gamma: float) -> dict[str,
     }
 
 
+def warm_start(policy: Any, env: RoachEnv, bc: BCConfig, gamma: float, seed: int) -> dict[str, float]:
+    """Behaviour cloning of the rule-based expert, then ``bc.dagger_rounds`` DAgger rounds."""
+    demos = collect_demonstrations(env, bc.steps, gamma)
+    stats = behaviour_clone(policy, demos, bc, seed)
+    for r in range(bc.dagger_rounds):
+        new = collect_demonstrations(
+            env, bc.dagger_steps, gamma, policy=policy, expert_share=bc.dagger_expert_share, seed=seed + 1 + r
+        )
+        demos = {k: np.concatenate([demos[k], new[k]]) for k in demos}
+        stats = behaviour_clone(policy, demos, bc, seed + 1 + r)
+        log.info("DAgger round %d/%d: %d samples", r + 1, bc.dagger_rounds, len(demos["actions"]))
+    return {**stats, "bc_dagger_rounds": float(bc.dagger_rounds)}
+
+
 def behaviour_clone(policy: Any, demos: dict[str, np.ndarray], bc: BCConfig, seed: int) -> dict[str, float]:
-    """Fit the Beta log-likelihood of the expert actions and the value to the returns; final losses."""
+    """Fit the Beta log-likelihood of the expert actions, and the value to the returns; final losses.
+
+    The value loss reaches only the critic (its MLP and head): it sees the shared features detached.
+    Returns to go are in the hundreds, so their squared error would otherwise swamp the action likelihood
+    in the shared BEV encoder (and in the clipped gradient norm).
+    """
     import torch as th
 
     gen = th.Generator().manual_seed(seed)
@@ -275,6 +325,12 @@ def behaviour_clone(policy: Any, demos: dict[str, np.ndarray], bc: BCConfig, see
     actions = th.as_tensor(demos["actions"]).clamp(-lim, lim)
     returns = th.as_tensor(demos["returns"])
     n = len(actions)
+    braking = actions[:, 0] < 0
+    weights = th.ones(n)
+    n_brake = int(braking.sum())
+    if bc.brake_share > 0 and 0 < n_brake < n:
+        weights[braking] = bc.brake_share * n / n_brake
+        weights[~braking] = (1 - bc.brake_share) * n / (n - n_brake)
     policy.set_training_mode(True)
     nll = vloss = float("nan")
     for epoch in range(bc.epochs):
@@ -282,21 +338,31 @@ def behaviour_clone(policy: Any, demos: dict[str, np.ndarray], bc: BCConfig, see
         tot_nll = tot_v = 0.0
         for k in range(0, n, bc.batch_size):
             idx = order[k : k + bc.batch_size]
-            values, log_prob, _ = policy.evaluate_actions(
-                {"bev": bev[idx], "measurements": meas[idx]}, actions[idx]
-            )
-            loss_nll = -log_prob.mean()
-            loss_v = th.nn.functional.mse_loss(values.squeeze(-1), returns[idx])
+            m = meas[idx]
+            if bc.randomise_previous_control:
+                noise = th.rand(len(idx), 3, generator=gen)
+                m = th.cat([noise[:, :1], noise[:, 1:2] * 2 - 1, noise[:, 2:], m[:, 3:]], dim=1)
+            features = policy.extract_features({"bev": bev[idx], "measurements": m})
+            dist = policy._get_action_dist_from_latent(policy.mlp_extractor.forward_actor(features))
+            log_prob = dist.log_prob(actions[idx])
+            values = policy.value_net(policy.mlp_extractor.forward_critic(features.detach())).squeeze(-1)
+            loss_nll = -(weights[idx] * log_prob).mean()
+            loss_v = th.nn.functional.mse_loss(values, returns[idx])
             opt.zero_grad()
             (loss_nll + bc.value_weight * loss_v).backward()
-            th.nn.utils.clip_grad_norm_(policy.parameters(), 0.5)
+            th.nn.utils.clip_grad_norm_(policy.parameters(), bc.max_grad_norm)
             opt.step()
             tot_nll += loss_nll.item() * len(idx)
             tot_v += loss_v.item() * len(idx)
         nll, vloss = tot_nll / n, tot_v / n
         log.info("BC epoch %d/%d: action NLL %.3f, value MSE %.3f", epoch + 1, bc.epochs, nll, vloss)
     policy.set_training_mode(False)
-    return {"bc_action_nll": nll, "bc_value_mse": vloss, "bc_samples": float(n)}
+    return {
+        "bc_action_nll": nll,
+        "bc_value_mse": vloss,
+        "bc_samples": float(n),
+        "bc_braking_frames": float(n_brake),
+    }
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -422,9 +488,10 @@ def train_expert(config: TrainConfig, resume: bool = False) -> Path:
         )
         if config.bc is not None:
             demo_env = RoachEnv(config.env, seed=config.seed * 1000 + 999)
-            demos = collect_demonstrations(demo_env, config.bc.steps, p.gamma)
+            extra = {"bc": warm_start(model.policy, demo_env, config.bc, p.gamma, config.seed)}
             demo_env.close()
-            extra = {"bc": behaviour_clone(model.policy, demos, config.bc, config.seed)}
+            # the warm start is kept even if PPO is interrupted before its first checkpoint
+            save_checkpoint(model, out / CHECKPOINT_DIR / f"ckpt_{0:09d}.zip", config, envs, extra)
     (out / "config.json").write_text(json.dumps(config.to_dict(), indent=2) + "\n")
     remaining = max(config.total_timesteps - int(model.num_timesteps), 0)
     if remaining:
