@@ -8,6 +8,7 @@ exact rasteriser, so the masks are ground truth to the pixel. The weather change
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -17,6 +18,7 @@ from dtcp_bench.sensors.raster import (
     STATIC_PIXELS_PER_METRE,
     EgoGrid,
     convex_cover,
+    cover_tolerance,
     light_box_square,
     pack_rgbs,
     static_layers,
@@ -68,8 +70,7 @@ class CameraConfig:
 
 
 ACTOR_REACH = 15.0  # [m] farthest polygon corner from an actor's position that is never culled
-WINDOW_MARGIN = 20.0  # [m] the local static window reaches this far beyond the view, and is cut again after
-# the ego has moved this far
+LIGHT_REFRESH = 20.0  # [m] the ego moves this far before the lights that may come into view are listed again
 
 
 class CameraFrame(NamedTuple):
@@ -95,19 +96,26 @@ def split_rgb(rgba: np.ndarray) -> np.ndarray:
 
 
 class Camera:
-    """Renders camera frames of one town; build once per town, the static layers are cached per town."""
+    """Renders camera frames of one town; build once per town, the static layers are cached per town.
+
+    A frame costs a fixed few dozen array operations, whatever is in view: the static cells under the
+    rotated pixel grid (one gather), the lights and other actors rasterised in one batched call, the ego's
+    pixels (kept from the last frame while it has not moved in its own image), and the weather's per-pixel
+    passes. Inside the simulation loop the CPU caches are cold at every frame, so the number of operations,
+    not the number of pixels, sets the cost. Every output is bit for bit that of the straightforward
+    pipeline (``tests/unit/test_sensors.py`` keeps it as a reference).
+    """
 
     def __init__(self, town: Town, config: CameraConfig | None = None) -> None:
         self.town = town
         self.config = config or CameraConfig()
         c = self.config
-        self.grid = EgoGrid(c.width, c.height, c.pixels_per_metre, c.ego_row_fraction)
+        self.grid = g = EgoGrid(c.width, c.height, c.pixels_per_metre, c.ego_row_fraction)
         self.layers = static_layers(town, c.static_pixels_per_metre)
         self._packed = self.layers.packed
-        self._window: tuple | None = None  # (centre, row0, col0, width, cells) of the local static copy
         self._light_values = {st: int(pack_rgbs([LIGHT_RGB[st]], [LIGHT_CLASS[st]])[0]) for st in LightState}
         self._actor_values: dict[tuple[ActorKind, int], int] = {}
-        self.weather = WeatherEffects(self.grid.forward_m, self.grid.right_m)
+        self.weather = WeatherEffects(g.forward_m, g.right_m)
         self._signalised = [k for k, a in enumerate(town.approaches) if a.kind == JunctionKind.SIGNALISED]
         shapes = [
             np.stack(
@@ -118,8 +126,22 @@ class Camera:
         self._light_shapes = np.array(shapes).reshape(-1, 2, 4, 2)  # (lights, line/box, corners, xy) world
         self._light_centres = self._light_shapes.reshape(-1, 8, 2).mean(axis=1).reshape(-1, 2)
         reach = float(np.ptp(self._light_shapes.reshape(-1, 8, 2), axis=1).max()) if shapes else 0.0
-        self._view_radius2 = (self.grid.max_distance_m() + reach) ** 2  # cull lights beyond this [m²]
-        self._actor_radius2 = (self.grid.max_distance_m() + ACTOR_REACH) ** 2  # [m²]
+        self._view_radius2 = (g.max_distance_m() + reach) ** 2  # cull lights beyond this [m²]
+        self._actor_radius2 = (g.max_distance_m() + ACTOR_REACH) ** 2  # [m²]
+        self._nearby: tuple[float, float, list[tuple[int, float, float]]] | None = None  # lights near a point
+        self._ego_cover: tuple[list[float], float, np.ndarray] | None = None  # see _ego_pixels
+
+        # the static cell under pixel (i, j) is row0 + fwd_i sin + right_j cos, col0 + fwd_i cos - right_j sin
+        # [cells], summed in float32 as EgoGrid.static_cells sums it
+        ppm = self.layers.pixels_per_metre
+        fwd, right = g.row_forward_m * ppm, g.col_right_m * ppm
+        self._forward_cells = np.stack([fwd, fwd])  # (2, H)
+        self._right_cells = np.stack([right, -right])  # (2, W)
+        self._rotation: tuple[float, np.ndarray, np.ndarray] | None = None  # see _rotate
+        self._cell0 = np.empty((2, 1))
+        self._row_start = np.empty((2, g.height), dtype=np.float32)
+        self._cells_shape = (2, g.height, g.width)
+        self._reach_cells = g.max_distance_m() * ppm + 2.0  # farthest sample from the ego's cell [cells]
 
     @property
     def ego_pixel(self) -> tuple[float, float]:
@@ -133,7 +155,7 @@ class Camera:
         self, scene: SceneSnapshot, weather: Weather | str = Weather.CLEAR_NOON, rng_seed: int = 0
     ) -> CameraFrame:
         rgba, instance = self._render_packed(scene)
-        rgb = self.weather.apply(split_rgb(rgba), Weather(weather), rng_seed)
+        rgb = self.weather.apply(rgba[..., :3], weather, rng_seed)
         return CameraFrame(rgb, rgba[..., 3].copy(), instance)
 
     def render_clear(self, scene: SceneSnapshot) -> CameraFrame:
@@ -141,72 +163,136 @@ class Camera:
         rgba, instance = self._render_packed(scene)
         return CameraFrame(split_rgb(rgba), rgba[..., 3].copy(), instance)
 
-    def _static_window_gather(self, position: np.ndarray, heading: float) -> np.ndarray:
-        """The static cells under every pixel, read from a local copy of the town raster around the ego.
+    def _static_cells(self, position: np.ndarray, heading: float) -> np.ndarray:
+        """(H*W,) uint32 packed static cells under every pixel: exactly those of ``EgoGrid.static_index``.
 
-        A whole town's packed raster is several MB; between two frames the simulation evicts it from the CPU
-        caches, and 16k scattered reads then cost more than the rest of the frame. The window (the view
-        radius plus WINDOW_MARGIN on every side) fits in cache and is cut again only when the ego has moved
-        WINDOW_MARGIN metres. The cells read are exactly those of the full raster.
+        When every sample lies inside the town raster (all but the frames at its edge), no clipping is
+        needed and the cell is ``trunc(row) * width + trunc(col)`` of the same float32 coordinates.
         """
         layers = self.layers
-        row, col = self.grid.static_cells(layers, position, heading)
         ppm = layers.pixels_per_metre
+        col0 = (float(position[0]) - layers.origin[0]) * ppm
+        row0 = (float(position[1]) - layers.origin[1]) * ppm
         h, w = layers.shape
-        win = self._window
-        if win is None or max(abs(position[0] - win[0][0]), abs(position[1] - win[0][1])) > WINDOW_MARGIN:
-            half = (self.grid.max_distance_m() + 2 * WINDOW_MARGIN) * ppm
-            c = (float(position[0]) - layers.origin[0]) * ppm
-            r = (float(position[1]) - layers.origin[1]) * ppm
-            r0, r1 = max(int(r - half), 0), min(int(r + half) + 1, h)
-            c0, c1 = max(int(c - half), 0), min(int(c + half) + 1, w)
-            crop = np.ascontiguousarray(self._packed.reshape(h, w)[r0:r1, c0:c1]).ravel()
-            win = self._window = ((float(position[0]), float(position[1])), r0, c0, c1 - c0, crop)
-        _, r0, c0, width, crop = win
-        row -= r0
-        row *= width
-        col -= c0
-        row += col
-        return crop[row].ravel()
+        reach = self._reach_cells
+        if not (reach <= row0 <= h - 1 - reach and reach <= col0 <= w - 1 - reach):
+            return self._packed.take(self.grid.static_index(layers, position, heading).ravel())
+        rotation = self._rotation
+        if rotation is None or heading != rotation[0]:
+            rotation = self._rotation = self._rotate(heading)
+        _, along, across = rotation
+        cell0 = self._cell0
+        cell0[0, 0] = row0
+        cell0[1, 0] = col0
+        start = self._row_start
+        np.add(along, cell0, out=start, casting="unsafe")  # (row0 + fwd sin, col0 + fwd cos) as float32
+        cells = np.empty(self._cells_shape, dtype=np.int32)  # row, col: the float32 sums, truncated
+        np.add(start[:, :, None], across[:, None, :], out=cells, casting="unsafe")
+        index = cells[0]
+        index *= w
+        index += cells[1]
+        return self._packed.take(index.ravel())
+
+    def _rotate(self, heading: float) -> tuple[float, np.ndarray, np.ndarray]:
+        """The heading's terms of the static cells: ``(fwd sin, fwd cos)`` per row, float64, and the float32
+        ``(right cos, -right sin)`` per column (kept while the heading stays the same, as on a straight)."""
+        c, s = math.cos(heading), math.sin(heading)
+        trig = np.array([[s], [c]])
+        return heading, self._forward_cells * trig, (self._right_cells * trig[::-1]).astype(np.float32)
 
     def _render_packed(self, scene: SceneSnapshot) -> tuple[np.ndarray, np.ndarray]:
         """(H, W, 4) uint8 ``R, G, B, semantic`` and (H, W) int32 instance ids of the clear-weather frame."""
         g = self.grid
         h, w = g.height, g.width
         ego = scene.ego
-        packed = self._static_window_gather(ego.position, ego.heading)  # uint32 R,G,B,cls
+        position = ego.position
+        packed = self._static_cells(position, ego.heading)  # uint32 R,G,B,cls
         instance = np.zeros(h * w, dtype=np.int32)
 
-        shapes: list[np.ndarray] = []
+        # polygons in painting order: lights (stop line, then head), the other actors; the ego goes on top
+        worlds: list[np.ndarray] = []
         values: list[int] = []
         ids: list[int] = []
-        near = np.flatnonzero(((self._light_centres - ego.position) ** 2).sum(axis=1) < self._view_radius2)
-        if len(near):
-            lights = g.world_to_image(self._light_shapes[near], ego.position, ego.heading)  # (L, 2, 4, 2)
-            for i in np.flatnonzero(g.visible(lights.reshape(len(lights), -1, 2))).tolist():
-                k = self._signalised[near[i]]
-                shapes.append(lights[i])
+        near = self._lights_near(float(position[0]), float(position[1]))
+        if near:
+            worlds.append(self._light_shapes[near].reshape(-1, 4, 2))
+            for i in near:
+                k = self._signalised[i]
                 values += [self._light_values[scene.light_states[k]]] * 2
                 ids += [LIGHT_INSTANCE_BASE + k] * 2
-        # the ego last, on top; actors beyond the image's far corner (plus a bus length) are culled early
-        actors = [ego]
-        if scene.actors:
-            d2 = ((np.array([a.position for a in scene.actors]) - ego.position) ** 2).sum(axis=1)
-            actors = [scene.actors[i] for i in np.flatnonzero(d2 < self._actor_radius2).tolist()] + actors
-        shapes.append(
-            g.world_to_image(
-                np.array([a.polygon for a in actors], dtype=np.float64), ego.position, ego.heading
-            )
-        )
-        values += [self._actor_value(a) for a in actors]
-        ids += [a.id for a in actors]
-        if shapes:
-            flat, which = convex_cover(np.concatenate(shapes), h, w)
-            top = topmost(flat, which, h * w)
-            flat, which = flat[top], which[top]
-            packed[flat] = np.array(values, dtype=np.uint32)[which]
-            instance[flat] = np.array(ids, dtype=np.int32)[which]
+        actors = scene.actors
+        if actors:
+            d2 = ((np.array([a.position for a in actors]) - position) ** 2).sum(axis=1)
+            keep = np.flatnonzero(d2 < self._actor_radius2).tolist()
+            if keep:
+                drawn = [actors[i] for i in keep]
+                worlds.append(np.array([a.polygon for a in drawn], dtype=np.float64))
+                values += [self._actor_value(a) for a in drawn]
+                ids += [a.id for a in drawn]
+        if worlds:
+            world = worlds[0] if len(worlds) == 1 else np.concatenate(worlds)
+            flat, which = convex_cover(g.world_to_image(world, position, ego.heading), h, w)
+            if len(values) == 1:
+                packed[flat] = values[0]
+                instance[flat] = ids[0]
+            elif len(flat):
+                top = topmost(flat, which, h * w)
+                flat, which = flat[top], which[top]
+                packed[flat] = np.array(values, dtype=np.uint32)[which]
+                instance[flat] = np.array(ids, dtype=np.int32)[which]
+        flat = self._ego_pixels(ego)  # last: the ego's pixels are its own, as topmost would give them
+        packed[flat] = self._actor_value(ego)
+        instance[flat] = ego.id
         return packed.view(np.uint8).reshape(h, w, 4), instance.reshape(h, w)
+
+    def _ego_pixels(self, ego: ActorSnapshot) -> np.ndarray:
+        """The flat pixels of the ego's polygon, exactly ``convex_cover`` of its image corners.
+
+        The ego is fixed in its own camera up to rounding, so its pixels are kept while its corners stay
+        within the :func:`cover_tolerance` of those they were rasterised from (the same pixels, provably).
+        """
+        corners = self._image_corners(ego.polygon, ego)
+        cached = self._ego_cover
+        if cached is not None and len(cached[0]) == len(corners):
+            reference, tolerance, flat = cached
+            if max(abs(a - b) for a, b in zip(corners, reference, strict=True)) <= tolerance:
+                return flat
+        g = self.grid
+        polygon = np.array(corners, dtype=np.float64).reshape(-1, 2)
+        flat = convex_cover(polygon[None], g.height, g.width)[0]
+        flat.flags.writeable = False
+        self._ego_cover = (corners, cover_tolerance(polygon, g.height, g.width), flat)
+        return flat
+
+    def _image_corners(self, polygon: np.ndarray, ego: ActorSnapshot) -> list[float]:
+        """World corners in the ego's image, flat ``[x0, y0, x1, y1, ...]`` in plain floats: the same
+        arithmetic, rounding for rounding, as :meth:`EgoGrid.world_to_image`."""
+        g = self.grid
+        c, s = math.cos(ego.heading), math.sin(ego.heading)
+        ex, ey = np.asarray(ego.position, dtype=np.float64).tolist()
+        ppm = g.ppm
+        x0, y0 = g.ego_px
+        corners: list[float] = []
+        for px, py in np.asarray(polygon, dtype=np.float64).tolist():
+            rx, ry = px - ex, py - ey
+            corners += ((rx * -s + ry * c) * ppm + x0, (rx * c + ry * s) * -ppm + y0)
+        return corners
+
+    def _lights_near(self, x: float, y: float) -> list[int]:
+        """Indices of the signalised lights within the view radius (their centres), ascending.
+
+        The candidates within reach of a point are listed again only when the ego has moved LIGHT_REFRESH
+        metres, so most frames test a handful of lights in plain Python, with the same arithmetic as a
+        numpy ``((centre - position) ** 2).sum()``.
+        """
+        nearby = self._nearby
+        if nearby is None or max(abs(x - nearby[0]), abs(y - nearby[1])) > LIGHT_REFRESH:
+            reach2 = (math.sqrt(self._view_radius2) + LIGHT_REFRESH * math.sqrt(2.0) + 1.0) ** 2
+            d2 = ((self._light_centres - (x, y)) ** 2).sum(axis=1)
+            listed = [(i, float(cx), float(cy)) for i, (cx, cy) in enumerate(self._light_centres.tolist())]
+            nearby = self._nearby = (x, y, [listed[i] for i in np.flatnonzero(d2 < reach2).tolist()])
+        radius2 = self._view_radius2
+        return [i for i, cx, cy in nearby[2] if (cx - x) * (cx - x) + (cy - y) * (cy - y) < radius2]
 
     def _actor_value(self, actor: ActorSnapshot) -> int:
         key = (actor.kind, actor.id)

@@ -8,6 +8,7 @@ all paint with these functions, so every layer of a frame is aligned to the pixe
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from dataclasses import dataclass
@@ -117,13 +118,39 @@ def polyline_footprint(points: np.ndarray, half_width: float, height: int, width
 
 def _edge_functions(polys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Per edge a -> b of convex polygons ``(N, K, 2)``, the coefficients of ``e(p) = A x + B y + C``, which
-    is >= 0 exactly on the inner side of the edge (either winding), and whether each polygon has any area."""
-    nxt = polys[:, (np.arange(polys.shape[1]) + 1) % polys.shape[1]]
-    area2 = (polys[..., 0] * nxt[..., 1] - nxt[..., 0] * polys[..., 1]).sum(axis=1)
-    sign = np.where(area2 > 0, 1.0, -1.0)[:, None]
-    ex, ey = (nxt[..., 0] - polys[..., 0]) * sign, (nxt[..., 1] - polys[..., 1]) * sign
+    is >= 0 exactly on the inner side of the edge (either winding), and whether each polygon has any area.
+
+    ``A = -ey``, ``B = ex``, ``C = ey ax - ex ay`` with ``(ex, ey) = (b - a) * sign(area)``; the twice-area is
+    the sum over edges of ``ax by - bx ay``.
+    """
+    nxt = polys[:, _next_corner(polys.shape[1])]
+    cross = polys * nxt[..., ::-1]  # ax by, ay bx
+    area2 = (cross[..., 0] - cross[..., 1]).sum(axis=1)
+    edge = nxt - polys
+    edge *= np.where(area2 > 0, 1.0, -1.0)[:, None, None]  # ex, ey
     # (b - a) x (p - a) = ex (y - ay) - ey (x - ax)
-    return -ey, ex, ey * polys[..., 0] - ex * polys[..., 1], area2 != 0.0
+    moment = edge[..., ::-1] * polys  # ey ax, ex ay
+    return -edge[..., 1], edge[..., 0], moment[..., 0] - moment[..., 1], area2 != 0.0
+
+
+@functools.lru_cache(maxsize=16)
+def _next_corner(corners: int) -> np.ndarray:
+    return _read_only((np.arange(corners) + 1) % corners)
+
+
+SMALL_BATCH = 4  # [polygons] up to this many, convex_cover sets up boxes and edges in plain floats
+
+
+class _CoverSetup(NamedTuple):
+    """Per polygon of a batch: its box's pixel centres (NaN past its own box) and edge coefficients."""
+
+    xs: np.ndarray  # (N, bw) pixel-centre columns
+    ys: np.ndarray  # (N, bh) pixel-centre rows
+    a: np.ndarray  # (N, K) coefficients of e(p) = A x + B y + C, see _edge_functions
+    b: np.ndarray
+    c: np.ndarray
+    base: np.ndarray  # (N,) intp flat index of each box's top-left pixel
+    polygon: np.ndarray | None  # (N,) the batch index of each row, None when all rows are the batch
 
 
 def convex_cover(polygons: np.ndarray, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
@@ -131,29 +158,153 @@ def convex_cover(polygons: np.ndarray, height: int, width: int) -> tuple[np.ndar
 
     ``flat`` are ``row * width + col`` indices of covered pixels and ``which`` the polygon covering each (the
     same rule as :func:`convex_footprint`, over one box size shared by the batch), so one call rasterises a
-    frame's actors. ``which`` is ascending: see :func:`topmost` for painting overlaps in order.
+    frame's actors. ``which`` is ascending and each polygon's pixels are in row-major order: see
+    :func:`topmost` for painting overlaps in order.
+
+    All edges of all polygons are tested at once, in a constant number of array operations (a frame's cost
+    is the number of calls, not the few thousand pixels); box pixels past a polygon's own box are NaN, so
+    they fail every test without a separate mask. A small batch is set up in plain floats, with the same
+    roundings.
     """
     empty = np.zeros(0, dtype=np.intp)
     polys = np.asarray(polygons, dtype=np.float64)
     if polys.ndim != 3 or len(polys) == 0:
         return empty, empty
-    start = np.maximum(np.ceil(polys.min(axis=1) - 0.5), 0).astype(np.intp)  # (N, 2) first col, row
-    span = np.minimum(np.floor(polys.max(axis=1) - 0.5), (width - 1, height - 1)).astype(np.intp) - start
-    a, b, c, has_area = _edge_functions(polys)
-    ok = (span.min(axis=1) >= 0) & has_area
-    if not ok.any():
+    setup = _small_cover_setup(polys, height, width) if len(polys) <= SMALL_BATCH else None
+    if setup is None:
+        setup = _cover_setup(polys, height, width)
+    if setup is None or not len(setup.base):
         return empty, empty
-    bw, bh = (span[ok].max(axis=0) + 1).tolist()
-    dx, dy = np.arange(bw), np.arange(bh)
-    xs = start[:, 0, None] + dx + 0.5  # (N, bw) pixel-centre columns
-    ys = start[:, 1, None] + dy + 0.5  # (N, bh)
-    inside = (dx <= span[:, 0, None])[:, None, :] & ((dy <= span[:, 1, None]) & ok[:, None])[:, :, None]
-    for k in range(polys.shape[1]):
-        inside &= (a[:, k, None] * xs)[:, None, :] + (b[:, k, None] * ys + c[:, k, None])[:, :, None] >= 0.0
-    lin = np.flatnonzero(inside)
-    which, rem = np.divmod(lin, bh * bw)
-    i, j = np.divmod(rem, bw)
-    return (start[which, 1] + i) * width + start[which, 0] + j, which
+    xs, ys, a, b, c, base, polygon = setup
+    bh, bw = ys.shape[1], xs.shape[1]
+    across = b[:, :, None] * ys[:, None, :]
+    across += c[:, :, None]  # (N, K, bh)
+    edge = (a[:, :, None] * xs[:, None, :])[:, :, None, :] + across[:, :, :, None]  # (N, K, bh, bw)
+    lin = np.flatnonzero(np.minimum.reduce(edge, axis=1) >= 0.0)
+    which = lin // (bh * bw)
+    flat = (base[:, None, None] + _box_offsets(bh, bw, width)).ravel()[lin]
+    return flat, (which if polygon is None else polygon[which])
+
+
+def _cover_setup(polys: np.ndarray, height: int, width: int) -> _CoverSetup | None:
+    start = np.ceil(polys.min(axis=1) - 0.5)  # (N, 2) first col, row (whole numbers)
+    np.maximum(start, 0.0, out=start)
+    span = np.floor(polys.max(axis=1) - 0.5)
+    np.minimum(span, (width - 1, height - 1), out=span)
+    span -= start
+    polygon = None
+    seen = span.min(axis=1) >= 0.0
+    if not seen.all():  # drop the polygons outside the image (often half of a frame's actors)
+        polygon = np.flatnonzero(seen)
+        if not len(polygon):
+            return None
+        polys, start, span = polys[polygon], start[polygon], span[polygon]
+    a, b, c, has_area = _edge_functions(polys)
+    span[~has_area] = -1.0  # rare: no pixel passes a NaN test
+    bw, bh = (span.max(axis=0) + 1).astype(int).tolist()
+    if bw < 1 or bh < 1:
+        return None
+    steps, centres = _box_steps(max(bw, bh))
+    xs = start[:, 0, None] + centres[:bw]  # (N, bw) pixel-centre columns
+    xs[steps[:bw] > span[:, 0, None]] = np.nan
+    ys = start[:, 1, None] + centres[:bh]  # (N, bh)
+    ys[steps[:bh] > span[:, 1, None]] = np.nan
+    base = (start[:, 1] * width + start[:, 0]).astype(np.intp)
+    return _CoverSetup(xs, ys, a, b, c, base, polygon)
+
+
+def _small_cover_setup(polys: np.ndarray, height: int, width: int) -> _CoverSetup | None:
+    """:func:`_cover_setup` in plain floats, rounding for rounding; polygons outside the image or without
+    area are left out. None when an area's sign is too close to call (numpy's summation order decides)."""
+    boxes: list[tuple[int, int, int, int]] = []
+    coefficients: list[tuple[list[float], list[float], list[float]]] = []
+    kept: list[int] = []
+    for i, poly in enumerate(polys.tolist()):
+        xs, ys = [x for x, _ in poly], [y for _, y in poly]
+        nxt = poly[1:] + poly[:1]
+        cross = [ax * by - bx * ay for (ax, ay), (bx, by) in zip(poly, nxt, strict=True)]
+        area2 = sum(cross)
+        if abs(area2) <= 1e-12 * sum(abs(t) for t in cross):  # also no area at all: numpy decides
+            return None
+        c0, c1 = max(math.ceil(min(xs) - 0.5), 0), min(math.floor(max(xs) - 0.5), width - 1)
+        r0, r1 = max(math.ceil(min(ys) - 0.5), 0), min(math.floor(max(ys) - 0.5), height - 1)
+        if c1 < c0 or r1 < r0:
+            continue
+        sign = 1.0 if area2 > 0 else -1.0
+        a, b, c = [], [], []
+        for (ax, ay), (bx, by) in zip(poly, nxt, strict=True):
+            ex, ey = (bx - ax) * sign, (by - ay) * sign
+            a.append(-ey)
+            b.append(ex)
+            c.append(ey * ax - ex * ay)
+        boxes.append((c0, r0, c1 - c0, r1 - r0))
+        coefficients.append((a, b, c))
+        kept.append(i)
+    if not kept:
+        return _CoverSetup(*(np.zeros((0, 0)),) * 5, np.zeros(0, dtype=np.intp), None)
+    bw = max(box[2] for box in boxes) + 1
+    bh = max(box[3] for box in boxes) + 1
+    nan = math.nan
+    xs = [[c0 + (j + 0.5) if j <= sx else nan for j in range(bw)] for c0, _, sx, _ in boxes]
+    ys = [[r0 + (i + 0.5) if i <= sy else nan for i in range(bh)] for _, r0, _, sy in boxes]
+    a, b, c = np.array(coefficients).transpose(1, 0, 2)  # (N, K) each
+    base = np.array([r0 * width + c0 for c0, r0, _, _ in boxes], dtype=np.intp)
+    polygon = None if len(kept) == len(polys) else np.array(kept, dtype=np.intp)
+    return _CoverSetup(np.array(xs), np.array(ys), a, b, c, base, polygon)
+
+
+def cover_tolerance(polygon: np.ndarray, height: int, width: int) -> float:
+    """A distance ``tau`` [px] such that every polygon whose corners all lie within ``tau`` (per coordinate)
+    of ``polygon``'s covers exactly the same pixels under :func:`convex_cover`; 0.0 if none can be given.
+
+    A pixel's outcome only changes when a test crosses zero, so it suffices that moving the corners by
+    ``tau`` cannot cross any of them: the box ends ``ceil(min - 0.5)`` / ``floor(max - 0.5)`` (each extreme's
+    distance to its rounding step), the sign of the area, and every edge value ``e = A x + B y + C`` of a
+    box pixel. With coordinates and pixel centres at most ``L`` in size, moving corners by ``tau`` moves
+    ``A`` and ``B`` by at most ``2 tau``, ``C`` by ``8 L tau``, so ``e`` by ``12 L tau``, and twice the area
+    by ``4 K L tau`` (``K`` corners); the rounding of either evaluation adds far less than ``1e-12 L^2``.
+    Half of the largest safe ``tau`` is returned. This lets a caller keep the pixels of a shape that is
+    fixed in the image up to rounding (the ego in its own camera) instead of rasterising it again.
+    """
+    poly = np.asarray(polygon, dtype=np.float64)
+    size = max(float(np.abs(poly).max()), float(height), float(width)) + 2.0
+    rounding = 1e-12 * size * size
+    ends = np.concatenate([poly.min(axis=0), poly.max(axis=0)]) - 0.5
+    box_gap = float(np.abs(ends - np.round(ends)).min()) - 1e-9
+    nxt = poly[_next_corner(len(poly))]
+    area2 = float((poly[:, 0] * nxt[:, 1] - nxt[:, 0] * poly[:, 1]).sum())
+    area_gap = (abs(area2) - rounding) / (4.0 * len(poly) * size)
+    margin = math.inf
+    box = _bbox(poly.min(axis=0), poly.max(axis=0), height, width)
+    if box is not None:
+        a, b, c, _ = _edge_functions(poly[None])
+        xs, ys = _centres(*box)
+        edge = a[0, :, None, None] * xs[None] + (b[0, :, None, None] * ys[None] + c[0, :, None, None])
+        margin = float(np.abs(edge).min())
+    edge_gap = (margin - 2.0 * rounding) / (12.0 * size)
+    return max(min(box_gap / 2.0, area_gap, edge_gap) / 2.0, 0.0)
+
+
+def _read_only(array: np.ndarray) -> np.ndarray:
+    array.flags.writeable = False
+    return array
+
+
+_BOX_STEPS = [_read_only(np.arange(256.0)), _read_only(np.arange(256.0) + 0.5)]  # grown by _box_steps
+
+
+def _box_steps(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """At least ``n`` box steps ``0, 1, 2, ...`` and pixel-centre offsets ``0.5, 1.5, ...`` (cached)."""
+    if len(_BOX_STEPS[0]) < n:
+        steps = np.arange(2 * n, dtype=np.float64)
+        _BOX_STEPS[:] = [_read_only(steps), _read_only(steps + 0.5)]
+    return _BOX_STEPS[0], _BOX_STEPS[1]
+
+
+@functools.lru_cache(maxsize=256)
+def _box_offsets(bh: int, bw: int, width: int) -> np.ndarray:
+    """(bh, bw) flat offsets ``i * width + j`` of a box's pixels from its top-left one (cached, read-only)."""
+    return _read_only(np.arange(bh)[:, None] * width + np.arange(bw))
 
 
 def topmost(flat: np.ndarray, which: np.ndarray, size: int) -> np.ndarray:
@@ -418,14 +569,22 @@ class EgoGrid:
         ) / self.ppm  # (W*k,) metres right of the ego per sample column
         self.forward_m = self.row_forward_m[:, None] * np.ones((1, xs.size))  # (H*k, W*k)
         self.right_m = self.col_right_m[None, :] * np.ones((ys.size, 1))
+        self._image_scale = np.array([self.ppm, -self.ppm])  # (right, forward) [m] to (x, y) [px]
+        self._image_origin = np.array(self.ego_px)
 
     def world_to_image(self, points: np.ndarray, ego_position: np.ndarray, heading: float) -> np.ndarray:
-        """World points ``(..., 2)`` to continuous image coordinates (x=col, y=row)."""
+        """World points ``(..., 2)`` to continuous image coordinates (x=col, y=row).
+
+        Per point: ``right = -dx sin + dy cos``, ``forward = dx cos + dy sin``, ``x = x_e + right ppm``,
+        ``y = y_e - forward ppm``, each product and sum rounded once, as five whole-array operations.
+        """
         rel = np.asarray(points, dtype=np.float64) - np.asarray(ego_position, dtype=np.float64)
         c, s = math.cos(heading), math.sin(heading)
-        forward = rel[..., 0] * c + rel[..., 1] * s
-        right = -rel[..., 0] * s + rel[..., 1] * c
-        return np.stack([self.ego_px[0] + right * self.ppm, self.ego_px[1] - forward * self.ppm], axis=-1)
+        terms = rel[..., :, None] * np.array([[-s, c], [c, s]])  # (..., dx/dy, right/forward) products
+        image = terms[..., 0, :] + terms[..., 1, :]  # (..., 2) right, forward [m]
+        image *= self._image_scale
+        image += self._image_origin
+        return image
 
     def static_index(self, layers: StaticLayers, ego_position: np.ndarray, heading: float) -> np.ndarray:
         """Flat indices into ``layers`` of the nearest static cell under every sample point, ``(H*k, W*k)``.

@@ -105,8 +105,11 @@ class WeatherEffects:
         self.right_m = np.asarray(right_m, dtype=np.float32)
         self.shape = self.forward_m.shape
         self._maps: dict[Weather, tuple[np.ndarray, np.ndarray]] = {}
-        self._identity: set[Weather] = set()
         self._banks: dict[Weather, tuple[np.ndarray, np.ndarray | None]] = {}
+        # per weather: the gain and offset passes that change anything (x * 1 and x + 0 are exact no-ops)
+        self._passes: dict[Weather, tuple[np.ndarray | None, np.ndarray | None]] = {}
+        self._scratch = np.empty((*self.shape, 3), dtype=np.float32)  # the image being weathered
+        self._scratch_channels = [self._scratch[..., c] for c in range(3)]
 
     def frame_banks(self, weather: Weather) -> tuple[np.ndarray, np.ndarray | None]:
         """(add, keep) on a (2H, 2W) tile: sensor noise plus rain light, and the rain's transmission or None.
@@ -131,8 +134,10 @@ class WeatherEffects:
         """(gain, offset), each (H, W, 3) float32: ``out = rgb * gain + offset`` before noise and rain."""
         if weather not in self._maps:
             gain, offset = self._maps[weather] = self._build_maps(PROFILES[weather])
-            if np.all(gain == 1.0) and np.all(offset == 0.0):
-                self._identity.add(weather)  # clear noon: skip two passes over the image
+            self._passes[weather] = (
+                None if np.all(gain == 1.0) else gain,  # clear noon
+                None if np.all(offset == 0.0) else offset,  # no haze: clear noon, the night
+            )
         return self._maps[weather]
 
     def _build_maps(self, p: WeatherProfile) -> tuple[np.ndarray, np.ndarray]:
@@ -150,13 +155,25 @@ class WeatherEffects:
         return gain.astype(np.float32), offset.astype(np.float32)
 
     def apply(self, rgb: np.ndarray, weather: Weather | str, seed: int) -> np.ndarray:
-        """The weathered copy of a clear-weather ``(H, W, 3)`` uint8 image; same seed, same pixels."""
+        """The weathered copy of a clear-weather ``(H, W, 3)`` uint8 image; same seed, same pixels.
+
+        ``rgb`` may be a strided view (the colour bytes of an RGBA frame). The float32 passes run in place
+        on one scratch image: ``(rgb * gain + offset) * keep + add``, clipped, truncated to uint8.
+        """
         weather = Weather(weather)
-        gain, offset = self.maps(weather)
+        if weather not in self._passes:
+            self.maps(weather)
+        gain, offset = self._passes[weather]
         h, w = self.shape
-        out = rgb.astype(np.float32)
-        if weather not in self._identity:
+        out = self._scratch
+        if rgb.flags.c_contiguous:
+            np.copyto(out, rgb)
+        else:  # channel by channel: three long strided copies beat one with a 3-element inner loop
+            for c, channel in enumerate(self._scratch_channels):
+                np.copyto(channel, rgb[..., c])
+        if gain is not None:
             out *= gain
+        if offset is not None:
             out += offset
         add, keep = self.frame_banks(weather)
         dy, dx = window_offset(seed, h, w)

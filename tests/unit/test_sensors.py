@@ -15,11 +15,22 @@ from dtcp_bench.sensors import (
     BevConfig,
     Camera,
     CameraConfig,
+    CameraFrame,
     bev_channels,
     convex_cover,
     convex_footprint,
     static_layers,
 )
+from dtcp_bench.sensors.camera import ACTOR_CLASS, ACTOR_REACH, LIGHT_CLASS, LIGHT_RGB, actor_rgb
+from dtcp_bench.sensors.raster import (
+    SMALL_BATCH,
+    EgoGrid,
+    cover_tolerance,
+    light_box_square,
+    pack_rgbs,
+    stop_line_quad,
+)
+from dtcp_bench.sensors.weather import window_offset
 from dtcp_bench.types import ActorKind, JunctionKind, LightState, SemanticClass, Weather
 from dtcp_bench.world.scene import ActorSnapshot, SceneSnapshot
 from dtcp_bench.world.town import Town, list_towns, load_town
@@ -304,3 +315,237 @@ def test_bev_stop_signs_channel():
     out = bev.render(scene_before_stop_line(town, k))
     assert out[bev.channel_index["stop_signs"]].sum() > 0
     assert out[bev.channel_index["lights_red"]].sum() == 0
+
+
+# ------------------------------------------------------------------------------------------------------------
+# The fast paths against the straightforward implementation they replaced, bit for bit
+# ------------------------------------------------------------------------------------------------------------
+
+
+def reference_convex_cover(polygons: np.ndarray, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """convex_cover as first written: one box size for the batch, one pass per edge, no set-up shortcuts."""
+    empty = np.zeros(0, dtype=np.intp)
+    polys = np.asarray(polygons, dtype=np.float64)
+    if polys.ndim != 3 or len(polys) == 0:
+        return empty, empty
+    start = np.maximum(np.ceil(polys.min(axis=1) - 0.5), 0).astype(np.intp)
+    span = np.minimum(np.floor(polys.max(axis=1) - 0.5), (width - 1, height - 1)).astype(np.intp) - start
+    nxt = polys[:, (np.arange(polys.shape[1]) + 1) % polys.shape[1]]
+    area2 = (polys[..., 0] * nxt[..., 1] - nxt[..., 0] * polys[..., 1]).sum(axis=1)
+    sign = np.where(area2 > 0, 1.0, -1.0)[:, None]
+    ex, ey = (nxt[..., 0] - polys[..., 0]) * sign, (nxt[..., 1] - polys[..., 1]) * sign
+    a, b, c = -ey, ex, ey * polys[..., 0] - ex * polys[..., 1]
+    ok = (span.min(axis=1) >= 0) & (area2 != 0.0)
+    if not ok.any():
+        return empty, empty
+    bw, bh = (span[ok].max(axis=0) + 1).tolist()
+    dx, dy = np.arange(bw), np.arange(bh)
+    xs = start[:, 0, None] + dx + 0.5
+    ys = start[:, 1, None] + dy + 0.5
+    inside = (dx <= span[:, 0, None])[:, None, :] & ((dy <= span[:, 1, None]) & ok[:, None])[:, :, None]
+    for k in range(polys.shape[1]):
+        inside &= (a[:, k, None] * xs)[:, None, :] + (b[:, k, None] * ys + c[:, k, None])[:, :, None] >= 0.0
+    lin = np.flatnonzero(inside)
+    which, rem = np.divmod(lin, bh * bw)
+    i, j = np.divmod(rem, bw)
+    return (start[which, 1] + i) * width + start[which, 0] + j, which
+
+
+def reference_world_to_image(grid: EgoGrid, points: np.ndarray, position: np.ndarray, heading: float):
+    rel = np.asarray(points, dtype=np.float64) - np.asarray(position, dtype=np.float64)
+    c, s = math.cos(heading), math.sin(heading)
+    forward = rel[..., 0] * c + rel[..., 1] * s
+    right = -rel[..., 0] * s + rel[..., 1] * c
+    return np.stack([grid.ego_px[0] + right * grid.ppm, grid.ego_px[1] - forward * grid.ppm], axis=-1)
+
+
+def reference_render(camera: Camera, scene: SceneSnapshot, weather: Weather | None, seed: int = 0):
+    """A camera frame the straightforward way: every cell through the clipped static index, every light near
+    the ego and every actor in one batch with the ego last, then the weather in whole-image float32 passes."""
+    g, ego, town, cfg = camera.grid, scene.ego, camera.town, camera.config
+    h, w = g.height, g.width
+    packed = camera.layers.packed[g.static_index(camera.layers, ego.position, ego.heading)].ravel()
+    instance = np.zeros(h * w, dtype=np.int32)
+    shapes, values, ids = [], [], []
+    signalised = [k for k, a in enumerate(town.approaches) if a.kind == JunctionKind.SIGNALISED]
+    lights = [
+        np.stack(
+            [stop_line_quad(town, k, cfg.light_line_width), light_box_square(town, k, cfg.light_box_size)]
+        )
+        for k in signalised
+    ]
+    corners = np.array(lights).reshape(-1, 8, 2)
+    reach = float(np.ptp(corners, axis=1).max()) if lights else 0.0
+    d2 = ((corners.mean(axis=1) - ego.position) ** 2).sum(axis=1)
+    for k, light, near in zip(signalised, lights, d2 < (g.max_distance_m() + reach) ** 2, strict=True):
+        if near:
+            state = scene.light_states[k]
+            shapes += list(light)
+            values += [int(pack_rgbs([LIGHT_RGB[state]], [LIGHT_CLASS[state]])[0])] * 2
+            ids += [LIGHT_INSTANCE_BASE + k] * 2
+    radius2 = (g.max_distance_m() + ACTOR_REACH) ** 2
+    for actor in [*(a for a in scene.actors if ((a.position - ego.position) ** 2).sum() < radius2), ego]:
+        shapes.append(actor.polygon)
+        values.append(int(pack_rgbs([actor_rgb(actor)], [ACTOR_CLASS[actor.kind]])[0]))
+        ids.append(actor.id)
+    image = reference_world_to_image(g, np.array(shapes, dtype=np.float64), ego.position, ego.heading)
+    flat, which = reference_convex_cover(image, h, w)
+    owner = np.full(h * w, -1)
+    np.maximum.at(owner, flat, which)
+    top = owner[flat] == which
+    packed[flat[top]] = np.array(values, dtype=np.uint32)[which[top]]
+    instance[flat[top]] = np.array(ids, dtype=np.int32)[which[top]]
+    rgba = packed.view(np.uint8).reshape(h, w, 4)
+    rgb = np.ascontiguousarray(rgba[..., :3])
+    if weather is not None:
+        gain, offset = camera.weather.maps(weather)
+        add, keep = camera.weather.frame_banks(weather)
+        dy, dx = window_offset(seed, h, w)
+        out = rgb.astype(np.float32) * gain + offset
+        if keep is not None:
+            out *= keep[dy : dy + h, dx : dx + w]
+        out += add[dy : dy + h, dx : dx + w]
+        rgb = np.clip(out, 0.0, 255.0).astype(np.uint8)
+    return CameraFrame(rgb, rgba[..., 3].copy(), instance.reshape(h, w))
+
+
+def random_convex_polygons(rng: np.random.Generator, count: int, scale: float = 1.0) -> np.ndarray:
+    """Rectangles of any size and heading (either winding), some on pixel-centre lines, some degenerate."""
+    polys = []
+    for _ in range(count):
+        c, h, (half_l, half_w) = rng.uniform(-10, 70, 2), rng.uniform(0, 6.3), rng.uniform(0.2, 12, 2) * scale
+        if rng.random() < 0.2:
+            h = rng.choice([0.0, math.pi / 2, math.pi])  # axis-aligned: coefficients of exactly 0 and 1e-16
+        u, v = np.array([math.cos(h), math.sin(h)]) * half_l, np.array([-math.sin(h), math.cos(h)]) * half_w
+        poly = np.array([c + u + v, c - u + v, c - u - v, c + u - v])[:: rng.choice([1, -1])]
+        if rng.random() < 0.25:
+            poly = np.round(poly * 2) / 2  # edges through pixel centres: tests that are exactly 0
+        if rng.random() < 0.05:
+            poly[:] = poly[0]  # no area
+        polys.append(poly)
+    return np.array(polys)
+
+
+def test_convex_cover_is_the_reference_rasteriser_bit_for_bit():
+    rng = np.random.default_rng(7)
+    for trial in range(600):
+        count = int(rng.integers(1, 3 * SMALL_BATCH))  # both the small-batch and the array set-up
+        polys = random_convex_polygons(rng, count, scale=rng.uniform(0.2, 2.0))
+        height, width = int(rng.integers(1, 70)), int(rng.integers(1, 70))
+        flat, which = convex_cover(polys, height, width)
+        ref_flat, ref_which = reference_convex_cover(polys, height, width)
+        np.testing.assert_array_equal(flat, ref_flat, err_msg=f"trial {trial}")
+        np.testing.assert_array_equal(which, ref_which, err_msg=f"trial {trial}")
+    triangles = np.array([[[3.2, 4.1], [20.5, 7.7], [9.0, 25.3]], [[30.0, 2.0], [31.0, 40.0], [50.0, 20.0]]])
+    for got, ref in zip(
+        convex_cover(triangles, 40, 60), reference_convex_cover(triangles, 40, 60), strict=True
+    ):
+        np.testing.assert_array_equal(got, ref)
+
+
+def test_world_to_image_is_the_reference_transform_bit_for_bit():
+    rng = np.random.default_rng(11)
+    grid = EgoGrid(128, 96, 3.0, 0.8)
+    for _ in range(50):
+        points = rng.uniform(-500, 500, (7, 4, 2))
+        position, heading = rng.uniform(-500, 500, 2), float(rng.uniform(-7, 7))
+        np.testing.assert_array_equal(
+            grid.world_to_image(points, position, heading),
+            reference_world_to_image(grid, points, position, heading),
+        )
+
+
+def test_cover_tolerance_keeps_exactly_the_same_pixels():
+    rng = np.random.default_rng(5)
+    tested = 0
+    for _ in range(200):
+        poly = random_convex_polygons(rng, 1)[0] + 30.0
+        tau = cover_tolerance(poly, 64, 80)
+        if tau == 0.0:
+            continue
+        tested += 1
+        expected = convex_cover(poly[None], 64, 80)[0]
+        for _ in range(5):
+            moved = poly + rng.choice([-tau, tau], poly.shape) * rng.choice([1.0, rng.random()])
+            np.testing.assert_array_equal(convex_cover(moved[None], 64, 80)[0], expected)
+    assert tested > 100
+    on_centres = np.array([[10.5, 10.5], [20.5, 10.5], [20.5, 15.5], [10.5, 15.5]])  # edges through centres
+    assert cover_tolerance(on_centres, 64, 80) == 0.0
+
+
+def varied_scenes(town: Town, frames: int, rng: np.random.Generator, turning: bool) -> list[SceneSnapshot]:
+    """A drive past a signalised stop line with actors of every kind around (overlapping each other and the
+    ego), changing lights, and a heading that turns (or stays the same, as on a straight)."""
+    base = scene_before_stop_line(town, signalised(town), distance=25.0)
+    kinds = [ActorKind.VEHICLE, ActorKind.CYCLIST, ActorKind.PEDESTRIAN, ActorKind.OBSTACLE]
+    scenes = []
+    for k in range(frames):
+        heading = base.ego.heading + (0.13 * k if turning else 0.0)
+        ego = rectangle(1, ActorKind.EGO, ahead(base.ego, 1.7 * k), heading)
+        actors = tuple(
+            rectangle(
+                10 + i,
+                kinds[i % 4],
+                ahead(ego, *rng.uniform([-15, -12], [45, 12])),
+                float(rng.uniform(0, 6.3)),
+                *rng.uniform([0.5, 0.5], [12.0, 2.6]),
+            )
+            for i in range(int(rng.integers(0, 9)))
+        )
+        lights = tuple(LightState(int(x)) for x in rng.integers(0, 3, len(town.approaches)))
+        scenes.append(dataclasses.replace(base, ego=ego, actors=actors, light_states=lights))
+    return scenes
+
+
+@pytest.mark.parametrize("turning", [True, False])
+def test_camera_frames_are_the_reference_frames_bit_for_bit(turning):
+    rng = np.random.default_rng(3)
+    for name in list_towns()[::2]:
+        town = load_town(name)
+        if not any(a.kind == JunctionKind.SIGNALISED for a in town.approaches):
+            continue
+        for config in (CameraConfig(), CameraConfig(width=96, height=64, pixels_per_metre=2.0)):
+            camera = Camera(town, config)
+            for k, scene in enumerate(varied_scenes(town, 16, rng, turning)):
+                weather, seed = list(Weather)[k % 4], int(rng.integers(0, 2**31))
+                for got, ref in zip(
+                    camera.render(scene, weather, seed),
+                    reference_render(camera, scene, weather, seed),
+                    strict=True,
+                ):
+                    np.testing.assert_array_equal(got, ref, err_msg=f"{name} {config} frame {k} {weather}")
+                    assert got.flags.c_contiguous
+                for got, ref in zip(
+                    camera.render_clear(scene), reference_render(camera, scene, None), strict=True
+                ):
+                    np.testing.assert_array_equal(got, ref, err_msg=f"{name} {config} frame {k} clear")
+
+
+def test_camera_frames_at_and_beyond_the_town_edge_are_the_reference_frames(town):
+    camera = Camera(town)
+    xmin, ymin, xmax, ymax = town.bounds
+    lights = tuple(LightState.RED for _ in town.approaches)
+    for k, (x, y) in enumerate(
+        [(xmin, ymin), (xmin - 80.0, ymin + 10.0), (xmax + 3.0, ymax - 5.0), (xmax, ymin)]
+    ):
+        ego = rectangle(1, ActorKind.EGO, (x, y), 0.7 * k)
+        other = rectangle(2, ActorKind.VEHICLE, (x + 4.0, y + 1.0), 0.1)
+        scene = SceneSnapshot(0.0, ego, (other,), lights)
+        for got, ref in zip(
+            camera.render(scene, Weather.CLOUDY_SUNSET, k),
+            reference_render(camera, scene, Weather.CLOUDY_SUNSET, k),
+            strict=True,
+        ):
+            np.testing.assert_array_equal(got, ref)
+
+
+def test_a_reshaped_ego_is_rasterised_again(town):
+    """The ego's pixels are kept between frames only while its polygon stays put in the image."""
+    camera = Camera(town)
+    base = scene_before_stop_line(town, signalised(town))
+    for length, width in [(4.5, 1.9), (4.5, 1.9), (6.0, 2.4), (2.0, 1.0), (4.5, 1.9)]:
+        ego = rectangle(1, ActorKind.EGO, base.ego.position, base.ego.heading, length, width)
+        scene = dataclasses.replace(base, ego=ego)
+        np.testing.assert_array_equal(
+            camera.render(scene).instance, reference_render(camera, scene, None).instance
+        )
