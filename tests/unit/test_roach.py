@@ -220,15 +220,19 @@ def test_behaviour_clone_weights_braking_and_fits_the_demonstrations(roach_env) 
     )
     policy = model.policy
 
-    def nll() -> float:
-        with th.no_grad():
-            _, log_prob, _ = policy.evaluate_actions(
-                {"bev": th.as_tensor(bev), "measurements": th.as_tensor(meas)},
-                th.as_tensor(demos["actions"]).clamp(-0.98, 0.98),
-            )
-        return float(-log_prob.mean())
+    target = th.as_tensor(demos["actions"]).clamp(-0.9, 0.9)  # BCConfig.action_margin = 0.1
 
-    before = nll()
+    def fit() -> tuple[float, float]:
+        """(NLL, mean L1 of the Beta mode) of the demonstrations."""
+        with th.no_grad():
+            obs = {"bev": th.as_tensor(bev), "measurements": th.as_tensor(meas)}
+            _, log_prob, _ = policy.evaluate_actions(obs, target)
+            mode = policy.get_distribution(obs).mode()
+        return float(-log_prob.mean()), float((mode - target).abs().sum(dim=-1).mean())
+
+    nll_before, l1_before = fit()
     stats = behaviour_clone(policy, demos, BCConfig(epochs=3, batch_size=32), seed=0)
     assert stats["bc_braking_frames"] == 32 and stats["bc_samples"] == n
-    assert nll() < before - 0.5
+    nll_after, l1_after = fit()
+    assert nll_after < nll_before - 0.2
+    assert l1_after < 0.5 * l1_before

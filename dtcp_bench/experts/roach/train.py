@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from dtcp_bench.errors import ConfigError, DtcpBenchError, did_you_mean
+from dtcp_bench.experts.roach.control import MEASUREMENT_SPEED_SCALE
 from dtcp_bench.experts.roach.env_wrapper import RoachEnv, RoachEnvConfig
 
 log = logging.getLogger(__name__)
@@ -68,8 +69,13 @@ class BCConfig:
     learning_rate: float = 3e-4
     max_grad_norm: float = 1.0
     action_margin: float = (
-        0.02  # targets clipped into ±(1 - margin): a Beta with α, β > 1 has zero density at ±1
+        0.1  # targets clipped into ±(1 - margin): a Beta with α, β > 1 has zero density at ±1, and
+        # near it the likelihood rewards ever larger α, β without bound
     )
+    # L1 between the Beta's mode (the action the agent drives with) and the expert's action, added to the
+    # likelihood: the likelihood alone, on labels that sit at both ends (full throttle / holding the brake),
+    # settles on a flat Beta (α = β = 1) whose mode is meaningless
+    mode_weight: float = 1.0
     value_weight: float = 0.5  # × MSE(value, discounted return to go)
     # DAgger (Ross et al. 2011): after the first fit, ``dagger_rounds`` times drive ``dagger_steps`` steps
     # with the current policy (the expert's action with probability ``dagger_expert_share``), label each state
@@ -81,7 +87,13 @@ class BCConfig:
     randomise_previous_control: bool = True
     # braking is rare but decides every infraction: frames where the expert brakes get this share of the
     # total weight in the likelihood (0: the frames' own share)
-    brake_share: float = 0.3
+    brake_share: float = 0.0
+    # the inertia problem (Codevilla et al. 2019): at a standstill the expert holds the brake for seconds
+    # (lights, stop signs, traffic) and accelerates for one frame, so a clone learns "stopped: stay
+    # stopped". Frames below standstill_speed where the expert accelerates get this share of the standstill
+    # frames' weight (0: their own share), so the policy must read the BEV to decide when to go.
+    standstill_go_share: float = 0.5
+    standstill_speed: float = 0.5  # [m/s]
     dagger_rounds: int = 0
     dagger_steps: int = 5000  # [env steps] per round
     dagger_expert_share: float = 0.2  # [-] probability of executing the expert's action
@@ -331,6 +343,15 @@ def behaviour_clone(policy: Any, demos: dict[str, np.ndarray], bc: BCConfig, see
     if bc.brake_share > 0 and 0 < n_brake < n:
         weights[braking] = bc.brake_share * n / n_brake
         weights[~braking] = (1 - bc.brake_share) * n / (n - n_brake)
+    n_go = 0
+    if bc.standstill_go_share > 0:
+        still = meas[:, 4] * MEASUREMENT_SPEED_SCALE < bc.standstill_speed
+        go, hold = still & (actions[:, 0] > 0), still & (actions[:, 0] <= 0)
+        n_go, n_hold = int(go.sum()), int(hold.sum())
+        if n_go and n_hold:
+            total = float(weights[still].sum())
+            weights[go] *= bc.standstill_go_share * total / float(weights[go].sum())
+            weights[hold] *= (1 - bc.standstill_go_share) * total / float(weights[hold].sum())
     policy.set_training_mode(True)
     nll = vloss = float("nan")
     for epoch in range(bc.epochs):
@@ -347,6 +368,9 @@ def behaviour_clone(policy: Any, demos: dict[str, np.ndarray], bc: BCConfig, see
             log_prob = dist.log_prob(actions[idx])
             values = policy.value_net(policy.mlp_extractor.forward_critic(features.detach())).squeeze(-1)
             loss_nll = -(weights[idx] * log_prob).mean()
+            if bc.mode_weight > 0:
+                mode_error = (dist.mode() - actions[idx]).abs().sum(dim=-1)
+                loss_nll = loss_nll + bc.mode_weight * (weights[idx] * mode_error).mean()
             loss_v = th.nn.functional.mse_loss(values, returns[idx])
             opt.zero_grad()
             (loss_nll + bc.value_weight * loss_v).backward()
@@ -355,13 +379,14 @@ def behaviour_clone(policy: Any, demos: dict[str, np.ndarray], bc: BCConfig, see
             tot_nll += loss_nll.item() * len(idx)
             tot_v += loss_v.item() * len(idx)
         nll, vloss = tot_nll / n, tot_v / n
-        log.info("BC epoch %d/%d: action NLL %.3f, value MSE %.3f", epoch + 1, bc.epochs, nll, vloss)
+        log.info("BC epoch %d/%d: action loss %.3f, value MSE %.3f", epoch + 1, bc.epochs, nll, vloss)
     policy.set_training_mode(False)
     return {
         "bc_action_nll": nll,
         "bc_value_mse": vloss,
         "bc_samples": float(n),
         "bc_braking_frames": float(n_brake),
+        "bc_standstill_go_frames": float(n_go),
     }
 
 
