@@ -60,6 +60,8 @@ STUCK_BEHIND_OBSTACLE_TIME = 5.0  # [s] stopped behind a static obstacle before 
 CRASH_CLEAR_TIME = 3.0  # [s] crashed background actors are removed (and replaced) after this
 GOAL_DISTANCE = 10.0  # [m] the route is complete within this of its end, past 99 % progress
 PROGRESS_WINDOW = 8  # [m] of dense route searched ahead of the current progress each step
+MIN_ACTORS_FOR_NUMPY_CORNERS = 16  # [] below this many actors, snapshot corners are cheaper in Python floats
+_CORNER_SIGNS = np.array([[-1.0, -1.0], [-1.0, 1.0], [1.0, 1.0], [1.0, -1.0]])  # rear-right ... front-right
 
 
 def default_config() -> dict[str, Any]:
@@ -555,12 +557,18 @@ class RouteDriveEnv(AbstractEnv):
         """A snapshot of only the actors within ``radius`` metres of the ego (not cached)."""
         assert self.traffic is not None and self.route is not None
         ego = self.road.ego
-        others = [v for v in self.road.vehicles + self.road.objects if v is not ego]
-        if others:
-            pos = np.array([o.position for o in others])
-            near = np.flatnonzero(((pos - ego.position) ** 2).sum(axis=1) < radius**2).tolist()
-            others = [others[i] for i in near]
-        snaps = _snapshots([ego, *others])
+        ego_x, ego_y = ego.position.tolist()
+        radius_sq = radius**2
+        near = [ego]
+        # a scalar loop: cheaper than gathering a few dozen positions into an array when most are culled, and
+        # the same float operations as ((positions - ego) ** 2).sum(axis=1) < radius**2, so the same actors
+        for obj in self.road.vehicles + self.road.objects:
+            if obj is not ego:
+                x, y = obj.position.tolist()
+                dx, dy = x - ego_x, y - ego_y
+                if dx * dx + dy * dy < radius_sq:
+                    near.append(obj)
+        snaps = _snapshots(near)
         return SceneSnapshot(
             time=float(self.road.time),
             ego=snaps[0],
@@ -776,43 +784,58 @@ def _default_town() -> str:
 
 
 def _snapshots(objects: list) -> list[ActorSnapshot]:
-    """Snapshots with each object's rectangle (LENGTH × WIDTH about its position and heading), all at once.
+    """Snapshots with each object's rectangle (LENGTH × WIDTH about its position and heading).
 
     Same corners as highway-env's ``RoadObject.polygon()`` (rear-right, rear-left, front-left, front-right in
-    its frame), computed in one numpy expression instead of one small matrix product per object.
+    its frame), ``(c·lx − s·ly + x, s·lx + c·ly + y)`` with the sines and cosines from one numpy call each.
     """
     if not objects:
         return []
     pos = np.array([o.position for o in objects], dtype=float)
     heading = np.array([o.heading for o in objects], dtype=float)
-    half_l = np.array([o.LENGTH / 2 for o in objects])
-    half_w = np.array([o.WIDTH / 2 for o in objects])
-    local = np.stack(
-        [
-            np.stack([-half_l, -half_w], 1),
-            np.stack([-half_l, half_w], 1),
-            np.stack([half_l, half_w], 1),
-            np.stack([half_l, -half_w], 1),
-        ],
-        axis=1,
-    )  # (N, 4, 2)
-    c, s = np.cos(heading)[:, None], np.sin(heading)[:, None]
-    world = np.stack([c * local[..., 0] - s * local[..., 1], s * local[..., 0] + c * local[..., 1]], -1)
-    world += pos[:, None, :]
+    corners = _corners_scalar if len(objects) < MIN_ACTORS_FOR_NUMPY_CORNERS else _corners_numpy
+    polygons = corners(objects, pos, heading)
     snaps = []
-    for k, o in enumerate(objects):
+    for o, polygon, position, yaw in zip(objects, polygons, pos, heading.tolist(), strict=True):
         kind = getattr(o, "kind", None)
         snaps.append(
             ActorSnapshot(
                 id=int(getattr(o, "actor_id", 0)),
                 kind=kind if isinstance(kind, ActorKind) else actor_kind(o),
-                polygon=world[k],
-                position=pos[k],
-                heading=float(heading[k]),
+                polygon=polygon,
+                position=position,
+                heading=yaw,
                 speed=float(o.speed),
             )
         )
     return snaps
+
+
+def _corners_numpy(objects: list, pos: np.ndarray, heading: np.ndarray) -> np.ndarray:
+    """(N, 4, 2) corners in one elementwise numpy expression over all objects."""
+    local = np.array([(o.LENGTH / 2, o.WIDTH / 2) for o in objects])[:, None, :] * _CORNER_SIGNS
+    lx, ly = local[..., 0], local[..., 1]
+    c, s = np.cos(heading)[:, None], np.sin(heading)[:, None]
+    polygons = np.empty((len(objects), 4, 2))
+    np.subtract(c * lx, s * ly, out=polygons[..., 0])
+    np.add(s * lx, c * ly, out=polygons[..., 1])
+    polygons += pos[:, None, :]
+    return polygons
+
+
+def _corners_scalar(objects: list, pos: np.ndarray, heading: np.ndarray) -> np.ndarray:
+    """The same corners from the same float operations in the same order, in Python floats one object at a
+    time: for the few actors of a camera frame this beats a dozen small numpy calls, bit for bit the same."""
+    cos, sin = np.cos(heading).tolist(), np.sin(heading).tolist()
+    corners: list[float] = []
+    for o, (x, y), c, s in zip(objects, pos.tolist(), cos, sin, strict=True):
+        front, left = o.LENGTH / 2, o.WIDTH / 2
+        rear, right = -front, -left
+        corners += (c * rear - s * right + x, s * rear + c * right + y)
+        corners += (c * rear - s * left + x, s * rear + c * left + y)
+        corners += (c * front - s * left + x, s * front + c * left + y)
+        corners += (c * front - s * right + x, s * front + c * right + y)
+    return np.array(corners).reshape(-1, 4, 2)
 
 
 def _segments_cross(a0: np.ndarray, a1: np.ndarray, b0: np.ndarray, b1: np.ndarray) -> bool:

@@ -9,16 +9,19 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
+from dtcp_bench.sensors.camera import ACTOR_REACH
 from dtcp_bench.types import ActorKind, LightState, RoadOption
-from dtcp_bench.world.actors import Pedestrian, TownVehicle
+from dtcp_bench.world.actors import Pedestrian, StaticObstacle, TownVehicle, actor_kind
 from dtcp_bench.world.env import (
     MAX_ACCELERATION,
     MAX_DECELERATION,
     MAX_STEERING_ANGLE,
+    MIN_ACTORS_FOR_NUMPY_CORNERS,
     RouteDriveEnv,
     control_to_vehicle_action,
     resolve_config,
 )
+from dtcp_bench.world.scene import ActorSnapshot, SceneSnapshot
 from dtcp_bench.world.traffic import SignalPlan
 
 QUIET = {"vehicles": 0, "cyclists": 0, "pedestrians": 0}
@@ -284,3 +287,111 @@ def test_camera_frame_from_the_culled_scene_equals_the_full_scene_frame():
             env._scene_within(1e9), env.weather, rng_seed=env.episode_seed * 100003 + env.steps
         )
         assert np.array_equal(obs["image"], full.rgb)
+
+
+def _reference_snapshots(objects: list) -> list[ActorSnapshot]:
+    """The vectorised ``_snapshots`` as it was before the scalar rewrite, kept as the reference."""
+    if not objects:
+        return []
+    pos = np.array([o.position for o in objects], dtype=float)
+    heading = np.array([o.heading for o in objects], dtype=float)
+    half_l = np.array([o.LENGTH / 2 for o in objects])
+    half_w = np.array([o.WIDTH / 2 for o in objects])
+    local = np.stack(
+        [
+            np.stack([-half_l, -half_w], 1),
+            np.stack([-half_l, half_w], 1),
+            np.stack([half_l, half_w], 1),
+            np.stack([half_l, -half_w], 1),
+        ],
+        axis=1,
+    )  # (N, 4, 2)
+    c, s = np.cos(heading)[:, None], np.sin(heading)[:, None]
+    world = np.stack([c * local[..., 0] - s * local[..., 1], s * local[..., 0] + c * local[..., 1]], -1)
+    world += pos[:, None, :]
+    snaps = []
+    for k, o in enumerate(objects):
+        kind = getattr(o, "kind", None)
+        snaps.append(
+            ActorSnapshot(
+                id=int(getattr(o, "actor_id", 0)),
+                kind=kind if isinstance(kind, ActorKind) else actor_kind(o),
+                polygon=world[k],
+                position=pos[k],
+                heading=float(heading[k]),
+                speed=float(o.speed),
+            )
+        )
+    return snaps
+
+
+def _reference_scene_within(env: RouteDriveEnv, radius: float) -> SceneSnapshot:
+    """``RouteDriveEnv._scene_within`` as it was before the scalar rewrite (numpy radius test)."""
+    ego = env.road.ego
+    others = [v for v in env.road.vehicles + env.road.objects if v is not ego]
+    if others:
+        pos = np.array([o.position for o in others])
+        near = np.flatnonzero(((pos - ego.position) ** 2).sum(axis=1) < radius**2).tolist()
+        others = [others[i] for i in near]
+    snaps = _reference_snapshots([ego, *others])
+    return SceneSnapshot(
+        time=float(env.road.time),
+        ego=snaps[0],
+        actors=tuple(snaps[1:]),
+        light_states=env.traffic.light_states(env.road.time),
+        route=env.route.points,
+    )
+
+
+def _assert_same_bits(a: ActorSnapshot, b: ActorSnapshot) -> None:
+    assert (a.id, a.kind) == (b.id, b.kind) and type(a.id) is type(b.id) is int
+    for x, y in ((a.polygon, b.polygon), (a.position, b.position)):
+        assert np.array_equal(x, y) and x.dtype == y.dtype and x.shape == y.shape
+        assert x.tobytes() == y.tobytes()  # bit for bit: signed zeros too
+    for x, y in ((a.heading, b.heading), (a.speed, b.speed)):
+        assert type(x) is type(y) is float and x == y and x.hex() == y.hex()
+
+
+def test_culled_scene_equals_the_reference_implementation_bit_for_bit():
+    busy = {"vehicles": 30, "cyclists": 4, "pedestrians": 20}
+    env = RouteDriveEnv(config={"town": "town05_mixed", "render_camera": False, **busy})
+    env.reset(seed=7)
+    ego = env.road.ego
+    for k, (ahead, left, heading) in enumerate(((12.0, 3.0, 0.0), (30.0, -4.0, 1.3), (-20.0, 0.0, -2.9))):
+        forward = np.array([math.cos(ego.heading), math.sin(ego.heading)])
+        side = np.array([-forward[1], forward[0]])
+        env.road.objects.append(  # parked cars, boxes and barriers around the start: the obstacle path too
+            StaticObstacle(env.road, ego.position + ahead * forward + left * side, heading, 1.0 + k, 0.5 + k)
+        )
+    env.camera_frame()
+    camera_radius = env._camera.grid.max_distance_m() + ACTOR_REACH  # what camera_frame() asks for
+    rng = np.random.default_rng(0)
+    seen_actors = full_scenes = 0
+    kinds: set[ActorKind] = set()
+    sizes: set[bool] = set()  # whether a snapshot took the numpy corners (many actors) or the scalar ones
+    for step in range(120):
+        action = np.array([rng.uniform(0.2, 0.6), 0.0, rng.uniform(-0.2, 0.2)])
+        _, _, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:
+            break
+        d = np.array([o.position for o in env.road.vehicles + env.road.objects]) - ego.position
+        exact = np.sqrt((d**2).sum(axis=1))[::5].tolist()  # on the boundary: ties must be broken the same way
+        for r in (camera_radius, 15.0, 0.0, 1e9, *exact):
+            new, ref = env._scene_within(r), _reference_scene_within(env, r)
+            assert new.time == ref.time and new.light_states == ref.light_states and new.route is ref.route
+            assert len(new.actors) == len(ref.actors)
+            for a, b in zip((new.ego, *new.actors), (ref.ego, *ref.actors), strict=True):
+                _assert_same_bits(a, b)
+            seen_actors += len(new.actors)
+            kinds |= {a.kind for a in new.actors}
+            sizes.add(1 + len(new.actors) >= MIN_ACTORS_FOR_NUMPY_CORNERS)
+        if step % 10 == 0:  # the full scene shares the snapshot code
+            env._scene_cache = None
+            full = env.scene()
+            others = [v for v in env.road.vehicles + env.road.objects if v is not ego]
+            ref_full = _reference_snapshots([ego, *others])
+            for a, b in zip((full.ego, *full.actors), ref_full, strict=True):
+                _assert_same_bits(a, b)
+            full_scenes += 1
+    assert step > 100 and seen_actors > 1000 and full_scenes > 0 and sizes == {False, True}
+    assert kinds == {ActorKind.VEHICLE, ActorKind.CYCLIST, ActorKind.PEDESTRIAN, ActorKind.OBSTACLE}
