@@ -84,6 +84,12 @@ class RuleBasedConfig:
     creep_after: float = 15.0  # [s] stopped without a physical reason this long: creep
     creep_speed: float = 1.5  # [m/s]
     creep_clearance: float = 3.0  # [m] while creeping, stop for current footprints this close
+    # --- distillation targets
+    # > 0: expose synthetic Beta targets for TCP's action loss, centred on the action taken: per dimension
+    # of (acc, steer), x = (a + 1) / 2, alpha = 1 + k x, beta = 1 + k (1 - x), so the mode is exactly the
+    # action and k sets how sure it is (TCP does the same for its rule-based brake override, with
+    # (0.8, 5.5)). 0: none, and a dataset stores them as absent. Value and latent are never synthesised.
+    beta_concentration: float = 0.0  # [-]
 
     @classmethod
     def from_kwargs(cls, **kwargs: Any) -> RuleBasedConfig:
@@ -97,6 +103,18 @@ class RuleBasedConfig:
             if not isinstance(value, (int, float)) or isinstance(value, bool):
                 raise ConfigError(None, f"kwargs.{key}", "a number", value)
         return cls(**{k: float(v) for k, v in kwargs.items()})
+
+
+def synthetic_beta(control: np.ndarray, concentration: float) -> dict[str, np.ndarray] | None:
+    """Beta(alpha, beta) of (acc, steer) whose mode is the control's (see ``beta_concentration``)."""
+    if concentration <= 0:
+        return None
+    acc = float(control[0]) - float(control[1])
+    x = (np.clip(np.array([acc, float(control[2])]), -1.0, 1.0) + 1.0) / 2.0
+    return {
+        "alpha": (1.0 + concentration * x).astype(np.float32),
+        "beta": (1.0 + concentration * (1.0 - x)).astype(np.float32),
+    }
 
 
 @dataclass
@@ -143,6 +161,7 @@ class RuleBasedExpert:
         self._stand_since: float | None = None  # ego standstill start
         self._nudge: tuple[float, float, float] | None = None  # (s start, s end, offset) being passed
         self.debug: dict[str, Any] = {}
+        self.last_outputs: dict[str, np.ndarray] | None = None
 
     # ---------------------------------------------------------------- the step
     def act(self, obs: dict[str, Any]) -> np.ndarray:
@@ -231,7 +250,9 @@ class RuleBasedExpert:
             "creeping": creeping,
             "offset_now": float(np.interp(s_e, geo.s, offsets)),
         }
-        return np.array([throttle, brake, steer], dtype=np.float32)
+        control = np.array([throttle, brake, steer], dtype=np.float32)
+        self.last_outputs = synthetic_beta(control, cfg.beta_concentration)
+        return control
 
     # ---------------------------------------------------------------- geometry
     def _build_geometry(self, route: Any, town: Any) -> _RouteGeometry:

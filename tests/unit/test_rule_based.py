@@ -154,3 +154,21 @@ def test_agent_spec_file_builds_the_expert():
     agent = RuleBasedExpert(**spec.get("kwargs", {}))
     assert agent.config == RuleBasedConfig(**spec.get("kwargs", {}))
     assert all(math.isfinite(getattr(agent.config, f)) for f in RuleBasedConfig.__dataclass_fields__)
+
+
+def test_synthetic_beta_targets_have_the_action_as_mode() -> None:
+    import numpy as np
+
+    from dtcp_bench.experts.rule_based import synthetic_beta
+
+    assert synthetic_beta(np.array([0.5, 0.0, -0.2]), 0.0) is None  # off by default: stored as absent
+    out = synthetic_beta(np.array([0.5, 0.0, -0.2]), 20.0)
+    assert out is not None
+    # acc = 0.5 -> x = 0.75: alpha = 1 + 15, beta = 1 + 5; steer -0.2 -> x = 0.4: alpha 9, beta 13
+    np.testing.assert_allclose(out["alpha"], [16.0, 9.0])
+    np.testing.assert_allclose(out["beta"], [6.0, 13.0])
+    mode = (out["alpha"] - 1) / (out["alpha"] + out["beta"] - 2) * 2 - 1
+    np.testing.assert_allclose(mode, [0.5, -0.2], atol=1e-6)
+    braking = synthetic_beta(np.array([0.0, 1.0, 0.0]), 20.0)
+    assert braking is not None
+    np.testing.assert_allclose(braking["alpha"], [1.0, 11.0])  # full brake: acc = -1, x = 0

@@ -76,6 +76,7 @@ class BCConfig:
     # likelihood: the likelihood alone, on labels that sit at both ends (full throttle / holding the brake),
     # settles on a flat Beta (α = β = 1) whose mode is meaningless
     mode_weight: float = 1.0
+    nll_weight: float = 1.0  # × the negative log-likelihood
     value_weight: float = 0.5  # × MSE(value, discounted return to go)
     # DAgger (Ross et al. 2011): after the first fit, ``dagger_rounds`` times drive ``dagger_steps`` steps
     # with the current policy (the expert's action with probability ``dagger_expert_share``), label each state
@@ -367,7 +368,7 @@ def behaviour_clone(policy: Any, demos: dict[str, np.ndarray], bc: BCConfig, see
             dist = policy._get_action_dist_from_latent(policy.mlp_extractor.forward_actor(features))
             log_prob = dist.log_prob(actions[idx])
             values = policy.value_net(policy.mlp_extractor.forward_critic(features.detach())).squeeze(-1)
-            loss_nll = -(weights[idx] * log_prob).mean()
+            loss_nll = -bc.nll_weight * (weights[idx] * log_prob).mean()
             if bc.mode_weight > 0:
                 mode_error = (dist.mode() - actions[idx]).abs().sum(dim=-1)
                 loss_nll = loss_nll + bc.mode_weight * (weights[idx] * mode_error).mean()
