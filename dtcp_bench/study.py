@@ -57,7 +57,9 @@ class StudyProfile:
     name: str
     description: str
     # --- expert
-    expert: str = "agents/roach.toml"  # agent spec of the demonstrator
+    # the demonstrator: the rule-based expert with synthetic Beta targets (no Roach checkpoint has qualified
+    # yet, see README); set expert=agents/roach.toml (or any spec) to collect from another expert
+    expert: str = "agents/rule_based_beta.toml"
     qualify_suite: str = "train"
     qualify_max_routes: int | None = None  # None: the whole suite
     qualify_threshold: float = 80.0  # [DS]
@@ -82,7 +84,7 @@ class StudyProfile:
     eval_suite: str = "lav"
     eval_max_routes: int | None = None
     eval_seeds: tuple[int, ...] = (0, 1, 2)
-    expert_rows: tuple[str, ...] = ("agents/rule_based.toml", "agents/roach.toml")  # Table 1's expert rows
+    expert_rows: tuple[str, ...] = ("agents/rule_based.toml",)  # Table 1's expert rows
     # --- interpretability (Tables 3–4)
     interpret: bool = True
     interpret_max_routes: int | None = 2
@@ -123,7 +125,6 @@ PROFILES: dict[str, StudyProfile] = {
         select_max_routes=1,
         eval_suite="smoke",
         eval_seeds=(0,),
-        expert_rows=("agents/rule_based.toml",),
         interpret_max_routes=1,
         interpret_max_steps=40,
         n_boot=500,
@@ -277,14 +278,14 @@ def _spec_identity(spec_path: str) -> dict[str, Any]:
 
 
 def qualify_expert(profile: StudyProfile, out: Path) -> dict[str, Any]:
-    """The expert's qualification verdict: reused from ``<checkpoint>.qualification.json`` when it covers
-    this spec (same spec hash), suite and threshold on the whole suite; otherwise evaluated now."""
+    """The expert's qualification verdict: reused from its stored verdict (beside its checkpoint, or from
+    an earlier run of this study) when it covers this spec (same spec hash), suite and threshold; otherwise
+    evaluated now."""
     from dtcp_bench.evaluate.agent_spec import load_agent_spec
-    from dtcp_bench.experts.roach.qualify import QUALIFICATION_SUFFIX, qualify
+    from dtcp_bench.experts.roach.qualify import qualify, verdict_path
 
     spec = load_agent_spec(profile.expert)
-    anchor = spec.checkpoint if spec.checkpoint is not None else spec.path
-    stored = anchor.with_name(anchor.name + QUALIFICATION_SUFFIX)
+    stored = verdict_path(spec, out / "qualify")
     if stored.exists():
         verdict = json.loads(stored.read_text())
         covers = (

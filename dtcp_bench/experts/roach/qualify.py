@@ -25,6 +25,13 @@ def global_driving_score(summary: dict[str, Any]) -> float:
     return float(scores.get("score_composed", 0.0))
 
 
+def verdict_path(spec: Any, results_dir: Path) -> Path:
+    """Where a qualification verdict is kept: beside the checkpoint, else in the results folder."""
+    if spec.checkpoint is not None:
+        return Path(spec.checkpoint).with_name(Path(spec.checkpoint).name + QUALIFICATION_SUFFIX)
+    return Path(results_dir) / "qualification.json"
+
+
 def qualify(
     agent_spec_path: str | Path,
     suite: str | Path = "routes/train.toml",
@@ -37,7 +44,8 @@ def qualify(
     """Evaluate the agent of ``agent_spec_path`` on ``suite`` × ``seeds``; ready when global DS ≥ threshold.
 
     Returns ``(ready, verdict)``; the verdict (with the evaluator's summary) is also written to
-    ``<checkpoint>.qualification.json`` (or next to the spec when it has no checkpoint).
+    ``<checkpoint>.qualification.json`` (a spec without a checkpoint: ``qualification.json`` in the results
+    folder, so that qualifying a rule-based expert writes nothing into ``agents/``).
     """
     from dtcp_bench.evaluate import evaluate, load_agent_spec
 
@@ -76,7 +84,7 @@ def qualify(
         "written_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "summary_values": summary.get("values"),
     }
-    path = anchor.with_name(anchor.name + QUALIFICATION_SUFFIX)
+    path = verdict_path(spec, out)
     tmp = path.with_name("." + path.name + ".tmp")
     tmp.write_text(json.dumps(verdict, indent=2) + "\n")
     os.replace(tmp, path)
