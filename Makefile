@@ -24,15 +24,15 @@ EXPERT_OUT ?= runs/roach
 EXPERT_STEPS ?= 200000
 EXPERT_SEED ?= 2021
 # `make collect`: expert spec, route suite, episodes, collection seed, dataset root (re-running resumes)
-COLLECT_AGENT ?= agents/rule_based.toml
+COLLECT_AGENT ?= agents/rule_based_beta.toml
 COLLECT_SUITE ?= routes/train.toml
 EPISODES ?= 28
 COLLECT_SEED ?= 0
-DATA ?= data/rule_based_train
+DATA ?= data/rule_based_beta_train
 # `make train`: student (tcp or dtcp), seed, dataset root, run folder (re-running resumes from its last.pt)
 MODEL ?= dtcp
 TRAIN_SEED ?= 0
-TRAIN_DATA ?= data/rule_based_train
+TRAIN_DATA ?= data/rule_based_beta_train
 TRAIN_OUT ?= runs/train/$(MODEL)_seed$(TRAIN_SEED)
 
 install:  ## create .venv, install torch (CPU build) first, then the project with its dev extras

@@ -5,7 +5,6 @@ from __future__ import annotations
 import logging
 import os
 from pathlib import Path
-from typing import Any
 
 import typer
 
@@ -84,7 +83,9 @@ def evaluate_cmd(
     from dtcp_bench.evaluate.tables import render_tables
 
     try:
-        tags = _parse_tags(tag)
+        from dtcp_bench.study import parse_overrides
+
+        tags = parse_overrides(tag, option="--tag")  # KEY=VALUE, JSON values (numbers stay numbers)
         summary = evaluate(
             agent,
             suite,
@@ -103,19 +104,6 @@ def evaluate_cmd(
         raise typer.Exit(2) from None
     typer.echo(render_tables(summary))
     typer.echo(f"results: {out / 'summary.json'}")
-
-
-def _parse_tags(items: list[str]) -> dict[str, Any]:
-    """``["method=dtcp", "train_seed=0"]`` → ``{"method": "dtcp", "train_seed": 0}`` (integers as int)."""
-    from dtcp_bench.errors import ConfigError
-
-    tags: dict[str, Any] = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise ConfigError(None, "--tag", "KEY=VALUE", item)
-        tags[key] = int(value) if value.lstrip("-").isdigit() else value
-    return tags
 
 
 @app.command("collect")

@@ -540,13 +540,13 @@ def run_study(
     return ledger.data
 
 
-def parse_overrides(items: Sequence[str]) -> dict[str, Any]:
+def parse_overrides(items: Sequence[str], option: str = "--set") -> dict[str, Any]:
     """``["epochs=2", "train_seeds=[0,1]"]`` → values parsed as JSON where they parse, else strings."""
     overrides: dict[str, Any] = {}
     for item in items:
         key, sep, value = item.partition("=")
         if not sep or not key:
-            raise ConfigError(None, "--set", "KEY=VALUE", item)
+            raise ConfigError(None, option, "KEY=VALUE", item)
         try:
             overrides[key] = json.loads(value)
         except json.JSONDecodeError:

@@ -88,3 +88,31 @@ SHIPPED_TOWNS = list_towns(TOWNS_DIR)
 def shipped_town(request: pytest.FixtureRequest) -> Town:
     """Each town in ``routes/towns`` in turn, built once per session."""
     return load_town(request.param)
+
+
+def tiny_student_checkpoint(path: Path, size: int = 64, seed: int = 0, model: str = "dtcp") -> Path:
+    """A randomly initialised narrow TCP saved as a training checkpoint (for agent and driver tests)."""
+    from dataclasses import asdict
+
+    import torch
+
+    from dtcp_bench.models import TCP, TCPConfig
+    from dtcp_bench.models.checkpoint import save_atomic, versions
+
+    torch.manual_seed(seed)
+    cfg = TCPConfig(image_size=(size, size), base_width=8, layer4_stride=1)
+    save_atomic(
+        {
+            "model": TCP(cfg).state_dict(),
+            "model_config": asdict(cfg),
+            "train_config": {"model": model, "seed": seed},
+            "versions": versions(),
+            "epoch": 1,
+            "optimizer": {},
+            "scheduler": {},
+            "scaler": None,
+            "state": {},
+        },
+        path,
+    )
+    return path

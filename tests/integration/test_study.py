@@ -29,6 +29,10 @@ def test_profiles_and_overrides() -> None:
         get_profile("quick", {"methods": ["tcp", "lav"]})
     with pytest.raises(ConfigError, match="--set"):
         parse_overrides(["epochs"])
+    # the same parser reads `evaluate --tag`: numbers stay numbers, names stay strings
+    assert parse_overrides(["method=dtcp", "train_seed=3"], "--tag") == {"method": "dtcp", "train_seed": 3}
+    with pytest.raises(ConfigError, match="--tag"):
+        parse_overrides(["=3"], "--tag")
 
 
 def test_ledger_skips_done_steps_and_refuses_another_profile(tmp_path: Path) -> None:

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from conftest import tiny_student_checkpoint
 from scipy import stats as sps
 
 from dtcp_bench.errors import ConfigError
@@ -262,30 +263,8 @@ SIZE = 64
 
 
 def _student(tmp_path: Path, name: str) -> Path:
-    from dataclasses import asdict
-
-    import torch
-
-    from dtcp_bench.models import TCP, TCPConfig
-    from dtcp_bench.models.checkpoint import save_atomic, versions
-
-    torch.manual_seed(len(name))
-    cfg = TCPConfig(image_size=(SIZE, SIZE), base_width=8, layer4_stride=1)
-    ckpt = tmp_path / f"{name}.pt"
-    save_atomic(
-        {
-            "model": TCP(cfg).state_dict(),
-            "model_config": asdict(cfg),
-            "train_config": {"model": name, "seed": 0},
-            "versions": versions(),
-            "epoch": 1,
-            "optimizer": {},
-            "scheduler": {},
-            "scaler": None,
-            "state": {},
-        },
-        ckpt,
-    )
+    """A tiny random student checkpoint and its agent spec, named ``name``."""
+    ckpt = tiny_student_checkpoint(tmp_path / f"{name}.pt", SIZE, seed=len(name), model=name)
     spec = tmp_path / f"{name}.toml"
     spec.write_text(
         f'name = "{name}"\nentry_point = "dtcp_bench.policy.agent:TCPAgent"\ncheckpoint = "{ckpt.name}"\n'

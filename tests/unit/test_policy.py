@@ -4,16 +4,15 @@ the fusion rule, strict checkpoint loading and the gymnasium wrapper."""
 from __future__ import annotations
 
 import math
-from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 import torch
+from conftest import tiny_student_checkpoint
 
-from dtcp_bench.models import TCP, TCPConfig
-from dtcp_bench.models.checkpoint import CheckpointError, save_atomic, versions
+from dtcp_bench.models.checkpoint import CheckpointError, save_atomic
 from dtcp_bench.policy.controllers import (
     ControllerConfig,
     PIDController,
@@ -181,26 +180,8 @@ def test_waypoint_controller_completes_a_turning_route_on_oracle_waypoints() -> 
 SIZE = 64
 
 
-def _checkpoint(tmp_path: Path, **changes: Any) -> Path:
-    torch.manual_seed(0)
-    cfg = TCPConfig(image_size=(SIZE, SIZE), base_width=8, layer4_stride=1, **changes)
-    model = TCP(cfg)
-    path = tmp_path / "student.pt"
-    save_atomic(
-        {
-            "model": model.state_dict(),
-            "model_config": asdict(cfg),
-            "train_config": {"model": "dtcp", "seed": 0},
-            "versions": versions(),
-            "epoch": 1,
-            "optimizer": {},
-            "scheduler": {},
-            "scaler": None,
-            "state": {},
-        },
-        path,
-    )
-    return path
+def _checkpoint(tmp_path: Path) -> Path:
+    return tiny_student_checkpoint(tmp_path / "student.pt", SIZE)
 
 
 def _obs(rng: np.random.Generator) -> dict[str, Any]:
