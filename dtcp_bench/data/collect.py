@@ -16,7 +16,6 @@ must match for a re-run to write into the same root.
 from __future__ import annotations
 
 import logging
-import multiprocessing as mp
 import os
 import subprocess
 from collections.abc import Iterable
@@ -35,7 +34,6 @@ log = logging.getLogger(__name__)
 
 COLLECT_SEED_STRIDE = 1_000_003  # episode indices per collection seed
 EPISODE_SEED_RULE = f"episode_seed = seed * {COLLECT_SEED_STRIDE} + k; route = suite[k mod len(suite)]"
-THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 
 
 class CollectionError(DtcpBenchError):
@@ -300,20 +298,10 @@ def _run(
         finally:
             collector.close()
         return
-    ctx = mp.get_context("spawn")
-    saved = {var: os.environ.get(var) for var in THREAD_VARS}
-    os.environ.update(dict.fromkeys(THREAD_VARS, "1"))  # one numeric thread per worker process
-    try:
-        pool = ctx.Pool(
-            min(workers, len(todo)),
-            initializer=_init_worker,
-            initargs=(str(spec_path), str(root), seed, semantic),
-        )
-    finally:
-        for var, value in saved.items():
-            if value is None:
-                os.environ.pop(var, None)
-            else:
-                os.environ[var] = value
+    from dtcp_bench.evaluate.runner import single_threaded_pool
+
+    pool = single_threaded_pool(
+        min(workers, len(todo)), _init_worker, (str(spec_path), str(root), seed, semantic)
+    )
     with pool:
         yield from pool.imap_unordered(_run_in_worker, todo, chunksize=1)

@@ -514,26 +514,31 @@ def _run_grid(
             finally:
                 runner.close()
             return
-        ctx = mp.get_context("spawn")
-        n = min(workers, len(todo))
         initargs = (str(spec.path), env_config, header, str(records_path), criteria)
-        # spawned children import numpy (and maybe torch) before the initializer runs: give them one thread
-        # per library through the environment they inherit
-        saved = {var: os.environ.get(var) for var in THREAD_VARS}
-        os.environ.update(dict.fromkeys(THREAD_VARS, "1"))
-        try:
-            pool = ctx.Pool(n, initializer=_init_worker, initargs=initargs)
-        finally:
-            for var, value in saved.items():
-                if value is None:
-                    os.environ.pop(var, None)
-                else:
-                    os.environ[var] = value
+        pool = single_threaded_pool(min(workers, len(todo)), _init_worker, initargs)
         with pool:
             for record in pool.imap_unordered(_run_in_worker, todo, chunksize=1):
                 _report(record, bar)
     finally:
         bar.close()
+
+
+def single_threaded_pool(processes: int, initializer: Any, initargs: tuple[Any, ...]) -> Any:
+    """A spawn-context ``multiprocessing.Pool`` whose workers use one numeric thread per library.
+
+    Spawned children import numpy (and maybe torch) before the initializer runs, so the limit goes through
+    the environment they inherit (``THREAD_VARS``), which is restored in this process afterwards.
+    """
+    saved = {var: os.environ.get(var) for var in THREAD_VARS}
+    os.environ.update(dict.fromkeys(THREAD_VARS, "1"))
+    try:
+        return mp.get_context("spawn").Pool(processes, initializer=initializer, initargs=initargs)
+    finally:
+        for var, value in saved.items():
+            if value is None:
+                os.environ.pop(var, None)
+            else:
+                os.environ[var] = value
 
 
 def _report(record: dict[str, Any], bar: Any) -> None:
