@@ -341,7 +341,6 @@ def _train_one(args: tuple[dict[str, Any], str]) -> str:
 
 
 def train_students(profile: StudyProfile, out: Path, progress: bool) -> dict[str, Any]:
-    from dtcp_bench.models.checkpoint import model_config_to_dict
     from dtcp_bench.models.config import TCPConfig
     from dtcp_bench.train import TrainConfig
 
@@ -359,9 +358,7 @@ def train_students(profile: StudyProfile, out: Path, progress: bool) -> dict[str
             diversity_weight=lam,
             network=TCPConfig(**profile.network),
         )
-        data = config.to_dict()
-        data["network"] = model_config_to_dict(config.network)
-        jobs.append((data, str(out / "train" / run)))
+        jobs.append((config.to_dict(), str(out / "train" / run)))
     workers = max(1, min(profile.workers, len(jobs)))
     if workers == 1:
         best = [_train_one(job) for job in jobs]
@@ -488,7 +485,7 @@ def run_interpret(profile: StudyProfile, out: Path) -> dict[str, Any]:
         max_steps=profile.interpret_max_steps,
         stride=profile.interpret_stride,
     )
-    return {"out": str(out / "interpret"), "keys": sorted(summary)[:20]}
+    return {"out": str(out / "interpret"), "n_frames": summary.get("n_frames")}
 
 
 def make_report(profile: StudyProfile, out: Path, eval_outputs: dict[str, Any]) -> dict[str, Any]:
