@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -34,41 +33,10 @@ from dtcp_bench.scoring import (
     keypoint_length,
     score_route,
 )
-from dtcp_bench.types import JunctionKind
+from dtcp_bench.world.town import approach_lines
 
 LIGHT_SEARCH_RADIUS = 25.0  # [m] only stop lines whose midpoint is this close are tested (a speed filter)
 TIME_DECIMALS = 6  # simulated time is a float sum of ticks; rounded so 0.1 x 10 is exactly 1.0 [s]
-
-
-@dataclass(frozen=True)
-class _Approach:
-    id: str
-    p0: tuple[float, float]
-    p1: tuple[float, float]
-    forward: tuple[float, float]
-    approach_index: int
-
-
-def approach_lines(town: Any) -> tuple[list[_Approach], list[_Approach]]:
-    """(signalised, stop) approaches of a town as stop lines with their incoming lane's forward direction."""
-    lights: list[_Approach] = []
-    stops: list[_Approach] = []
-    for i, a in enumerate(town.approaches):
-        lane = town.network.get_lane((a.edge[0], a.edge[1], 0))
-        h = float(lane.heading_at(float(a.stop_s)))
-        (x0, y0), (x1, y1) = a.stop_line
-        line = _Approach(
-            id=f"{a.junction}:{a.arm}",
-            p0=(float(x0), float(y0)),
-            p1=(float(x1), float(y1)),
-            forward=(math.cos(h), math.sin(h)),
-            approach_index=i,
-        )
-        if a.kind == JunctionKind.SIGNALISED:
-            lights.append(line)
-        elif a.kind == JunctionKind.STOP:
-            stops.append(line)
-    return lights, stops
 
 
 class RouteScorer:

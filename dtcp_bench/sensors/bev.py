@@ -7,7 +7,7 @@ over a short history, light states, stop lines) are rasterised exactly, in one b
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -104,8 +104,17 @@ class Bev:
                 frames.append(scene)
         return frames
 
-    def render(self, scene: SceneSnapshot, history: Sequence[SceneSnapshot] = ()) -> np.ndarray:
-        """(C, H, W) uint8 in {0, 255}, channels in the order of :attr:`channels`."""
+    def render(
+        self,
+        scene: SceneSnapshot,
+        history: Sequence[SceneSnapshot] = (),
+        served_stops: Collection[int] = (),
+    ) -> np.ndarray:
+        """(C, H, W) uint8 in {0, 255}, channels in the order of :attr:`channels`.
+
+        ``served_stops``: approach indices of stop signs the ego has already served; their lines are not
+        drawn (Roach draws a stop sign only until it is served, so a stopped ego can tell when to go).
+        """
         c, g = self.config, self.grid
         n = c.size
         ego = scene.ego
@@ -147,9 +156,12 @@ class Bev:
             shapes.append(self._light_quads)
             states = [LightState(scene.light_states[k]) for k in self._signalised]
             channel.append(np.array([self._index[LIGHT_CHANNEL[s]] for s in states]))
-        if len(self._stop_quads):
-            shapes.append(self._stop_quads)
-            channel.append(np.full(len(self._stop_quads), self._index["stop_signs"]))
+        stop_quads = self._stop_quads
+        if served_stops:
+            stop_quads = stop_quads[[k not in served_stops for k in self._stops]]
+        if len(stop_quads):
+            shapes.append(stop_quads)
+            channel.append(np.full(len(stop_quads), self._index["stop_signs"]))
 
         if shapes:
             world = np.concatenate(shapes)

@@ -28,6 +28,7 @@ from highway_env.envs.common.abstract import AbstractEnv
 from highway_env.vehicle.kinematics import Vehicle
 
 from dtcp_bench.errors import ConfigError, UnknownNameError
+from dtcp_bench.scoring import DEFAULT_CRITERIA, StopLine, StopSignMonitor
 from dtcp_bench.types import ActorKind, LightState, RoadOption, Weather
 from dtcp_bench.world.actors import Cyclist, Pedestrian, StaticObstacle, TownVehicle, actor_kind
 from dtcp_bench.world.road import TownRoad
@@ -40,7 +41,7 @@ from dtcp_bench.world.route import (
 )
 from dtcp_bench.world.scenarios_runtime import ScenarioRunner
 from dtcp_bench.world.scene import ActorSnapshot, SceneSnapshot
-from dtcp_bench.world.town import Town, list_towns, load_town
+from dtcp_bench.world.town import Town, approach_lines, list_towns, load_town
 from dtcp_bench.world.traffic import TrafficControl
 
 if TYPE_CHECKING:
@@ -280,6 +281,7 @@ class RouteDriveEnv(AbstractEnv):
         except ValueError:
             raise UnknownNameError("weather", str(weather), [w.value for w in Weather]) from None
         self.town.network.fast_paths = bool(cfg["fast_paths"])
+        self._stop_served = _StopServed(self.town)
         self.traffic = TrafficControl(self.town, rng)
         self.road = TownRoad(
             self.town,
@@ -418,6 +420,7 @@ class RouteDriveEnv(AbstractEnv):
         self._frame_cache = None
         self._update_progress()
         self._update_ego_plan()
+        self._stop_served.update(self.time, ego.position, float(ego.heading), float(ego.speed))
         obs = self._observe()
         new_collisions = self.road.collision_log[log_start:]
         events = self._events(prev_position, prev_speed, new_collisions)
@@ -603,7 +606,13 @@ class RouteDriveEnv(AbstractEnv):
         if self._bev is None or self._bev.town is not self.town or self._bev.config != cfg:
             self._bev = Bev(self.town, cfg)
         scene = self.scene()
-        return self._bev.render(scene, self._history_for_bev(scene))
+        return self._bev.render(scene, self._history_for_bev(scene), served_stops=self.served_stops())
+
+    def served_stops(self) -> frozenset[int]:
+        """Approach indices of the stop signs the ego has come to a full stop at and not yet left (LB's
+        RunningStopTest: stopped below 0.1 m/s within 20 m upstream of the line). The BEV stops drawing them,
+        as Roach draws a stop sign only until it is served."""
+        return self._stop_served.served()
 
     def _history_for_bev(self, scene: SceneSnapshot) -> list[SceneSnapshot]:
         if (
@@ -857,3 +866,31 @@ __all__ = [
     "default_config",
     "resolve_config",
 ]
+
+
+class _StopServed:
+    """Which stop sign the ego has served: the leaderboard's own :class:`~dtcp_bench.scoring.StopSignMonitor`
+    over the town's stop lines, ticked only near one (the monitor scans every line when it has no target)."""
+
+    def __init__(self, town: Town) -> None:
+        _, stops = approach_lines(town)
+        self._index = {s.id: s.approach_index for s in stops}
+        self._monitor = StopSignMonitor([StopLine(s.id, s.p0, s.p1, s.forward) for s in stops])
+        mids = [[(s.p0[0] + s.p1[0]) / 2, (s.p0[1] + s.p1[1]) / 2] for s in stops]
+        self._mid = np.array(mids, dtype=float).reshape(-1, 2)
+        half = [math.dist(s.p0, s.p1) / 2 for s in stops]
+        self._reach = DEFAULT_CRITERIA.stop_proximity + (max(half) if half else 0.0) + 1.0  # [m]
+
+    def update(self, time: float, position: np.ndarray, heading: float, speed: float) -> None:
+        m = self._monitor
+        if m.target is None and not (
+            len(self._mid) and float(np.min(np.hypot(*(self._mid - position[:2]).T))) < self._reach
+        ):
+            return  # no line within reach: the monitor's scan would find none
+        m.update(time, position, heading, speed)
+
+    def served(self) -> frozenset[int]:
+        m = self._monitor
+        if m.target is not None and m.stop_completed:
+            return frozenset((self._index[m.target.id],))
+        return frozenset()

@@ -383,6 +383,39 @@ class Town:
         return self.edges[key].turn
 
 
+@dataclass(frozen=True)
+class ApproachLine:
+    """An approach's stop line as the scoring monitors take it: id ``junction:arm``, ends, direction."""
+
+    id: str
+    p0: tuple[float, float]
+    p1: tuple[float, float]
+    forward: tuple[float, float]
+    approach_index: int
+
+
+def approach_lines(town: Town) -> tuple[list[ApproachLine], list[ApproachLine]]:
+    """(signalised, stop) approaches of a town as stop lines with their incoming lane's forward direction."""
+    lights: list[ApproachLine] = []
+    stops: list[ApproachLine] = []
+    for i, a in enumerate(town.approaches):
+        lane = town.network.get_lane((a.edge[0], a.edge[1], 0))
+        h = float(lane.heading_at(float(a.stop_s)))
+        (x0, y0), (x1, y1) = a.stop_line
+        line = ApproachLine(
+            id=f"{a.junction}:{a.arm}",
+            p0=(float(x0), float(y0)),
+            p1=(float(x1), float(y1)),
+            forward=(math.cos(h), math.sin(h)),
+            approach_index=i,
+        )
+        if a.kind == JunctionKind.SIGNALISED:
+            lights.append(line)
+        elif a.kind == JunctionKind.STOP:
+            stops.append(line)
+    return lights, stops
+
+
 def turn_between(travel_in: np.ndarray, travel_out: np.ndarray) -> RoadOption:
     """LEFT/RIGHT/STRAIGHT from an entry heading vector to an exit heading vector."""
     cross = travel_in[0] * travel_out[1] - travel_in[1] * travel_out[0]  # >0: clockwise on screen = right

@@ -10,7 +10,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from dtcp_bench.sensors.camera import ACTOR_REACH
-from dtcp_bench.types import ActorKind, LightState, RoadOption
+from dtcp_bench.types import ActorKind, JunctionKind, LightState, RoadOption
 from dtcp_bench.world.actors import Pedestrian, StaticObstacle, TownVehicle, actor_kind
 from dtcp_bench.world.env import (
     MAX_ACCELERATION,
@@ -18,10 +18,12 @@ from dtcp_bench.world.env import (
     MAX_STEERING_ANGLE,
     MIN_ACTORS_FOR_NUMPY_CORNERS,
     RouteDriveEnv,
+    _StopServed,
     control_to_vehicle_action,
     resolve_config,
 )
 from dtcp_bench.world.scene import ActorSnapshot, SceneSnapshot
+from dtcp_bench.world.town import list_towns, load_town
 from dtcp_bench.world.traffic import SignalPlan
 
 QUIET = {"vehicles": 0, "cyclists": 0, "pedestrians": 0}
@@ -395,3 +397,26 @@ def test_culled_scene_equals_the_reference_implementation_bit_for_bit():
             full_scenes += 1
     assert step > 100 and seen_actors > 1000 and full_scenes > 0 and sizes == {False, True}
     assert kinds == {ActorKind.VEHICLE, ActorKind.CYCLIST, ActorKind.PEDESTRIAN, ActorKind.OBSTACLE}
+
+
+def test_a_stop_sign_counts_as_served_from_a_full_stop_until_the_ego_crosses_its_line():
+    towns = map(load_town, list_towns())
+    town = next(t for t in towns if any(a.kind == JunctionKind.STOP for a in t.approaches))
+    k = next(i for i, a in enumerate(town.approaches) if a.kind == JunctionKind.STOP)
+    appr = town.approaches[k]
+    lane = town.lane((*appr.edge, 0))
+
+    def at(before: float) -> tuple[np.ndarray, float]:
+        s = appr.stop_s - before
+        return np.asarray(lane.position(s, 0.0)), float(lane.heading_at(s))
+
+    served = _StopServed(town)
+    for t, (before, speed) in enumerate([(15.0, 5.0), (8.0, 3.0), (3.0, 1.0)]):
+        served.update(0.1 * t, *at(before), speed)
+        assert served.served() == frozenset()  # approaching, never below 0.1 m/s
+    served.update(0.4, *at(2.0), 0.05)
+    assert served.served() == frozenset({k})  # full stop 2 m upstream: served, the BEV hides its line
+    served.update(0.5, *at(1.0), 1.0)
+    assert served.served() == frozenset({k})  # pulling away: still served
+    served.update(0.6, *at(-1.0), 2.0)
+    assert served.served() == frozenset()  # line crossed: the monitor lets go of it

@@ -317,6 +317,24 @@ def test_bev_stop_signs_channel():
     assert out[bev.channel_index["lights_red"]].sum() == 0
 
 
+def test_bev_leaves_out_a_served_stop_sign_and_only_that_one():
+    town = town_with(JunctionKind.STOP)
+    bev = Bev(town)
+    k = next(i for i, a in enumerate(town.approaches) if a.kind == JunctionKind.STOP)
+    scene = scene_before_stop_line(town, k, distance=3.0)
+    ch = bev.channel_index["stop_signs"]
+    full = bev.render(scene)[ch]
+    served = bev.render(scene, served_stops={k})[ch]
+    line = bev.render(scene, served_stops=set(bev._stops) - {k})[ch]  # only k's line drawn
+    assert line.sum() > 0
+    np.testing.assert_array_equal(served, np.where(line > 0, 0, full))  # exactly k's pixels go
+    others = bev.render(scene)
+    others[ch] = 0
+    hidden = bev.render(scene, served_stops={k})
+    hidden[ch] = 0
+    np.testing.assert_array_equal(others, hidden)  # no other channel changes
+
+
 # ------------------------------------------------------------------------------------------------------------
 # The fast paths against the straightforward implementation they replaced, bit for bit
 # ------------------------------------------------------------------------------------------------------------

@@ -266,6 +266,7 @@ def collect_demonstrations(
     policy: Any = None,
     expert_share: float = 1.0,
     seed: int = 0,
+    progress: bool = False,
 ) -> dict[str, np.ndarray]:
     """Drive ``steps`` steps inside ``env``: obs, the rule-based expert's (acc, steer), return to go.
 
@@ -278,8 +279,11 @@ def collect_demonstrations(
         )
     rng = np.random.default_rng(seed)
     bevs, meas, acts, rewards, ends = [], [], [], [], []
+    from tqdm.auto import tqdm
+
     obs, _ = env.reset()
-    for _ in range(steps):
+    desc = "DAgger drive" if policy is not None else "BC demonstrations"
+    for _ in tqdm(range(steps), desc=desc, unit="step", disable=not progress, leave=False):
         assert env.expert_action is not None
         label = env.expert_action.copy()
         bevs.append(obs["bev"])
@@ -307,21 +311,42 @@ def collect_demonstrations(
     }
 
 
-def warm_start(policy: Any, env: RoachEnv, bc: BCConfig, gamma: float, seed: int) -> dict[str, float]:
+def warm_start(
+    policy: Any, env: RoachEnv, bc: BCConfig, gamma: float, seed: int, progress: bool = False
+) -> dict[str, float]:
     """Behaviour cloning of the rule-based expert, then ``bc.dagger_rounds`` DAgger rounds."""
-    demos = collect_demonstrations(env, bc.steps, gamma)
-    stats = behaviour_clone(policy, demos, bc, seed)
+    first = collect_demonstrations(env, bc.steps, gamma, progress=progress)
+    # one buffer for every round (the BEV stack is most of the memory: ~60 kB a sample at 64 px);
+    # each fit sees the samples gathered so far, a view into it
+    total = bc.steps + bc.dagger_rounds * bc.dagger_steps
+    buffer = {k: np.empty((total, *v.shape[1:]), dtype=v.dtype) for k, v in first.items()}
+    for k, v in first.items():
+        buffer[k][: bc.steps] = v
+    del first
+    n = bc.steps
+    stats = behaviour_clone(policy, {k: v[:n] for k, v in buffer.items()}, bc, seed, progress)
     for r in range(bc.dagger_rounds):
         new = collect_demonstrations(
-            env, bc.dagger_steps, gamma, policy=policy, expert_share=bc.dagger_expert_share, seed=seed + 1 + r
+            env,
+            bc.dagger_steps,
+            gamma,
+            policy=policy,
+            expert_share=bc.dagger_expert_share,
+            seed=seed + 1 + r,
+            progress=progress,
         )
-        demos = {k: np.concatenate([demos[k], new[k]]) for k in demos}
-        stats = behaviour_clone(policy, demos, bc, seed + 1 + r)
-        log.info("DAgger round %d/%d: %d samples", r + 1, bc.dagger_rounds, len(demos["actions"]))
+        for k, v in new.items():
+            buffer[k][n : n + len(v)] = v
+        n += bc.dagger_steps
+        del new
+        stats = behaviour_clone(policy, {k: v[:n] for k, v in buffer.items()}, bc, seed + 1 + r, progress)
+        log.info("DAgger round %d/%d: %d samples", r + 1, bc.dagger_rounds, n)
     return {**stats, "bc_dagger_rounds": float(bc.dagger_rounds)}
 
 
-def behaviour_clone(policy: Any, demos: dict[str, np.ndarray], bc: BCConfig, seed: int) -> dict[str, float]:
+def behaviour_clone(
+    policy: Any, demos: dict[str, np.ndarray], bc: BCConfig, seed: int, progress: bool = False
+) -> dict[str, float]:
     """Fit the Beta log-likelihood of the expert actions, and the value to the returns; final losses.
 
     The value loss reaches only the critic (its MLP and head): it sees the shared features detached.
@@ -355,7 +380,9 @@ def behaviour_clone(policy: Any, demos: dict[str, np.ndarray], bc: BCConfig, see
             weights[hold] *= (1 - bc.standstill_go_share) * total / float(weights[hold].sum())
     policy.set_training_mode(True)
     nll = vloss = float("nan")
-    for epoch in range(bc.epochs):
+    from tqdm.auto import tqdm
+
+    for epoch in tqdm(range(bc.epochs), desc=f"BC fit ({n} samples)", unit="epoch", disable=not progress):
         order = th.randperm(n, generator=gen)
         tot_nll = tot_v = 0.0
         for k in range(0, n, bc.batch_size):
@@ -514,7 +541,11 @@ def train_expert(config: TrainConfig, resume: bool = False) -> Path:
         )
         if config.bc is not None:
             demo_env = RoachEnv(config.env, seed=config.seed * 1000 + 999)
-            extra = {"bc": warm_start(model.policy, demo_env, config.bc, p.gamma, config.seed)}
+            extra = {
+                "bc": warm_start(
+                    model.policy, demo_env, config.bc, p.gamma, config.seed, progress=config.progress_bar
+                )
+            }
             demo_env.close()
             # the warm start is kept even if PPO is interrupted before its first checkpoint
             save_checkpoint(model, out / CHECKPOINT_DIR / f"ckpt_{0:09d}.zip", config, envs, extra)
