@@ -67,6 +67,13 @@ class TrafficControl:
         # Vehicles waiting at a junction entry, in arrival order: junction -> {vehicle id: arrival time}
         self.waiting: dict[str, dict[int, float]] = {jid: {} for jid in town.junctions}
         self.overrides: dict[int, LightState] = {}  # approach index -> forced state (scenarios)
+        self._states_cache: tuple[float, dict[int, LightState], tuple[LightState, ...]] | None = None
+        # light_states: approach i reads flat slot 2 * (its junction's plan) + its signal group
+        self._plan_list = list(self.plans.values())
+        plan_of = {jid: k for k, jid in enumerate(self.plans)}
+        self._state_slot = [
+            2 * plan_of[a.junction] + a.signal_group if a.junction in plan_of else -1 for a in town.approaches
+        ]
 
     def light_state(self, approach_index: int, time: float) -> LightState:
         if approach_index in self.overrides:
@@ -78,7 +85,20 @@ class TrafficControl:
         return plan.state(a.signal_group, time)
 
     def light_states(self, time: float) -> tuple[LightState, ...]:
-        return tuple(self.light_state(i, time) for i in range(len(self.town.approaches)))
+        """Every approach's :meth:`light_state` at ``time``: each junction's plan is evaluated once and the
+        tuple is kept for repeated calls at the same time (the scene, the scorer and the expert all ask)."""
+        cached = self._states_cache
+        if cached is not None and cached[0] == time and cached[1] == self.overrides:
+            return cached[2]
+        flat = []
+        for plan in self._plan_list:
+            flat += (plan.state(0, time), plan.state(1, time))
+        flat.append(LightState.GREEN)  # slot -1: no plan (stop signs, uncontrolled)
+        states = tuple([flat[k] for k in self._state_slot])
+        if self.overrides:
+            states = tuple(self.overrides.get(i, st) for i, st in enumerate(states))
+        self._states_cache = (time, dict(self.overrides), states)
+        return states
 
     def may_enter(
         self,

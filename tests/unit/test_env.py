@@ -420,3 +420,17 @@ def test_a_stop_sign_counts_as_served_from_a_full_stop_until_the_ego_crosses_its
     assert served.served() == frozenset({k})  # pulling away: still served
     served.update(0.6, *at(-1.0), 2.0)
     assert served.served() == frozenset()  # line crossed: the monitor lets go of it
+
+
+def test_light_states_are_each_approaches_light_state_overrides_included():
+    from dtcp_bench.world.traffic import TrafficControl
+
+    for name in list_towns():
+        traffic = TrafficControl(load_town(name), np.random.default_rng(7))
+        n = len(traffic.town.approaches)
+        for time in np.arange(0.0, 90.0, 0.7):
+            assert traffic.light_states(time) == tuple(traffic.light_state(i, time) for i in range(n))
+        traffic.overrides[n - 1] = LightState.RED  # a scenario forcing a light, at a time already asked
+        assert traffic.light_states(time)[n - 1] == LightState.RED
+        traffic.overrides.clear()
+        assert traffic.light_states(time) == tuple(traffic.light_state(i, time) for i in range(n))

@@ -1,0 +1,121 @@
+"""Ship a qualified Roach expert into ``agents/``: checkpoint, agent spec and a JSON of how it was made.
+
+Run: ``python tools/ship_roach.py RUN_DIR --lav RESULTS_DIR [--out agents] [--max-mb 10]``.
+
+``RUN_DIR`` is a finished ``dtcp-bench expert train`` folder whose ``roach_expert.zip`` has passed
+``dtcp-bench expert qualify`` (its verdict ``roach_expert.zip.qualification.json`` says ready);
+``RESULTS_DIR`` is an evaluation of it on ``lav`` (``dtcp-bench evaluate --agent RUN_DIR/roach_expert.toml
+--suite lav --seeds 0 --out ...``). Writes
+
+* ``agents/roach.zip``: the checkpoint, byte for byte (refused above ``--max-mb``);
+* ``agents/roach.toml``: its agent spec;
+* ``agents/roach.json``: the training config (env, PPO, BC/DAgger), env steps, seeds, the warm start's
+  statistics, scores on ``train`` and ``lav`` (DS, RC, IP and per-km infractions), package versions, git SHA
+  and the checkpoint's SHA-256;
+* ``agents/roach.zip.qualification.json``: the qualification verdict, beside the checkpoint it judges.
+
+Nothing is written unless every check passes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+from dtcp_bench.experts.roach.agent import load_policy
+from dtcp_bench.experts.roach.qualify import QUALIFICATION_SUFFIX, global_driving_score
+from dtcp_bench.experts.roach.train import FINAL_NAME, write_agent_spec
+
+NAME = "roach"
+
+
+def scores(results: Path) -> dict[str, Any]:
+    """DS, RC, IP and the per-km infraction table of one evaluation's ``summary.json``."""
+    summary = json.loads((results / "summary.json").read_text())
+    record = summary["_checkpoint"]["global_record"]["scores"]
+    return {
+        "suite": summary["suite"]["name"],
+        "suite_hash": summary["suite"]["hash"],
+        "seeds": summary["seeds"],
+        "routes": summary["suite"]["n_routes"],
+        "driving_score": global_driving_score(summary),
+        "route_completion": float(record["score_route"]),
+        "infraction_penalty": float(record["score_penalty"]),
+        "table": dict(zip(summary["labels"], summary["values"], strict=True)),
+        "per_km_variant": summary["values_variant"],
+        "results_dir": str(results),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run", type=Path, help="expert training folder (holds roach_expert.zip)")
+    parser.add_argument("--lav", type=Path, required=True, help="evaluation results folder on lav")
+    parser.add_argument("--out", type=Path, default=Path("agents"))
+    parser.add_argument("--max-mb", type=float, default=10.0)
+    args = parser.parse_args()
+
+    checkpoint = args.run / f"{FINAL_NAME}.zip"
+    verdict_file = checkpoint.with_name(checkpoint.name + QUALIFICATION_SUFFIX)
+    if not verdict_file.is_file():
+        sys.exit(f"{verdict_file}: no qualification verdict; run dtcp-bench expert qualify first")
+    verdict = json.loads(verdict_file.read_text())
+    if not verdict.get("ready"):
+        sys.exit(f"{verdict_file}: not qualified ({verdict.get('message')})")
+    size_mb = checkpoint.stat().st_size / 1e6
+    if size_mb > args.max_mb:
+        sys.exit(f"{checkpoint}: {size_mb:.1f} MB > {args.max_mb} MB")
+    _, meta = load_policy(checkpoint)  # refuses anything but a trainer's checkpoint
+    lav = scores(args.lav)
+    if lav["suite"] != "lav":
+        sys.exit(f"{args.lav}: an evaluation on {lav['suite']!r}, expected 'lav'")
+    train = scores(Path(verdict["results_dir"]))
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    shipped = args.out / f"{NAME}.zip"
+    shutil.copyfile(checkpoint, shipped)
+    spec = write_agent_spec(shipped, name=NAME)
+    digest = hashlib.sha256(shipped.read_bytes()).hexdigest()
+    git = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=False)
+    config = meta["config"]
+    info = {
+        "name": NAME,
+        "checkpoint": shipped.name,
+        "sha256": digest,
+        "size_mb": round(size_mb, 2),
+        "how": (
+            "behaviour cloning of the rule-based expert (agents/rule_based.toml) inside RoachEnv, then "
+            f"{(config.get('bc') or {}).get('dagger_rounds', 0)} DAgger rounds"
+            + (f", then {meta['num_timesteps']} PPO env steps" if meta["num_timesteps"] else "; no PPO steps")
+        ),
+        "env_steps": {
+            "bc_demonstrations": (config.get("bc") or {}).get("steps", 0),
+            "dagger": (config.get("bc") or {}).get("dagger_rounds", 0)
+            * (config.get("bc") or {}).get("dagger_steps", 0),
+            "ppo": int(meta["num_timesteps"]),
+        },
+        "seeds": {"expert_training": config["seed"], "qualification": verdict["seeds"], "lav": lav["seeds"]},
+        "config": config,
+        "warm_start": meta.get("bc"),
+        "qualification": {k: verdict[k] for k in ("ready", "message", "global_ds", "threshold_ds")},
+        "scores": {"train": train, "lav": lav},
+        "versions": meta["versions"],
+        "git_sha": git.stdout.strip() or None,
+        "trained_from": str(args.run),
+    }
+    (args.out / f"{NAME}.json").write_text(json.dumps(info, indent=2) + "\n")
+    verdict["agent"]["checkpoint"] = shipped.name
+    verdict["agent"]["spec_path"] = spec.name
+    (shipped.with_name(shipped.name + QUALIFICATION_SUFFIX)).write_text(json.dumps(verdict, indent=2) + "\n")
+    ds_train, ds_lav = train["driving_score"], lav["driving_score"]
+    print(f"{spec}: DS {ds_train:.1f} on train, {ds_lav:.1f} on lav ({size_mb:.1f} MB)")
+
+
+if __name__ == "__main__":
+    main()
