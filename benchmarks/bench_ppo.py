@@ -5,7 +5,8 @@ Each setting trains a fresh PPO (Beta policy, DummyVecEnv with one env, one torc
 epochs) for ``--steps`` env steps after one warm-up rollout, and reports env steps / wall second of
 ``learn()`` (env stepping, BEV rendering, rule-based planner for the reward and gradient updates together).
 ``--processes 2`` runs that many independent trainings at once (the way to use the second core; SubprocVecEnv
-is not faster here) and reports their sum. Prints each figure and the on/off ratio.
+is not faster here) and reports their sum. Prints each figure, the on/off ratio, and the env alone (the
+rule-based expert's actions, no policy or learning): the ceiling no PPO setting can pass.
 """
 
 from __future__ import annotations
@@ -50,6 +51,30 @@ def _train_fps(args: tuple[bool, int, str, int]) -> float:
     return steps / (time.perf_counter() - t0)
 
 
+def _env_fps(args: tuple[bool, int, str, int]) -> float:
+    """The ceiling PPO cannot pass: RoachEnv steps/s alone (world, BEV, reward planner), no policy at all."""
+    fast_paths, steps, suite, seed = args
+    from dtcp_bench.experts.roach.env_wrapper import RoachEnv, RoachEnvConfig
+
+    env = RoachEnv(RoachEnvConfig(suite=suite, env_config={"fast_paths": fast_paths}), seed=seed)
+    env.reset()
+    for _ in range(256):  # warm-up, as for PPO
+        env.step(env.expert_action)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        _, _, terminated, truncated, _ = env.step(env.expert_action)
+        if terminated or truncated:
+            env.reset()
+    return steps / (time.perf_counter() - t0)
+
+
+def _run(fn: Any, jobs: list[tuple[bool, int, str, int]]) -> list[float]:
+    if len(jobs) == 1:
+        return [fn(jobs[0])]
+    with mp.get_context("spawn").Pool(len(jobs)) as pool:
+        return pool.map(fn, jobs)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=2048, help="timed env steps per setting")
@@ -60,14 +85,16 @@ def main() -> None:
     result: dict[str, Any] = {"steps": args.steps, "suite": args.suite, "processes": args.processes}
     for fast in (True, False):
         jobs = [(fast, args.steps, args.suite, 2021 + k) for k in range(args.processes)]
-        if args.processes == 1:
-            fps = [_train_fps(jobs[0])]
-        else:
-            with mp.get_context("spawn").Pool(args.processes) as pool:
-                fps = pool.map(_train_fps, jobs)
+        fps = _run(_train_fps, jobs)
         key = "fast_paths_on" if fast else "fast_paths_off"
         result[key] = {"per_process": fps, "total": sum(fps)}
         print(f"{key}: {sum(fps):.0f} env steps/s ({args.processes} process(es): {[round(f) for f in fps]})")
+    env_fps = _run(_env_fps, [(True, args.steps, args.suite, 2021 + k) for k in range(args.processes)])
+    result["env_only"] = {"per_process": env_fps, "total": sum(env_fps)}
+    print(
+        f"env alone (speed layer on, no policy, no learning): {sum(env_fps):.0f} env steps/s; PPO reaches "
+        f"{result['fast_paths_on']['total'] / sum(env_fps):.0%} of it"
+    )
     ratio = result["fast_paths_on"]["total"] / result["fast_paths_off"]["total"]
     result["ratio"] = ratio
     print(f"speed layer on/off: {ratio:.2f}x")

@@ -109,3 +109,49 @@ def test_cli_help() -> None:
         result = runner.invoke(app, [command, "--help"])
         assert result.exit_code == 0, result.output
         assert "--" in result.output
+
+
+@pytest.mark.slow
+def test_an_interrupted_warm_start_resumes_to_the_uninterrupted_weights(tmp_path, monkeypatch) -> None:
+    import torch
+
+    from dtcp_bench.experts.roach import train as roach_train
+    from dtcp_bench.experts.roach.env_wrapper import RoachEnvConfig
+
+    def config(name: str):
+        return roach_train.TrainConfig(
+            out=str(tmp_path / name),
+            total_timesteps=0,
+            progress_bar=False,
+            env=RoachEnvConfig(suite="smoke"),
+            bc=roach_train.BCConfig(steps=60, epochs=1, batch_size=32, dagger_rounds=2, dagger_steps=30),
+        )
+
+    whole = roach_train.train_expert(config("whole"))
+
+    real = roach_train.collect_demonstrations
+    calls = []
+
+    def dies_in_round_two(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 3:  # fit 0 and DAgger round 1 are done and saved
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(roach_train, "collect_demonstrations", dies_in_round_two)
+    with pytest.raises(KeyboardInterrupt):
+        roach_train.train_expert(config("cut"))
+    state = (tmp_path / "cut" / "bc" / "state.json").read_text()
+    assert '"fits": 2' in state and '"rows": 90' in state
+    monkeypatch.setattr(roach_train, "collect_demonstrations", real)
+    resumed = roach_train.train_expert(config("cut"), resume=True)
+
+    from dtcp_bench.experts.roach.agent import load_policy
+
+    a, meta_a = load_policy(whole)
+    b, meta_b = load_policy(resumed)
+    for (name, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items(), strict=True):
+        assert torch.equal(x, y), name
+    assert meta_a["bc"] == meta_b["bc"] and meta_b["bc"]["bc_samples"] == 120
+    assert not list((tmp_path / "cut" / "bc").glob("*.npy"))  # demonstrations deleted once checkpointed
+    assert (tmp_path / "cut" / "bc" / "state.json").is_file()

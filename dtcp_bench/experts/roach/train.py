@@ -11,6 +11,11 @@ python RNG states, each env's route generator state and package versions. ``--re
 newest one: same config required (``total_timesteps`` may grow); the interrupted episodes restart (SB3 does
 not save env state), the timestep counter, optimiser and generators continue. The final model is
 ``OUT/roach_expert.zip`` with an agent spec ``OUT/roach_expert.toml`` next to it.
+
+The behaviour-cloning warm start keeps its own progress in ``OUT/bc/`` (the demonstrations as memmaps, the
+weights and a state file after every fit; see :func:`warm_start`): ``--resume`` during it continues after
+the last finished fit. Once the warm start is checkpointed (``ckpt_000000000.zip``) the demonstrations are
+deleted and ``OUT/bc/state.json`` stays as its record.
 """
 
 from __future__ import annotations
@@ -36,6 +41,8 @@ log = logging.getLogger(__name__)
 CHECKPOINT_DIR = "checkpoints"
 CHECKPOINT_PATTERN = re.compile(r"^ckpt_(\d+)\.zip$")
 FINAL_NAME = "roach_expert"
+BC_DIR = "bc"  # the warm start's demonstrations and progress, until it is checkpointed
+BC_STATE = "state.json"
 META_KEY = "roach_meta"
 ROACH_FORMAT = "dtcp-roach-v1"
 AGENT_ENTRY_POINT = "dtcp_bench.experts.roach.agent:RoachAgent"
@@ -312,36 +319,93 @@ def collect_demonstrations(
 
 
 def warm_start(
-    policy: Any, env: RoachEnv, bc: BCConfig, gamma: float, seed: int, progress: bool = False
+    policy: Any,
+    env: RoachEnv,
+    bc: BCConfig,
+    gamma: float,
+    seed: int,
+    folder: str | Path,
+    progress: bool = False,
+    resume: bool = False,
 ) -> dict[str, float]:
-    """Behaviour cloning of the rule-based expert, then ``bc.dagger_rounds`` DAgger rounds."""
-    first = collect_demonstrations(env, bc.steps, gamma, progress=progress)
-    # one buffer for every round (the BEV stack is most of the memory: ~60 kB a sample at 64 px);
-    # each fit sees the samples gathered so far, a view into it
+    """Behaviour cloning of the rule-based expert, then ``bc.dagger_rounds`` DAgger rounds; resumable.
+
+    Fit 0 clones ``bc.steps`` expert steps; fit k (k >= 1) first drives ``bc.dagger_steps`` steps with the
+    policy (DAgger round k) and refits on everything gathered. The demonstrations go to ``.npy`` memmaps in
+    ``folder`` as they are gathered (the BEV stack is most of it: ~60 kB a sample at 64 px); after each fit
+    the policy weights (``policy_<k>.pt``) and then ``state.json`` (fits done, rows kept, the env's route
+    generator, the BC config) are written atomically. ``resume`` continues after the last finished fit, with
+    the same result as an uninterrupted run; rows gathered after it are gathered again.
+    """
+    import torch as th
+
+    folder = Path(folder)
+    state_file = folder / BC_STATE
     total = bc.steps + bc.dagger_rounds * bc.dagger_steps
-    buffer = {k: np.empty((total, *v.shape[1:]), dtype=v.dtype) for k, v in first.items()}
-    for k, v in first.items():
-        buffer[k][: bc.steps] = v
-    del first
-    n = bc.steps
-    stats = behaviour_clone(policy, {k: v[:n] for k, v in buffer.items()}, bc, seed, progress)
-    for r in range(bc.dagger_rounds):
-        new = collect_demonstrations(
-            env,
-            bc.dagger_steps,
-            gamma,
-            policy=policy,
-            expert_share=bc.dagger_expert_share,
-            seed=seed + 1 + r,
-            progress=progress,
-        )
+    shapes = {
+        "bev": (env.observation_space["bev"].shape, np.uint8),
+        "measurements": (env.observation_space["measurements"].shape, np.float32),
+        "actions": ((2,), np.float32),
+        "returns": ((), np.float32),
+    }
+    fits, n, stats = 0, 0, {}
+    settings = {"bc": dataclasses.asdict(bc), "env": dataclasses.asdict(env.config), "gamma": gamma}
+    settings = json.loads(json.dumps({**settings, "seed": seed}))  # as state.json will read back
+    if resume and state_file.is_file():
+        state = json.loads(state_file.read_text())
+        if state["settings"] != settings:
+            raise TrainingError(
+                f"{state_file}: --resume with a different warm start; it has {state['settings']}, "
+                f"now {settings}"
+            )
+        fits, n, stats = int(state["fits"]), int(state["rows"]), state["stats"]
+        env.rng_state = state["env_rng"]
+        policy.load_state_dict(th.load(folder / f"policy_{fits}.pt", weights_only=True), strict=True)
+        buffer = {k: np.lib.format.open_memmap(folder / f"{k}.npy", mode="r+") for k in shapes}
+        log.info("resuming the warm start after fit %d (%d samples)", fits, n)
+    else:
+        folder.mkdir(parents=True, exist_ok=True)
+        buffer = {
+            k: np.lib.format.open_memmap(folder / f"{k}.npy", mode="w+", dtype=dt, shape=(total, *shape))
+            for k, (shape, dt) in shapes.items()
+        }
+    for fit in range(fits, 1 + bc.dagger_rounds):
+        if fit == 0:
+            new = collect_demonstrations(env, bc.steps, gamma, progress=progress)
+        else:
+            new = collect_demonstrations(
+                env,
+                bc.dagger_steps,
+                gamma,
+                policy=policy,
+                expert_share=bc.dagger_expert_share,
+                seed=seed + fit,
+                progress=progress,
+            )
         for k, v in new.items():
             buffer[k][n : n + len(v)] = v
-        n += bc.dagger_steps
+            buffer[k].flush()
+        n += len(new["actions"])
         del new
-        stats = behaviour_clone(policy, {k: v[:n] for k, v in buffer.items()}, bc, seed + 1 + r, progress)
-        log.info("DAgger round %d/%d: %d samples", r + 1, bc.dagger_rounds, n)
+        stats = behaviour_clone(policy, {k: v[:n] for k, v in buffer.items()}, bc, seed + fit, progress)
+        if fit:
+            log.info("DAgger round %d/%d: %d samples", fit, bc.dagger_rounds, n)
+        weights = folder / f"policy_{fit + 1}.pt"
+        th.save(policy.state_dict(), weights.with_suffix(".tmp"))
+        os.replace(weights.with_suffix(".tmp"), weights)
+        state = {"fits": fit + 1, "rows": n, "env_rng": env.rng_state, "stats": stats, "settings": settings}
+        state_file.with_suffix(".tmp").write_text(json.dumps(state, indent=2) + "\n")
+        os.replace(state_file.with_suffix(".tmp"), state_file)
+        (folder / f"policy_{fit}.pt").unlink(missing_ok=True)
     return {**stats, "bc_dagger_rounds": float(bc.dagger_rounds)}
+
+
+def discard_demonstrations(folder: str | Path) -> None:
+    """Delete a finished warm start's memmaps and weights (GBs); its ``state.json`` stays as a record."""
+    for path in Path(folder).glob("*.npy"):
+        path.unlink()
+    for path in Path(folder).glob("policy_*.pt"):
+        path.unlink()
 
 
 def behaviour_clone(
@@ -500,8 +564,11 @@ def train_expert(config: TrainConfig, resume: bool = False) -> Path:
     vec = DummyVecEnv([(lambda e=e: Monitor(e, info_keywords=("termination",))) for e in envs])  # type: ignore[misc]
     extra: dict[str, Any] = {}
     start = latest_checkpoint(out) if resume else None
-    if resume and start is None:
-        raise TrainingError(f"--resume: no checkpoint in {out / CHECKPOINT_DIR} (expected ckpt_<steps>.zip)")
+    if resume and start is None and not (config.bc is not None and (out / BC_DIR / BC_STATE).is_file()):
+        raise TrainingError(
+            f"--resume: no checkpoint in {out / CHECKPOINT_DIR} (expected ckpt_<steps>.zip) and no "
+            f"warm start in progress ({out / BC_DIR / BC_STATE})"
+        )
     if start is not None:
         model = PPO.load(str(start), env=vec, device=config.device)
         meta = getattr(model, META_KEY, None)
@@ -541,14 +608,21 @@ def train_expert(config: TrainConfig, resume: bool = False) -> Path:
         )
         if config.bc is not None:
             demo_env = RoachEnv(config.env, seed=config.seed * 1000 + 999)
-            extra = {
-                "bc": warm_start(
-                    model.policy, demo_env, config.bc, p.gamma, config.seed, progress=config.progress_bar
-                )
-            }
+            stats = warm_start(
+                model.policy,
+                demo_env,
+                config.bc,
+                p.gamma,
+                config.seed,
+                out / BC_DIR,
+                progress=config.progress_bar,
+                resume=resume,
+            )
+            extra = {"bc": stats}
             demo_env.close()
             # the warm start is kept even if PPO is interrupted before its first checkpoint
             save_checkpoint(model, out / CHECKPOINT_DIR / f"ckpt_{0:09d}.zip", config, envs, extra)
+            discard_demonstrations(out / BC_DIR)
     (out / "config.json").write_text(json.dumps(config.to_dict(), indent=2) + "\n")
     remaining = max(config.total_timesteps - int(model.num_timesteps), 0)
     if remaining:
