@@ -155,3 +155,38 @@ def test_an_interrupted_warm_start_resumes_to_the_uninterrupted_weights(tmp_path
     assert meta_a["bc"] == meta_b["bc"] and meta_b["bc"]["bc_samples"] == 120
     assert not list((tmp_path / "cut" / "bc").glob("*.npy"))  # demonstrations deleted once checkpointed
     assert (tmp_path / "cut" / "bc" / "state.json").is_file()
+
+
+@pytest.mark.slow
+def test_dagger_rounds_continue_from_a_trained_policy_and_record_it(tmp_path) -> None:
+    import hashlib
+
+    from dtcp_bench.errors import ConfigError
+    from dtcp_bench.experts.roach.agent import load_policy
+    from dtcp_bench.experts.roach.env_wrapper import RoachEnvConfig
+    from dtcp_bench.experts.roach.train import BCConfig, TrainConfig, train_expert
+
+    base = TrainConfig(
+        out=str(tmp_path / "parent"),
+        total_timesteps=0,
+        progress_bar=False,
+        env=RoachEnvConfig(suite="smoke"),
+        bc=BCConfig(steps=60, epochs=1, batch_size=32),
+    )
+    parent = train_expert(base)
+    more = TrainConfig(
+        **{
+            **base.__dict__,
+            "out": str(tmp_path / "child"),
+            "init_policy": str(parent),
+            "bc": BCConfig(steps=0, epochs=1, batch_size=32, dagger_rounds=1, dagger_steps=40),
+        }
+    )
+    child = train_expert(more)
+    _, meta = load_policy(child)
+    assert meta["bc"]["bc_samples"] == 40  # the DAgger round alone: no second cloning of the expert
+    assert meta["parent"]["sha256"] == hashlib.sha256(parent.read_bytes()).hexdigest()
+    assert meta["parent"]["bc"]["bc_samples"] == 60 and meta["parent"]["config"]["out"] == base.out
+
+    with pytest.raises(ConfigError, match=r"bc\.steps"):
+        train_expert(TrainConfig(**{**more.__dict__, "init_policy": None}))

@@ -32,6 +32,9 @@ def train(
     bc_epochs: int = typer.Option(8, help="Behaviour-cloning epochs over the demonstrations."),
     dagger_rounds: int = typer.Option(0, help="DAgger rounds after the first cloning fit (0: plain BC)."),
     dagger_steps: int = typer.Option(5000, help="Env steps driven by the policy per DAgger round."),
+    init_policy: Path | None = typer.Option(
+        None, help="Start from this trained checkpoint's policy (e.g. more DAgger rounds, --bc-steps 0)."
+    ),
     config: Path | None = typer.Option(None, help="A JSON TrainConfig (overrides every option above)."),
     resume: bool = typer.Option(False, "--resume", help="Continue from the newest checkpoint in --out."),
     progress: bool = typer.Option(True, help="Show a progress bar."),
@@ -53,6 +56,7 @@ def train(
                 progress_bar=progress,
                 env=RoachEnvConfig(suite=suite, routes="random" if random_routes else "suite"),
                 ppo=PPOConfig(n_steps=n_steps, learning_rate=learning_rate),
+                init_policy=str(init_policy) if init_policy is not None else None,
                 bc=(
                     BCConfig(
                         steps=bc_steps,
@@ -60,7 +64,7 @@ def train(
                         dagger_rounds=dagger_rounds,
                         dagger_steps=dagger_steps,
                     )
-                    if bc_steps > 0
+                    if bc_steps > 0 or (init_policy is not None and dagger_rounds > 0)
                     else None
                 ),
             )

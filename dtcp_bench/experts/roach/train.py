@@ -122,6 +122,9 @@ class TrainConfig:
     env: RoachEnvConfig = field(default_factory=RoachEnvConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
     bc: BCConfig | None = None  # None: PPO from scratch
+    # start from this trained checkpoint's policy (e.g. more DAgger rounds on a warm start); its own record
+    # is kept in this run's roach_meta as "parent"
+    init_policy: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -370,6 +373,8 @@ def warm_start(
             for k, (shape, dt) in shapes.items()
         }
     for fit in range(fits, 1 + bc.dagger_rounds):
+        if fit == 0 and bc.steps == 0:
+            continue  # no cloning fit: DAgger rounds on a policy that already drives (init_policy)
         if fit == 0:
             new = collect_demonstrations(env, bc.steps, gamma, progress=progress)
         else:
@@ -544,6 +549,24 @@ def _callbacks(config: TrainConfig, envs: list[RoachEnv], extra: dict[str, Any])
     return cbs
 
 
+def _load_parent(policy: Any, path: Path) -> dict[str, Any]:
+    """Copy a trained checkpoint's policy weights into ``policy`` (strict); the parent's record."""
+    import hashlib
+
+    from dtcp_bench.experts.roach.agent import load_policy
+
+    parent, meta = load_policy(path)
+    try:
+        policy.load_state_dict(parent.state_dict(), strict=True)
+    except RuntimeError as exc:
+        raise TrainingError(f"init_policy {path}: its network does not match this run's: {exc}") from None
+    return {
+        "checkpoint": str(path),
+        "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+        **{k: meta[k] for k in ("config", "num_timesteps", "bc", "parent") if k in meta},
+    }
+
+
 def _comparable(cfg: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in cfg.items() if k not in ("total_timesteps", "progress_bar", "out")}
 
@@ -557,6 +580,8 @@ def train_expert(config: TrainConfig, resume: bool = False) -> Path:
 
     from dtcp_bench.experts.roach.distributions import BetaActorCriticPolicy
 
+    if config.bc is not None and config.bc.steps == 0 and config.init_policy is None:
+        raise ConfigError(None, "bc.steps", "> 0 (or an init_policy for DAgger rounds alone)", 0)
     torch.set_num_threads(config.torch_threads)
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -582,7 +607,7 @@ def train_expert(config: TrainConfig, resume: bool = False) -> Path:
                 f"vs now {_comparable(config.to_dict())}"
             )
         _restore_rng(meta["rng"], envs)
-        extra = {k: v for k, v in meta.items() if k.startswith("bc")}
+        extra = {k: v for k, v in meta.items() if k.startswith("bc") or k == "parent"}
         log.info("resuming from %s at %d steps", start, model.num_timesteps)
     else:
         p = config.ppo
@@ -606,6 +631,8 @@ def train_expert(config: TrainConfig, resume: bool = False) -> Path:
             device=config.device,
             verbose=0,
         )
+        if config.init_policy is not None:
+            extra["parent"] = _load_parent(model.policy, Path(config.init_policy))
         if config.bc is not None:
             demo_env = RoachEnv(config.env, seed=config.seed * 1000 + 999)
             stats = warm_start(
@@ -618,7 +645,7 @@ def train_expert(config: TrainConfig, resume: bool = False) -> Path:
                 progress=config.progress_bar,
                 resume=resume,
             )
-            extra = {"bc": stats}
+            extra["bc"] = stats
             demo_env.close()
             # the warm start is kept even if PPO is interrupted before its first checkpoint
             save_checkpoint(model, out / CHECKPOINT_DIR / f"ckpt_{0:09d}.zip", config, envs, extra)
