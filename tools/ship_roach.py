@@ -33,6 +33,7 @@ from dtcp_bench.experts.roach.qualify import QUALIFICATION_SUFFIX, global_drivin
 from dtcp_bench.experts.roach.train import FINAL_NAME, write_agent_spec
 
 NAME = "roach"
+DESCRIPTION = 'description = "Roach-style expert (BEV, Beta policy) cloned with DAgger; see roach.json."'
 
 
 def scores(results: Path) -> dict[str, Any]:
@@ -51,6 +52,29 @@ def scores(results: Path) -> dict[str, Any]:
         "per_km_variant": summary["values_variant"],
         "results_dir": str(results),
     }
+
+
+def lineage(meta: dict[str, Any]) -> list[dict[str, Any]]:
+    """The training stages behind a checkpoint, first to last, from its roach_meta's chain of parents."""
+    stages = []
+    node: dict[str, Any] | None = meta
+    while node is not None:
+        config, bc = node["config"], node["config"].get("bc") or {}
+        stages.append(
+            {
+                "out": config["out"],
+                "seed": config["seed"],
+                "init_policy": config.get("init_policy"),
+                "bc_steps": bc.get("steps", 0),
+                "dagger_rounds": bc.get("dagger_rounds", 0),
+                "dagger_steps": bc.get("dagger_steps", 0),
+                "ppo_steps": int(node.get("num_timesteps", 0)),
+                "bc": bc,
+                "warm_start": node.get("bc"),
+            }
+        )
+        node = node.get("parent")
+    return stages[::-1]
 
 
 def main() -> None:
@@ -81,26 +105,38 @@ def main() -> None:
     shipped = args.out / f"{NAME}.zip"
     shutil.copyfile(checkpoint, shipped)
     spec = write_agent_spec(shipped, name=NAME)
+    spec.write_text(
+        "\n".join(
+            DESCRIPTION if line.startswith("description") else line for line in spec.read_text().splitlines()
+        )
+        + "\n"
+    )
     digest = hashlib.sha256(shipped.read_bytes()).hexdigest()
     git = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=False)
     config = meta["config"]
+    stages = lineage(meta)
     info = {
         "name": NAME,
         "checkpoint": shipped.name,
         "sha256": digest,
         "size_mb": round(size_mb, 2),
         "how": (
-            "behaviour cloning of the rule-based expert (agents/rule_based.toml) inside RoachEnv, then "
-            f"{(config.get('bc') or {}).get('dagger_rounds', 0)} DAgger rounds"
-            + (f", then {meta['num_timesteps']} PPO env steps" if meta["num_timesteps"] else "; no PPO steps")
+            "the Roach network (BEV + measurements, Beta heads) trained by behaviour cloning of the "
+            "rule-based expert (agents/rule_based.toml) inside RoachEnv and DAgger rounds labelled by it, in "
+            f"{len(stages)} stage(s), each starting from the previous one's weights; PPO env steps: "
+            f"{sum(st['ppo_steps'] for st in stages)}"
         ),
+        "stages": stages,
         "env_steps": {
-            "bc_demonstrations": (config.get("bc") or {}).get("steps", 0),
-            "dagger": (config.get("bc") or {}).get("dagger_rounds", 0)
-            * (config.get("bc") or {}).get("dagger_steps", 0),
-            "ppo": int(meta["num_timesteps"]),
+            "bc_demonstrations": sum(st["bc_steps"] for st in stages),
+            "dagger": sum(st["dagger_rounds"] * st["dagger_steps"] for st in stages),
+            "ppo": sum(st["ppo_steps"] for st in stages),
         },
-        "seeds": {"expert_training": config["seed"], "qualification": verdict["seeds"], "lav": lav["seeds"]},
+        "seeds": {
+            "expert_training": [st["seed"] for st in stages],
+            "qualification": verdict["seeds"],
+            "lav": lav["seeds"],
+        },
         "config": config,
         "warm_start": meta.get("bc"),
         "qualification": {k: verdict[k] for k in ("ready", "message", "global_ds", "threshold_ds")},

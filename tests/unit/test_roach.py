@@ -236,3 +236,28 @@ def test_behaviour_clone_weights_braking_and_fits_the_demonstrations(roach_env) 
     nll_after, l1_after = fit()
     assert nll_after < nll_before - 0.2
     assert l1_after < 0.5 * l1_before
+
+
+def test_the_shipped_expert_is_the_qualified_one_its_json_describes(roach_env) -> None:
+    import hashlib
+    from pathlib import Path
+
+    from dtcp_bench.evaluate import load_agent_spec
+    from dtcp_bench.experts.roach.agent import RoachAgent
+
+    agents = Path(__file__).resolve().parents[2] / "agents"
+    spec = load_agent_spec(agents / "roach.toml")
+    info = json.loads((agents / "roach.json").read_text())
+    verdict = json.loads((agents / "roach.zip.qualification.json").read_text())
+    blob = (agents / "roach.zip").read_bytes()
+    assert spec.checkpoint == agents / "roach.zip" and len(blob) <= 10_000_000
+    assert hashlib.sha256(blob).hexdigest() == info["sha256"]
+    assert verdict["ready"] and verdict["global_ds"] >= verdict["threshold_ds"] == 80.0
+    assert info["scores"]["train"]["driving_score"] == verdict["global_ds"]
+    assert {"train", "lav"} <= set(info["scores"]) and info["versions"]["stable-baselines3"]
+    agent = RoachAgent(spec.checkpoint)
+    assert [s["out"] for s in info["stages"]][-1] == agent.meta["config"]["out"]
+    roach_env.reset(seed=4)
+    control = agent.act({"privileged": roach_env.env.unwrapped.privileged(bev=True)})
+    assert np.all(control >= [0, 0, -1]) and np.all(control <= [1, 1, 1])
+    assert agent.last_outputs is not None and agent.last_outputs.feature.shape == (256,)
