@@ -71,7 +71,7 @@ evaluate:  ## evaluate AGENT on SUITE x SEEDS with WORKERS processes; results in
 
 expert:  ## train the Roach-style PPO expert (resumes from EXPERT_OUT/checkpoints if present)
 	SDL_VIDEODRIVER=dummy $(BIN)/dtcp-bench expert train --out $(EXPERT_OUT) --total-timesteps $(EXPERT_STEPS) \
-		--seed $(EXPERT_SEED) $(if $(wildcard $(EXPERT_OUT)/checkpoints/*.zip),--resume,)
+		--seed $(EXPERT_SEED) $(if $(wildcard $(EXPERT_OUT)/checkpoints/*.zip $(EXPERT_OUT)/bc/state.json),--resume,)
 
 collect:  ## record COLLECT_AGENT's demonstrations on COLLECT_SUITE into DATA (skips finished episodes)
 	SDL_VIDEODRIVER=dummy $(BIN)/dtcp-bench collect --agent $(COLLECT_AGENT) --suite $(COLLECT_SUITE) \

@@ -57,8 +57,8 @@ class StudyProfile:
     name: str
     description: str
     # --- expert
-    # the demonstrator: the rule-based expert with synthetic Beta targets (no Roach checkpoint has qualified
-    # yet, see README); set expert=agents/roach.toml (or any spec) to collect from another expert
+    # the demonstrator: the rule-based expert with synthetic Beta targets (it drives lav far better than the
+    # shipped Roach expert, see README); expert=agents/roach.toml distils Roach with every TCP loss on
     expert: str = "agents/rule_based_beta.toml"
     qualify_suite: str = "train"
     qualify_max_routes: int | None = None  # None: the whole suite
