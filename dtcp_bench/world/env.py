@@ -874,7 +874,7 @@ class _StopServed:
 
     def __init__(self, town: Town) -> None:
         _, stops = approach_lines(town)
-        self._index = {s.id: s.approach_index for s in stops}
+        self._index: dict[str | int, int] = {s.id: s.approach_index for s in stops}
         self._monitor = StopSignMonitor([StopLine(s.id, s.p0, s.p1, s.forward) for s in stops])
         mids = [[(s.p0[0] + s.p1[0]) / 2, (s.p0[1] + s.p1[1]) / 2] for s in stops]
         self._mid = np.array(mids, dtype=float).reshape(-1, 2)

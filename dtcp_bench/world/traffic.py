@@ -90,7 +90,7 @@ class TrafficControl:
         cached = self._states_cache
         if cached is not None and cached[0] == time and cached[1] == self.overrides:
             return cached[2]
-        flat = []
+        flat: list[LightState] = []
         for plan in self._plan_list:
             flat += (plan.state(0, time), plan.state(1, time))
         flat.append(LightState.GREEN)  # slot -1: no plan (stop signs, uncontrolled)

@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 
 from dtcp_bench.errors import ConfigError, DtcpBenchError, did_you_mean
@@ -345,9 +346,11 @@ def warm_start(
     folder = Path(folder)
     state_file = folder / BC_STATE
     total = bc.steps + bc.dagger_rounds * bc.dagger_steps
-    shapes = {
-        "bev": (env.observation_space["bev"].shape, np.uint8),
-        "measurements": (env.observation_space["measurements"].shape, np.float32),
+    spaces = env.observation_space
+    assert isinstance(spaces, gym.spaces.Dict)
+    shapes: dict[str, tuple[tuple[int, ...], Any]] = {
+        "bev": (tuple(spaces["bev"].shape or ()), np.uint8),
+        "measurements": (tuple(spaces["measurements"].shape or ()), np.float32),
         "actions": ((2,), np.float32),
         "returns": ((), np.float32),
     }
