@@ -33,7 +33,7 @@ from dtcp_bench.experts.roach.qualify import QUALIFICATION_SUFFIX, global_drivin
 from dtcp_bench.experts.roach.train import FINAL_NAME, write_agent_spec
 
 NAME = "roach"
-DESCRIPTION = 'description = "Roach-style expert (BEV, Beta policy) cloned with DAgger; see roach.json."'
+DESCRIPTION = "Roach-style expert (BEV, Beta policy) cloned with DAgger; see roach.json."
 
 
 def scores(results: Path) -> dict[str, Any]:
@@ -104,13 +104,7 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     shipped = args.out / f"{NAME}.zip"
     shutil.copyfile(checkpoint, shipped)
-    spec = write_agent_spec(shipped, name=NAME)
-    spec.write_text(
-        "\n".join(
-            DESCRIPTION if line.startswith("description") else line for line in spec.read_text().splitlines()
-        )
-        + "\n"
-    )
+    spec = write_agent_spec(shipped, name=NAME, description=DESCRIPTION)
     digest = hashlib.sha256(shipped.read_bytes()).hexdigest()
     git = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=False)
     config = meta["config"]

@@ -251,7 +251,11 @@ def save_checkpoint(
     return path
 
 
-def write_agent_spec(checkpoint: Path, name: str = "roach") -> Path:
+def write_agent_spec(
+    checkpoint: Path,
+    name: str = "roach",
+    description: str = "Roach-style PPO expert (BEV + measurements, Beta policy).",
+) -> Path:
     """An agent spec next to the checkpoint, for the evaluator and :func:`~.qualify.qualify`."""
     spec = checkpoint.with_suffix(".toml")
     spec.write_text(
@@ -260,7 +264,7 @@ def write_agent_spec(checkpoint: Path, name: str = "roach") -> Path:
         f'checkpoint = "{checkpoint.name}"\n'
         "privileged = true\n"
         "bev = true\n"
-        'description = "Roach-style PPO expert (BEV + measurements, Beta policy)."\n'
+        f'description = "{description}"\n'
     )
     return spec
 
