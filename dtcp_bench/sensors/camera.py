@@ -14,6 +14,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from dtcp_bench.sensors import kernels
 from dtcp_bench.sensors.raster import (
     STATIC_PIXELS_PER_METRE,
     EgoGrid,
@@ -140,7 +141,7 @@ class Camera:
         self._rotation: tuple[float, np.ndarray, np.ndarray] | None = None  # see _rotate
         self._cell0 = np.empty((2, 1))
         self._row_start = np.empty((2, g.height), dtype=np.float32)
-        self._cells_shape = (2, g.height, g.width)
+        self._pixels = g.height * g.width
         self._reach_cells = g.max_distance_m() * ppm + 2.0  # farthest sample from the ego's cell [cells]
 
     @property
@@ -154,20 +155,22 @@ class Camera:
     def render(
         self, scene: SceneSnapshot, weather: Weather | str = Weather.CLEAR_NOON, rng_seed: int = 0
     ) -> CameraFrame:
-        rgba, instance = self._render_packed(scene)
-        rgb = self.weather.apply(rgba[..., :3], weather, rng_seed)
-        return CameraFrame(rgb, rgba[..., 3].copy(), instance)
+        packed, instance = self._render_packed(scene)
+        rgb, semantic = self.weather.apply(packed, weather, rng_seed)
+        return CameraFrame(rgb, semantic, instance)
 
     def render_clear(self, scene: SceneSnapshot) -> CameraFrame:
         """The frame before any weather (its semantic and instance maps are those of every weather)."""
-        rgba, instance = self._render_packed(scene)
+        packed, instance = self._render_packed(scene)
+        rgba = packed.view(np.uint8).reshape(*packed.shape, 4)
         return CameraFrame(split_rgb(rgba), rgba[..., 3].copy(), instance)
 
     def _static_cells(self, position: np.ndarray, heading: float) -> np.ndarray:
         """(H*W,) uint32 packed static cells under every pixel: exactly those of ``EgoGrid.static_index``.
 
         When every sample lies inside the town raster (all but the frames at its edge), no clipping is
-        needed and the cell is ``trunc(row) * width + trunc(col)`` of the same float32 coordinates.
+        needed and the cell is ``trunc(row) * width + trunc(col)`` of the same float32 coordinates, gathered
+        in one compiled loop.
         """
         layers = self.layers
         ppm = layers.pixels_per_metre
@@ -186,12 +189,9 @@ class Camera:
         cell0[1, 0] = col0
         start = self._row_start
         np.add(along, cell0, out=start, casting="unsafe")  # (row0 + fwd sin, col0 + fwd cos) as float32
-        cells = np.empty(self._cells_shape, dtype=np.int32)  # row, col: the float32 sums, truncated
-        np.add(start[:, :, None], across[:, None, :], out=cells, casting="unsafe")
-        index = cells[0]
-        index *= w
-        index += cells[1]
-        return self._packed.take(index.ravel())
+        out = np.empty(self._pixels, dtype=np.uint32)
+        kernels.gather_static(self._packed, start, across, w, out)  # trunc(row) * w + trunc(col), gathered
+        return out
 
     def _rotate(self, heading: float) -> tuple[float, np.ndarray, np.ndarray]:
         """The heading's terms of the static cells: ``(fwd sin, fwd cos)`` per row, float64, and the float32
@@ -201,7 +201,8 @@ class Camera:
         return heading, self._forward_cells * trig, (self._right_cells * trig[::-1]).astype(np.float32)
 
     def _render_packed(self, scene: SceneSnapshot) -> tuple[np.ndarray, np.ndarray]:
-        """(H, W, 4) uint8 ``R, G, B, semantic`` and (H, W) int32 instance ids of the clear-weather frame."""
+        """(H, W) uint32 packed pixels (bytes ``R, G, B, semantic``) and (H, W) int32 instance ids of the
+        clear-weather frame."""
         g = self.grid
         h, w = g.height, g.width
         ego = scene.ego
@@ -243,7 +244,7 @@ class Camera:
         flat = self._ego_pixels(ego)  # last: the ego's pixels are its own, as topmost would give them
         packed[flat] = self._actor_value(ego)
         instance[flat] = ego.id
-        return packed.view(np.uint8).reshape(h, w, 4), instance.reshape(h, w)
+        return packed.reshape(h, w), instance.reshape(h, w)
 
     def _ego_pixels(self, ego: ActorSnapshot) -> np.ndarray:
         """The flat pixels of the ego's polygon, exactly ``convex_cover`` of its image corners.

@@ -12,7 +12,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dtcp_bench.sensors import kernels
 from dtcp_bench.types import Weather
+
+SHIFTS = (kernels.SHIFT_R, kernels.SHIFT_G, kernels.SHIFT_B, kernels.SHIFT_CLASS)
 
 
 @dataclass(frozen=True)
@@ -108,8 +111,7 @@ class WeatherEffects:
         self._banks: dict[Weather, tuple[np.ndarray, np.ndarray | None]] = {}
         # per weather: the gain and offset passes that change anything (x * 1 and x + 0 are exact no-ops)
         self._passes: dict[Weather, tuple[np.ndarray | None, np.ndarray | None]] = {}
-        self._scratch = np.empty((*self.shape, 3), dtype=np.float32)  # the image being weathered
-        self._scratch_channels = [self._scratch[..., c] for c in range(3)]
+        self._unused = np.zeros((1, 1), dtype=np.float32)  # stands for a skipped pass's map
 
     def frame_banks(self, weather: Weather) -> tuple[np.ndarray, np.ndarray | None]:
         """(add, keep) on a (2H, 2W) tile: sensor noise plus rain light, and the rain's transmission or None.
@@ -154,34 +156,44 @@ class WeatherEffects:
         offset = haze * np.array(p.haze_colour, dtype=np.float32) * light[..., None]
         return gain.astype(np.float32), offset.astype(np.float32)
 
-    def apply(self, rgb: np.ndarray, weather: Weather | str, seed: int) -> np.ndarray:
-        """The weathered copy of a clear-weather ``(H, W, 3)`` uint8 image; same seed, same pixels.
+    def apply(self, frame: np.ndarray, weather: Weather | str, seed: int) -> tuple[np.ndarray, np.ndarray]:
+        """The weathered ``(H, W, 3)`` uint8 RGB and the ``(H, W)`` uint8 semantic map of a packed
+        clear-weather frame (``(H, W)`` uint32, bytes R, G, B, class); same seed, same pixels.
 
-        ``rgb`` may be a strided view (the colour bytes of an RGBA frame). The float32 passes run in place
-        on one scratch image: ``(rgb * gain + offset) * keep + add``, clipped, truncated to uint8.
+        Per colour value, in float32: ``(rgb * gain + offset) * keep + add``, clipped to [0, 255] and
+        truncated to uint8, where ``add`` and ``keep`` are the seed's window of the noise tile and a pass
+        that changes nothing (gain 1, offset 0, no rain) is skipped. One compiled loop
+        (:func:`kernels.weather_pass`).
         """
         weather = Weather(weather)
         if weather not in self._passes:
             self.maps(weather)
         gain, offset = self._passes[weather]
-        h, w = self.shape
-        out = self._scratch
-        if rgb.flags.c_contiguous:
-            np.copyto(out, rgb)
-        else:  # channel by channel: three long strided copies beat one with a 3-element inner loop
-            for c, channel in enumerate(self._scratch_channels):
-                np.copyto(channel, rgb[..., c])
-        if gain is not None:
-            out *= gain
-        if offset is not None:
-            out += offset
         add, keep = self.frame_banks(weather)
+        h, w = self.shape
         dy, dx = window_offset(seed, h, w)
-        if keep is not None:
-            out *= keep[dy : dy + h, dx : dx + w]
-        out += add[dy : dy + h, dx : dx + w]
-        np.clip(out, 0.0, 255.0, out=out)
-        return out.astype(np.uint8)
+        passes = (
+            (kernels.GAIN if gain is not None else 0)
+            | (kernels.OFFSET if offset is not None else 0)
+            | (kernels.KEEP if keep is not None else 0)
+        )
+        rgb = np.empty((h, w, 3), dtype=np.uint8)
+        semantic = np.empty((h, w), dtype=np.uint8)
+        unused = self._unused
+        kernels.weather_pass(
+            frame,
+            unused if gain is None else gain.reshape(h, 3 * w),
+            unused if offset is None else offset.reshape(h, 3 * w),
+            unused if keep is None else keep.reshape(2 * h, 6 * w),
+            add.reshape(2 * h, 6 * w),
+            dy,
+            dx,
+            passes,
+            rgb.reshape(h, 3 * w),
+            semantic,
+            SHIFTS,
+        )
+        return rgb, semantic
 
 
 def window_offset(seed: int, height: int, width: int) -> tuple[int, int]:

@@ -30,7 +30,7 @@ from dtcp_bench.sensors.raster import (
     pack_rgbs,
     stop_line_quad,
 )
-from dtcp_bench.sensors.weather import window_offset
+from dtcp_bench.sensors.weather import WeatherEffects, window_offset
 from dtcp_bench.types import ActorKind, JunctionKind, LightState, SemanticClass, Weather
 from dtcp_bench.world.scene import ActorSnapshot, SceneSnapshot
 from dtcp_bench.world.town import Town, list_towns, load_town
@@ -537,6 +537,32 @@ def test_camera_frames_are_the_reference_frames_bit_for_bit(turning):
                     camera.render_clear(scene), reference_render(camera, scene, None), strict=True
                 ):
                     np.testing.assert_array_equal(got, ref, err_msg=f"{name} {config} frame {k} clear")
+
+
+@pytest.mark.parametrize("weather", list(Weather))
+def test_the_compiled_weather_pass_is_the_float32_formula_on_every_byte(weather):
+    """Every byte value in every channel, with values clipped by the noise: the compiled loop gives the
+    whole-image numpy passes' pixels exactly, and the class byte untouched."""
+    effects = WeatherEffects(*np.meshgrid(np.linspace(40, -10, 64), np.linspace(-20, 20, 48), indexing="ij"))
+    h, w = effects.shape
+    rng = np.random.default_rng(7)
+    rgba = rng.integers(0, 256, (h, w, 4), dtype=np.uint8)
+    rgba[:8, :32, :3] = np.arange(256, dtype=np.uint8).reshape(8, 32, 1)  # every value, every channel
+    rgba[50, :, :3], rgba[51, :, :3] = 0, 255  # by the ego (no haze): the noise goes past 0 and 255
+    frame = rgba.view(np.uint32)[..., 0]
+    gain, offset = effects.maps(weather)
+    add, keep = effects.frame_banks(weather)
+    for seed in (0, 1, 2**40 + 3):
+        rgb, semantic = effects.apply(frame, weather, seed)
+        dy, dx = window_offset(seed, h, w)
+        want = rgba[..., :3].astype(np.float32) * gain + offset
+        if keep is not None:
+            want *= keep[dy : dy + h, dx : dx + w]
+        want += add[dy : dy + h, dx : dx + w]
+        np.testing.assert_array_equal(rgb, np.clip(want, 0.0, 255.0).astype(np.uint8))
+        np.testing.assert_array_equal(semantic, rgba[..., 3])
+        assert rgb.flags.c_contiguous and semantic.flags.c_contiguous
+        assert ((want < 0.0) | (want > 255.0)).any()  # the clipping is exercised
 
 
 def test_camera_frames_at_and_beyond_the_town_edge_are_the_reference_frames(town):
