@@ -100,10 +100,11 @@ class Camera:
     """Renders camera frames of one town; build once per town, the static layers are cached per town.
 
     A frame costs a fixed few dozen array operations, whatever is in view: the static cells under the
-    rotated pixel grid (one gather), the lights and other actors rasterised in one batched call, the ego's
-    pixels (kept from the last frame while it has not moved in its own image), and the weather's per-pixel
-    passes. Inside the simulation loop the CPU caches are cold at every frame, so the number of operations,
-    not the number of pixels, sets the cost. Every output is bit for bit that of the straightforward
+    rotated pixel grid (one compiled gather), the lights and other actors rasterised in one batched call, the
+    ego's pixels (kept from the last frame while it has not moved in its own image), and the weather (one
+    compiled pass that also splits off the semantic map, :mod:`dtcp_bench.sensors.kernels`). Inside the
+    simulation loop the CPU caches are cold at every frame, so the number of passes over the frame, not the
+    number of pixels drawn, sets the cost. Every output is bit for bit that of the straightforward numpy
     pipeline (``tests/unit/test_sensors.py`` keeps it as a reference).
     """
 
