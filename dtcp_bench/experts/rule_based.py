@@ -40,7 +40,8 @@ class RuleBasedConfig:
     stop_decel: float = 3.0  # [m/s²] planned deceleration for stop lines and stopped actors
     emergency_decel: float = 6.0  # [m/s²] beyond this required deceleration: full brake
     yellow_decel: float = 3.0  # [m/s²] stop at yellow if it takes at most this
-    yellow_clear_time: float = 2.5  # [s] else go on yellow only if the tail is across the line within this
+    yellow_clear_time: float = 2.5  # [s] else go on yellow only if the tail clears the line this soon after
+    # the light turned yellow
     kp_speed: float = 1.2  # [1/s] acceleration per m/s of speed error
     ki_speed: float = 0.2  # [1/s²]
     integral_limit: float = 2.0  # [m/s] anti-windup bound of the integrated speed error
@@ -156,6 +157,8 @@ class RuleBasedExpert:
         self._stop_served: dict[int, float] = {}  # stop -> time the full stop was completed
         self._stopped_at: float | None = None  # time the ego came to a standstill at a stop line
         self._yellow_go: set[int] = set()
+        self._yellow_stop: set[int] = set()  # stops it has decided to make at a yellow: kept while possible
+        self._yellow_since: dict[int, float] = {}  # [s] when it first saw each light yellow
         self._committed: set[int] = set()  # junctions the ego has entered
         self._still_since: dict[int, float] = {}  # actor id -> time it last moved
         self._stand_since: float | None = None  # ego standstill start
@@ -526,19 +529,33 @@ class RuleBasedExpert:
                 state = LightState(int(states[ai]))
                 if state == LightState.GREEN:
                     self._yellow_go.discard(n)
+                    self._yellow_stop.discard(n)
+                    self._yellow_since.pop(n, None)
                     continue
                 if state == LightState.YELLOW:
+                    # going on yellow must clear the line within yellow_clear_time of the light turning
+                    # yellow, not of now: a go slowed by a car ahead or a yield is decided again
+                    budget = cfg.yellow_clear_time - (now - self._yellow_since.setdefault(n, now))
+                    possible = d_stop >= speed**2 / (2 * cfg.emergency_decel)
+                    if n in self._yellow_stop:
+                        # a stop once decided is kept while the front can still stop before the line: its
+                        # braking starts where the comfortable margin ends, so deciding afresh each step would
+                        # turn it into a late go (and a red light)
+                        if d_front >= speed**2 / (2 * cfg.emergency_decel):
+                            out.append((max(d_stop, 0.0), 0.0, "yellow", False))
+                            continue
+                        self._yellow_stop.discard(n)
                     clear_time = (d_front + EGO_LENGTH + 1.0) / max(speed, 0.1)  # until the tail is across
                     if n in self._yellow_go:
-                        if d_front <= 0 or clear_time <= cfg.yellow_clear_time:
+                        if d_front <= 0 or clear_time <= budget:
                             continue
                         # it decided to go but has slowed since (yielding, a car ahead): decide again, or it
                         # would creep over the line and still be on it when the light turns red
                         self._yellow_go.discard(n)
                     comfortable = d_stop >= speed**2 / (2 * cfg.yellow_decel)
-                    possible = d_stop >= speed**2 / (2 * cfg.emergency_decel)
-                    if comfortable or (possible and clear_time > cfg.yellow_clear_time):
+                    if comfortable or (possible and clear_time > budget):
                         out.append((d_stop, 0.0, "yellow", False))
+                        self._yellow_stop.add(n)
                     else:
                         self._yellow_go.add(n)
                     continue

@@ -98,6 +98,31 @@ def test_stops_at_a_red_light_and_goes_on_green():
     assert u._route_completed()
 
 
+def test_a_stop_decided_at_yellow_is_kept_to_the_line():
+    """The light turns yellow with the ego far enough to stop comfortably: it stops behind the line. (Its
+    braking starts where the comfortable margin ends; deciding afresh there each step made it go instead,
+    onto the line as the light turned red.)"""
+    env = make_env(SIGNAL_ROUTE)
+    u = env.unwrapped
+    u.traffic.overrides[SIGNAL_APPROACH] = LightState.GREEN
+    agent = RuleBasedExpert()
+    line = stop_line_s(env, SIGNAL_APPROACH)
+    half = u.road.ego.LENGTH / 2
+
+    def turn_yellow(world) -> None:
+        d_front = line - ego_s(env) - half
+        if world.traffic.overrides[SIGNAL_APPROACH] == LightState.GREEN and d_front < 35.0:
+            speed = float(world.road.ego.speed)
+            assert speed > 8.0 and d_front > speed**2 / (2 * agent.config.yellow_decel) + 5.0
+            world.traffic.overrides[SIGNAL_APPROACH] = LightState.YELLOW
+
+    events = drive(env, agent, seconds=20.0, on_step=turn_yellow)
+    assert u.traffic.overrides[SIGNAL_APPROACH] == LightState.YELLOW
+    assert not [e for e in events if e["kind"] == "stop_line_crossed"]
+    assert u.road.ego.speed < 0.1
+    assert line - 3.0 < ego_s(env) + half < line
+
+
 def test_makes_a_full_stop_at_a_stop_sign_before_crossing():
     env = make_env(STOP_ROUTE)
     u = env.unwrapped
