@@ -80,15 +80,15 @@ def weather_pass(
             values[3 * j + 1] = np.float32((p >> sg) & byte)
             values[3 * j + 2] = np.float32((p >> sb) & byte)
             sem[j] = np.uint8((p >> sc) & byte)
-        if passes & 1:
+        if passes & GAIN:
             g = gain[i]
             for q in range(3 * w):
                 values[q] = values[q] * g[q]
-        if passes & 2:
+        if passes & OFFSET:
             o = offset[i]
             for q in range(3 * w):
                 values[q] = values[q] + o[q]
-        if passes & 4:
+        if passes & KEEP:
             k = keep[dy + i]
             for q in range(3 * w):
                 values[q] = values[q] * k[3 * dx + q]

@@ -166,11 +166,16 @@ class WeatherEffects:
         (:func:`kernels.weather_pass`).
         """
         weather = Weather(weather)
+        h, w = self.shape
+        if frame.shape != (h, w) or frame.dtype != np.uint32 or not frame.flags.c_contiguous:
+            raise ValueError(
+                f"weather: expected a C-contiguous ({h}, {w}) uint32 packed frame, got "
+                f"{frame.shape} {frame.dtype}{'' if frame.flags.c_contiguous else ' (strided)'}"
+            )
         if weather not in self._passes:
             self.maps(weather)
         gain, offset = self._passes[weather]
         add, keep = self.frame_banks(weather)
-        h, w = self.shape
         dy, dx = window_offset(seed, h, w)
         passes = (
             (kernels.GAIN if gain is not None else 0)

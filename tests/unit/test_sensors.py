@@ -565,6 +565,14 @@ def test_the_compiled_weather_pass_is_the_float32_formula_on_every_byte(weather)
         assert ((want < 0.0) | (want > 255.0)).any()  # the clipping is exercised
 
 
+def test_the_weather_refuses_a_frame_of_another_shape_or_type():
+    effects = WeatherEffects(np.zeros((8, 6)), np.zeros((8, 6)))
+    strided = np.zeros((8, 12), np.uint32)[:, ::2]
+    for bad in (np.zeros((8, 7), np.uint32), np.zeros((8, 6), np.int64), strided):
+        with pytest.raises(ValueError, match=r"\(8, 6\) uint32"):
+            effects.apply(bad, Weather.CLEAR_NOON, 0)
+
+
 def test_camera_frames_at_and_beyond_the_town_edge_are_the_reference_frames(town):
     camera = Camera(town)
     xmin, ymin, xmax, ymax = town.bounds
