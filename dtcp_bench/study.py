@@ -133,7 +133,7 @@ PROFILES: dict[str, StudyProfile] = {
         name="quick",
         description=(
             "The README's main command: the whole design (5 training seeds per method, closed-loop "
-            "selection, held-out towns) at a budget that fits 2 CPU cores in about an hour. Students "
+            "selection, held-out towns) at a budget that fits 2 CPU cores in about 45 minutes. Students "
             "trained on this little data drive poorly; the report says what this budget can and cannot "
             "resolve."
         ),
