@@ -56,7 +56,6 @@ def weather_pass(
     passes: int,
     rgb: np.ndarray,
     semantic: np.ndarray,
-    shifts: tuple[int, int, int, int],
 ) -> None:
     """The weathered RGB and the semantic class of a packed ``(H, W)`` uint32 frame.
 
@@ -67,7 +66,7 @@ def weather_pass(
     ``dy``, pixel column ``dx``. ``rgb`` is ``(H, 3W)`` uint8, ``semantic`` ``(H, W)`` uint8.
     """
     h, w = frame.shape
-    sr, sg, sb, sc = np.uint32(shifts[0]), np.uint32(shifts[1]), np.uint32(shifts[2]), np.uint32(shifts[3])
+    sr, sg, sb, sc = np.uint32(SHIFT_R), np.uint32(SHIFT_G), np.uint32(SHIFT_B), np.uint32(SHIFT_CLASS)
     byte = np.uint32(255)
     lo, hi = np.float32(0.0), np.float32(255.0)
     values = np.empty(3 * w, dtype=np.float32)  # one row, interleaved R, G, B

@@ -15,8 +15,6 @@ import numpy as np
 from dtcp_bench.sensors import kernels
 from dtcp_bench.types import Weather
 
-SHIFTS = (kernels.SHIFT_R, kernels.SHIFT_G, kernels.SHIFT_B, kernels.SHIFT_CLASS)
-
 
 @dataclass(frozen=True)
 class WeatherProfile:
@@ -196,7 +194,6 @@ class WeatherEffects:
             passes,
             rgb.reshape(h, 3 * w),
             semantic,
-            SHIFTS,
         )
         return rgb, semantic
 
