@@ -154,8 +154,8 @@ def test_closest_lane_ties_and_other_lane_classes():
 def _near_duplicate_pairs(seed: int, count: int) -> list[tuple[RoadNetwork, list[np.ndarray], float]]:
     """Two straight lanes a few ulps apart, in random directions, and points near them.
 
-    Their distances differ in the last bits, so the winner depends on exact rounding: a plain numpy argmin
-    picks the other lane for some of these points (asserted below, so the test keeps its teeth).
+    Their distances differ in the last bits, so the winner depends on exact rounding: an approximation off by
+    a few ulps picks the other lane for some of these points (asserted below, so the test keeps its teeth).
     """
     rng = np.random.default_rng(seed)
     cases = []
@@ -174,6 +174,14 @@ def _near_duplicate_pairs(seed: int, count: int) -> list[tuple[RoadNetwork, list
 
 
 def test_closest_lane_last_bit_decisions():
+    """The fast search agrees with stock where the winner hangs on the last bits of the distances.
+
+    The teeth: a plain argmin over distances that are each a few ulps off picks the other lane for some of
+    these points. The error is injected (seeded), not left to the machine: whether numpy's own vectorised
+    arithmetic differs from upstream's in the last bit depends on the BLAS kernel and the CPU's FMA, and on
+    some machines it does not differ at all.
+    """
+    rng = np.random.default_rng(11)
     naive_differs = 0
     for net, points, h in _near_duplicate_pairs(seed=8, count=150):
         table = net.lane_table()
@@ -181,7 +189,8 @@ def test_closest_lane_last_bit_decisions():
             for heading in (h, None):
                 expected = stock_closest(net, p, heading)
                 assert net.get_closest_lane_index(p, heading) == expected, (p, heading)
-                naive = table.approximate_distances(float(p[0]), float(p[1]), heading)
+                approx = table.approximate_distances(float(p[0]), float(p[1]), heading)
+                naive = approx + np.spacing(approx) * rng.integers(-4, 5, size=approx.shape)
                 naive_differs += table.indexes[int(np.argmin(naive))] != expected
     assert naive_differs > 0
 
@@ -259,25 +268,34 @@ def test_on_lane_filter_keeps_every_position_on_the_lane(monkeypatch):
                 positions += [p + np.spacing(p) * rng.integers(-4, 5, size=2) for _ in range(12)]
     positions_arr = np.array(positions)
     scale = float(np.abs(positions_arr).max())
-    missed_without_tolerance = 0
+    # The teeth: a filter whose values are a few ulps off in the unlucky direction (a tolerance of minus
+    # 8 ulps of the coordinates) drops some positions that are on the lane. Injected rather than left to
+    # numpy's own rounding, which matches upstream's bit for bit on some CPUs and BLAS kernels.
+    unlucky = -8 * float(np.spacing(scale))
+    missed_by_unlucky_filter = 0
     for lane in lanes:
         on = np.array([lane.on_lane(p, margin=1) for p in positions_arr])
         mask = _maybe_on_lane(lane, positions_arr, scale)
         assert mask is not None and np.all(mask[on])
         with monkeypatch.context() as m:
-            m.setattr(fast, "ABS_TOL", 0.0)
+            m.setattr(fast, "ABS_TOL", unlucky)
             m.setattr(fast, "REL_TOL", 0.0)
             bare = _maybe_on_lane(lane, positions_arr, scale)
         assert bare is not None
-        missed_without_tolerance += int(np.sum(on & ~bare))
-    assert missed_without_tolerance > 0
+        missed_by_unlucky_filter += int(np.sum(on & ~bare))
+    assert missed_by_unlucky_filter > 0
 
 
 def test_precheck_candidates_keep_every_pair_on_the_radius(monkeypatch):
-    """Pairs within an ulp or so of upstream's spherical pre-check radius."""
+    """Pairs within an ulp or so of upstream's spherical pre-check radius.
+
+    The teeth: a pre-check whose distances are a few ulps off in the unlucky direction (a tolerance of minus
+    8 ulps of the largest radius) rejects some pairs stock keeps. Injected, not left to numpy's rounding.
+    """
     rng = np.random.default_rng(7)
     dt = 0.1
-    kept = missed_without_tolerance = 0
+    unlucky = -8 * float(np.spacing(16.0))  # radii here are below 8.1 m
+    kept = missed_by_unlucky_check = 0
     for _ in range(3000):
         a = rng.uniform(0, 4, 2)
         u = rng.normal(size=2)
@@ -291,12 +309,12 @@ def test_precheck_candidates_keep_every_pair_on_the_radius(monkeypatch):
         assert _precheck_candidates(positions, diagonal, speed, dt)[0, 1] or not stock_keeps
         kept += stock_keeps
         with monkeypatch.context() as m:
-            m.setattr(fast, "ABS_TOL", 0.0)
+            m.setattr(fast, "ABS_TOL", unlucky)
             m.setattr(fast, "REL_TOL", 0.0)
-            missed_without_tolerance += (
+            missed_by_unlucky_check += (
                 stock_keeps and not _precheck_candidates(positions, diagonal, speed, dt)[0, 1]
             )
-    assert kept > 0 and missed_without_tolerance > 0
+    assert kept > 0 and missed_by_unlucky_check > 0
 
 
 def test_collision_pairs_in_stock_order():
