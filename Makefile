@@ -3,6 +3,11 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 TORCH_VERSION := 2.13.0
+PIP_VERSION := 26.3.1
+# the tested set of every package (`make lock` refreshes it, `make lock-check` checks it)
+LOCK := requirements.lock
+# pytest-xdist processes for `make test` (auto: one per core)
+TEST_WORKERS ?= auto
 # the seed, town, weather and output folder `make render` uses
 TOWN ?= town05_mixed
 WEATHER ?= HardRainNight
@@ -15,7 +20,7 @@ SEEDS ?= 0-4
 WORKERS ?= 2
 OUT ?= runs/eval/$(notdir $(basename $(AGENT)))_$(notdir $(basename $(SUITE)))
 
-.PHONY: install test test-fast lint format type bench render clean evaluate expert collect train compare study
+.PHONY: install lock lock-check test test-fast lint format type bench render clean evaluate expert collect train compare study
 # `make compare` / `make study`: the study profile (smoke, quick, paper) and its folder (re-running resumes)
 PROFILE ?= quick
 STUDY_OUT ?= runs/study/$(PROFILE)
@@ -35,26 +40,39 @@ TRAIN_SEED ?= 0
 TRAIN_DATA ?= data/rule_based_beta_train
 TRAIN_OUT ?= runs/train/$(MODEL)_seed$(TRAIN_SEED)
 
-install:  ## create .venv, install torch (CPU build) first, then the project with its dev extras
+install:  ## create .venv, install torch (CPU build) first, then the project and its dev extras at the locked versions
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install --upgrade pip
-	$(BIN)/pip install torch==$(TORCH_VERSION)
-	$(BIN)/pip install -e ".[dev]"
+	$(BIN)/pip install pip==$(PIP_VERSION)
+	$(BIN)/pip install -c $(LOCK) torch==$(TORCH_VERSION)
+	$(BIN)/pip install -c $(LOCK) -e ".[dev]"
 
-test:  ## the whole test suite (slow end-to-end smokes included)
-	SDL_VIDEODRIVER=dummy $(BIN)/pytest -q
+lock:  ## re-resolve the newest versions pyproject.toml admits in a fresh venv and pin them in requirements.lock
+	rm -rf .venv-lock
+	$(PYTHON) -m venv .venv-lock
+	.venv-lock/bin/pip install pip==$(PIP_VERSION)
+	.venv-lock/bin/pip install torch==$(TORCH_VERSION)
+	.venv-lock/bin/pip install -e ".[dev]"
+	.venv-lock/bin/python tools/lock.py write .venv-lock
+	rm -rf .venv-lock
+	@echo "now: make install && make test, and commit requirements.lock with what changed"
+
+lock-check:  ## exit 1 unless requirements.lock matches pyproject.toml and the installed packages
+	$(BIN)/python tools/lock.py check
+
+test:  ## the whole test suite (slow end-to-end smokes included), one process per core
+	SDL_VIDEODRIVER=dummy $(BIN)/pytest -q -n $(TEST_WORKERS)
 
 test-fast:  ## unit tests only, no slow end-to-end runs
-	SDL_VIDEODRIVER=dummy $(BIN)/pytest -q -m "not slow"
+	SDL_VIDEODRIVER=dummy $(BIN)/pytest -q -n $(TEST_WORKERS) -m "not slow"
 
 lint:  ## ruff check, ruff format --check, mypy
-	$(BIN)/ruff check dtcp_bench tests benchmarks
-	$(BIN)/ruff format --check dtcp_bench tests benchmarks
+	$(BIN)/ruff check dtcp_bench tests benchmarks tools
+	$(BIN)/ruff format --check dtcp_bench tests benchmarks tools
 	$(BIN)/mypy dtcp_bench
 
 format:
-	$(BIN)/ruff format dtcp_bench tests benchmarks
-	$(BIN)/ruff check --fix dtcp_bench tests benchmarks
+	$(BIN)/ruff format dtcp_bench tests benchmarks tools
+	$(BIN)/ruff check --fix dtcp_bench tests benchmarks tools
 
 type:
 	$(BIN)/mypy dtcp_bench

@@ -22,11 +22,11 @@ import hashlib
 import importlib
 import importlib.util
 import sys
+import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import tomllib
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from dtcp_bench.errors import ConfigError, did_you_mean

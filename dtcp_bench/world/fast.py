@@ -1,4 +1,5 @@
-"""A speed layer over highway-env's hot paths, with results bitwise identical to stock highway-env 1.12.1.
+"""A speed layer over highway-env's hot paths, with results bitwise identical to stock highway-env (1.12.1 and
+1.12.2, the locked release: `tests/unit/test_fast.py` re-checks it against whatever is installed).
 
 Two mixins, each a subclass of the highway-env class whose methods it replaces:
 

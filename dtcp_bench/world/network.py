@@ -1,9 +1,10 @@
 """The town's road network: highway-env's RoadNetwork with an upstream bug fixed.
 
-Upstream ``RoadNetwork.position_heading_along_route`` (1.12.1) guesses the lane id of a route entry whose id
-is ``None`` by checking the lane count of the vehicle's *current* road, then indexes the *target* road with
-it: when the current road has more lanes than the next one (a 2-lane ring leading to a 1-lane exit) it raises
-IndexError. The fix checks the target road (probe gotcha 4, introduced upstream by PR #503).
+Upstream ``RoadNetwork.position_heading_along_route`` (1.12.1, unchanged in 1.12.2) guesses the lane id of a
+route entry whose id is ``None`` by checking the lane count of the vehicle's *current* road, then indexes the
+*target* road with it: when the current road has more lanes than the next one (a 2-lane ring leading to a
+1-lane exit) it raises IndexError. The fix checks the target road (probe gotcha 4, introduced upstream by
+PR #503).
 """
 
 from __future__ import annotations

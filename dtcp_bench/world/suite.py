@@ -44,13 +44,13 @@ from __future__ import annotations
 import hashlib
 import json
 import re
+import tomllib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
-import tomllib
 from pydantic import ValidationError
 
 from dtcp_bench.errors import RouteError, UnknownNameError, did_you_mean

@@ -18,13 +18,13 @@ from __future__ import annotations
 import heapq
 import itertools
 import math
+import tomllib
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
 import numpy as np
-import tomllib
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from dtcp_bench.errors import TownError, UnknownNameError, did_you_mean

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import math
+import tomllib
 from pathlib import Path
 
 import numpy as np
 import pytest
-import tomllib
 
 from dtcp_bench.errors import ConfigError
 from dtcp_bench.experts.rule_based import RuleBasedConfig, RuleBasedExpert

@@ -8,7 +8,7 @@ import json
 import logging
 import os
 from collections.abc import Sequence
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -81,7 +81,7 @@ def qualify(
         "max_routes": max_routes,
         "agent": spec.identity(),
         "results_dir": str(out),
-        "written_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "written_at": datetime.now(UTC).isoformat(timespec="seconds"),
         "summary_values": summary.get("values"),
     }
     path = verdict_path(spec, out)
