@@ -36,9 +36,11 @@ _ITEM_FIELDS = {
     "future_alpha": "future_alpha",
     "future_beta": "future_beta",
     "future_latent": "future_latent",
+    "reason": "expert_reason",
 }
-OPTIONAL_ITEM_FIELDS = ("alpha", "beta", "value", "latent", "future_alpha", "future_beta", "future_latent")
-EXPERT_TARGETS = OPTIONAL_ITEM_FIELDS  # what a Roach-like expert provides and TCP distils
+EXPERT_TARGETS = ("alpha", "beta", "value", "latent", "future_alpha", "future_beta", "future_latent")
+# what a Roach-like expert provides and TCP distils; ``reason`` (the rule-based expert's) is for diagnostics
+OPTIONAL_ITEM_FIELDS = (*EXPERT_TARGETS, "reason")
 
 
 @dataclass(frozen=True)
@@ -58,6 +60,14 @@ class Normalisation:
         mean = torch.tensor(self.mean, dtype=torch.float32).view(3, 1, 1)
         std = torch.tensor(self.std, dtype=torch.float32).view(3, 1, 1)
         return (chw / self.pixel_scale - mean) / std
+
+    def batch(self, images: np.ndarray) -> torch.Tensor:
+        """(B, H, W, 3) uint8 → (B, 3, H, W) float32, the same values as ``self`` per image, laid out
+        channels-last in memory (a permuted view of the normalised HWC array)."""
+        hwc = torch.from_numpy(np.ascontiguousarray(images)).to(torch.float32)
+        mean = torch.tensor(self.mean, dtype=torch.float32)
+        std = torch.tensor(self.std, dtype=torch.float32)
+        return ((hwc / self.pixel_scale - mean) / std).permute(0, 3, 1, 2)
 
     def invert(self, image: torch.Tensor) -> np.ndarray:
         """A normalised (3, H, W) tensor back to uint8 (H, W, 3) pixels (for looking at a batch)."""
@@ -84,6 +94,7 @@ class FrameItem(NamedTuple):
     future_alpha: torch.Tensor | None = None  # (4, 2)
     future_beta: torch.Tensor | None = None  # (4, 2)
     future_latent: torch.Tensor | None = None  # (4, 256)
+    reason: torch.Tensor | None = None  # () int8, index into schema.EXPERT_REASONS
 
 
 def command_one_hot(command: int) -> torch.Tensor:
@@ -93,8 +104,25 @@ def command_one_hot(command: int) -> torch.Tensor:
     return one_hot
 
 
-def collate_frames(items: Sequence[FrameItem]) -> FrameItem:
-    """Stack items into a batch; optional fields that are None stay None (torch's default collate refuses)."""
+def command_one_hot_batch(commands: np.ndarray) -> torch.Tensor:
+    """:func:`command_one_hot` of an array of RoadOption values at once, (N, 6) float32."""
+    values = np.asarray(commands, dtype=np.int64)
+    index = np.where(values < 0, RoadOption.LANEFOLLOW.value, values) - 1  # VOID → LANEFOLLOW, value - 1
+    if index.size and (index.min() < 0 or index.max() >= NUM_COMMANDS):
+        bad = values[(index < 0) | (index >= NUM_COMMANDS)][0]
+        raise ValueError(f"command {int(bad)} is not a RoadOption value")
+    one_hot = torch.zeros((len(index), NUM_COMMANDS), dtype=torch.float32)
+    one_hot[torch.arange(len(index)), torch.from_numpy(index)] = 1.0
+    return one_hot
+
+
+def collate_frames(items: Sequence[FrameItem] | FrameItem) -> FrameItem:
+    """Stack items into a batch; optional fields that are None stay None (torch's default collate refuses).
+
+    A batch already read by :meth:`FrameDataset.__getitems__` (a FrameItem) is returned as it is.
+    """
+    if isinstance(items, FrameItem):
+        return items
     stacked: dict[str, Any] = {}
     for name in FrameItem._fields:
         values = [getattr(item, name) for item in items]
@@ -126,8 +154,9 @@ class FrameDataset(Dataset[FrameItem]):
         self.normalisation = normalisation or Normalisation()
         self.augment = augment
         self.episodes: list[Episode] = finished_episodes(root)
-        needed = ("image", "command", *(_ITEM_FIELDS[n] for n in FrameItem._fields if n in _ITEM_FIELDS))
-        needed = tuple(n for n in needed if n not in OPTIONAL_ITEM_FIELDS or n in self.optional)
+        items = [n for n in FrameItem._fields if n in _ITEM_FIELDS]
+        items = [n for n in items if n not in OPTIONAL_ITEM_FIELDS or n in self.optional]
+        needed = ("image", "command", *(_ITEM_FIELDS[n] for n in items))
         self._arrays: list[dict[str, np.ndarray]] = [
             {name: episode.array(name) for name in needed} for episode in self.episodes
         ]
@@ -143,6 +172,57 @@ class FrameDataset(Dataset[FrameItem]):
 
     def __len__(self) -> int:
         return len(self._index)
+
+    @property
+    def frame_index(self) -> np.ndarray:
+        """(len, 2) int: (episode position in ``episodes``, frame within the episode) of each item."""
+        return self._index
+
+    def field_values(self, name: str, rows: np.ndarray) -> np.ndarray:
+        """The raw stored values of field ``name`` (e.g. ``"speed"``, ``"action"``) for dataset rows."""
+        picked = self._index[np.asarray(rows, dtype=np.int64)]
+        first = self.episodes[0].array(name) if self.episodes else np.zeros(0)
+        out = np.empty((len(picked), *first.shape[1:]), dtype=first.dtype)
+        for episode in np.unique(picked[:, 0]):
+            where = np.flatnonzero(picked[:, 0] == episode)
+            out[where] = np.asarray(self.episodes[int(episode)].array(name)[picked[where, 1]])
+        return out
+
+    def __getitems__(self, indices: Sequence[int]) -> FrameItem:
+        """A whole batch at once (torch's DataLoader calls this when it exists): one gather per episode and
+        field from the memory maps, one normalisation of the stacked images. Equal, value for value, to
+        ``collate_frames([self[i] for i in indices])``; the image comes out channels-last in memory (the
+        stored HWC bytes permuted, no copy), which is the layout the encoder runs fastest in."""
+        if len(indices) == 0:
+            raise IndexError("an empty batch")
+        rows = np.asarray(indices, dtype=np.int64)
+        if rows.min() < -len(self) or rows.max() >= len(self):
+            raise IndexError(f"frame index out of range for a dataset of {len(self)} frames")
+        picked = self._index[rows]
+        names = self._arrays[0].keys()
+        gathered: dict[str, np.ndarray] = {}
+        for episode in np.unique(picked[:, 0]):
+            where = np.flatnonzero(picked[:, 0] == episode)
+            frames = picked[where, 1]
+            arrays = self._arrays[int(episode)]
+            for name in names:
+                chunk = np.asarray(arrays[name][frames])
+                if name not in gathered:
+                    gathered[name] = np.empty((len(rows), *chunk.shape[1:]), dtype=chunk.dtype)
+                gathered[name][where] = chunk
+        images = gathered.pop("image")
+        if self.augment is not None:
+            images = np.stack([self.augment(np.array(image)) for image in images])
+        values: dict[str, Any] = {
+            "image": self.normalisation.batch(images),
+            "command": command_one_hot_batch(gathered.pop("command")),
+        }
+        for name, field_name in _ITEM_FIELDS.items():
+            if field_name in gathered:
+                values[name] = torch.from_numpy(
+                    np.ascontiguousarray(gathered[field_name], dtype=FIELDS[field_name].dtype)
+                )
+        return FrameItem(**values)
 
     def __getitem__(self, index: int) -> FrameItem:
         if not -len(self) <= index < len(self):

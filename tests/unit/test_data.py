@@ -308,6 +308,36 @@ def test_dataset_expert_targets_and_batches(tmp_path: Path) -> None:
         ds[len(ds)]
 
 
+def test_batched_read_equals_stacked_items(tmp_path: Path) -> None:
+    """``__getitems__`` (one gather per episode and field) gives exactly the stacked ``__getitem__`` items,
+    across episodes, in the asked order, with repeats, and its image is channels-last in memory."""
+    import torch
+
+    from dtcp_bench.data.dataset import EXPERT_TARGETS, FrameDataset, collate_frames
+
+    root = tmp_path / "ds"
+    DatasetRoot(root, PROVENANCE)
+    write_episode(root, "a", make_frames(30, 0))
+    write_episode(root, "b", make_frames(25, 1))
+    for optional in ((), EXPERT_TARGETS):
+        ds = FrameDataset(root, optional=optional, full_future_only=False)
+        order = [54, 3, 31, 3, 0, 40, 29, -1]
+        batched = ds.__getitems__(order)
+        stacked = collate_frames([ds[i] for i in order])
+        for name in batched._fields:
+            a, b = getattr(batched, name), getattr(stacked, name)
+            assert (a is None) == (b is None), name
+            if a is not None:
+                assert a.dtype == b.dtype and torch.equal(a, b), name
+        assert batched.image.is_contiguous(memory_format=torch.channels_last)
+        assert collate_frames(batched) is batched
+        loader = torch.utils.data.DataLoader(ds, batch_size=8, shuffle=False, collate_fn=collate_frames)
+        first = next(iter(loader))
+        assert torch.equal(first.image, collate_frames([ds[i] for i in range(8)]).image)
+    with pytest.raises(IndexError):
+        ds.__getitems__([len(ds)])
+
+
 def _write_in_process(root: str, episode_id: str) -> None:
     data_root = DatasetRoot(root, PROVENANCE)
     write_episode(Path(root), episode_id, make_frames(8, seed=len(episode_id)))
