@@ -18,7 +18,7 @@ from typing import Any
 import gymnasium
 import numpy as np
 
-from dtcp_bench.data.schema import DatasetError, EpisodeMetadata
+from dtcp_bench.data.schema import DatasetError, EpisodeMetadata, reason_code
 from dtcp_bench.data.writer import EpisodeWriter
 
 # expert output name in the dataset -> attribute names tried on ``agent.last_outputs`` (first found wins)
@@ -127,6 +127,9 @@ class RecordingWrapper(gymnasium.Wrapper):  # type: ignore[type-arg]
             frame["semantic"] = camera.semantic
             frame["instance"] = camera.instance
         frame.update(expert_outputs(self.agent))
+        reason = getattr(self.agent, "debug", {}).get("reason") if self.agent is not None else None
+        if isinstance(reason, str):
+            frame["expert_reason"] = np.int8(reason_code(reason))
         return frame
 
     def end_episode(

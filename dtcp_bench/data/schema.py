@@ -78,6 +78,14 @@ _FIELDS = (
     FieldSpec("value", "float32", (), False, False, "expert value head"),
     FieldSpec("latent", "float32", (LATENT_DIM,), False, False, "expert 256-d feature"),
     FieldSpec(
+        "expert_reason",
+        "int8",
+        (),
+        False,
+        False,
+        "what bound the expert's speed this frame, an index into schema.EXPERT_REASONS (rule-based expert)",
+    ),
+    FieldSpec(
         "future_waypoints",
         "float32",
         (FUTURE_STEPS, 2),
@@ -98,6 +106,45 @@ _FIELDS = (
         "1 when all future labels lie inside the episode; else 0 (labels padded with the last frame's)",
     ),
 )
+
+# What bound a rule-based expert's target speed (its ``debug["reason"]``, by prefix), for diagnostics such as
+# "brake recall on red-light frames". The order is the stored code; append only.
+EXPERT_REASONS: tuple[str, ...] = (
+    "limit",  # the speed limit
+    "curve",  # a curve ahead
+    "red",  # a red light (red, red_late)
+    "yellow",  # stopping at a yellow light
+    "stop_sign",  # a stop sign (approach and hold)
+    "yield",  # giving way at a junction
+    "vehicle",  # an actor in the corridor, by kind
+    "cyclist",
+    "pedestrian",
+    "obstacle",
+    "passing",  # passing a static obstacle at reduced speed
+    "other",  # any reason string not listed above
+)
+_REASON_PREFIXES = (
+    ("red", "red"),
+    ("yellow", "yellow"),
+    ("stop_sign", "stop_sign"),
+    ("yield", "yield"),
+    ("actor:vehicle", "vehicle"),
+    ("actor:cyclist", "cyclist"),
+    ("actor:pedestrian", "pedestrian"),
+    ("actor:obstacle", "obstacle"),
+    ("passing", "passing"),
+    ("curve", "curve"),
+    ("limit", "limit"),
+)
+
+
+def reason_code(reason: str) -> int:
+    """The ``expert_reason`` code of an expert's reason string (``"actor:pedestrian:17"`` → pedestrian)."""
+    for prefix, name in _REASON_PREFIXES:
+        if reason.startswith(prefix):
+            return EXPERT_REASONS.index(name)
+    return EXPERT_REASONS.index("other")
+
 
 FIELDS: dict[str, FieldSpec] = {f.name: f for f in _FIELDS}
 LOGGED_FIELDS: dict[str, FieldSpec] = {n: f for n, f in FIELDS.items() if not f.derived}

@@ -47,6 +47,39 @@ def beta_kl(
     return kl_divergence(Beta(target_alpha, target_beta), Beta(alpha, beta)).mean()
 
 
+def decode_beta_actions(alpha: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
+    """Beta(α, β) on [0, 1] per element → the action in [-1, 1] TCP's agent takes (spec §4.1): the mode when
+    α, β > 1; 0 or 1 where the density piles up at one end; the mean when both are ≤ 1. The torch twin of
+    :func:`dtcp_bench.policy.controllers.decode_beta`, for batches (validation metrics)."""
+    mode = (alpha - 1) / (alpha + beta - 2).clamp_min(1e-12)
+    mean = alpha / (alpha + beta).clamp_min(1e-5)
+    x = torch.where(
+        (alpha > 1) & (beta > 1),
+        mode,
+        torch.where(
+            (alpha <= 1) & (beta > 1),
+            torch.zeros_like(alpha),
+            torch.where((alpha > 1) & (beta <= 1), torch.ones_like(alpha), mean),
+        ),
+    )
+    return 2.0 * x - 1.0
+
+
+def actions_to_controls(actions: torch.Tensor) -> torch.Tensor:
+    """(..., 2) (acc, steer) in [-1, 1] → (..., 3) (throttle, brake, steer); acc < 0 is brake = −acc."""
+    acc, steer = actions[..., 0], actions[..., 1]
+    return torch.stack([acc.clamp(0, 1), (-acc).clamp(0, 1), steer.clamp(-1, 1)], dim=-1)
+
+
+def tcp_val_loss(outputs: TCPOutputs, batch: FrameItem) -> torch.Tensor:
+    """TCP's checkpoint-selection metric per frame (spec §2, ``train.py`` validation): waypoint L1 plus the
+    decoded control branch's L1 to the executed expert control, L1(throttle) + 5·L1(steer) + L1(brake)."""
+    controls = actions_to_controls(decode_beta_actions(outputs.alpha, outputs.beta))
+    error = (controls - batch.action).abs()
+    waypoint = (outputs.waypoints - batch.future_waypoints).abs().mean(dim=(1, 2))
+    return waypoint + error[:, 0] + 5.0 * error[:, 2] + error[:, 1]
+
+
 def _missing_targets(batch: FrameItem) -> set[str]:
     off = set()
     for term, fields in TERM_TARGETS.items():

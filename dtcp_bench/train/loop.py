@@ -12,6 +12,7 @@ import logging
 import math
 import os
 import random
+import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, fields, replace
@@ -20,14 +21,14 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Subset
+from torch.utils.data import DataLoader, Subset, WeightedRandomSampler
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
-from dtcp_bench.data.dataset import EXPERT_TARGETS, FrameDataset, FrameItem, collate_frames
+from dtcp_bench.data.dataset import EXPERT_TARGETS, FrameDataset, FrameItem, Normalisation, collate_frames
 from dtcp_bench.data.writer import Episode, finished_episodes
 from dtcp_bench.errors import ConfigError, DtcpBenchError, UnknownNameError
-from dtcp_bench.models import MODEL_KINDS, TCP, LossWeights, ModelKind, TCPConfig, compute_losses
+from dtcp_bench.models import MODEL_KINDS, TCP, LossWeights, ModelKind, TCPConfig, TCPOutputs, compute_losses
 from dtcp_bench.models.checkpoint import (
     CheckpointError,
     load_state_strict,
@@ -37,6 +38,7 @@ from dtcp_bench.models.checkpoint import (
     save_atomic,
     versions,
 )
+from dtcp_bench.models.losses import actions_to_controls, decode_beta_actions, tcp_val_loss
 
 log = logging.getLogger(__name__)
 
@@ -44,6 +46,12 @@ CHECKPOINT_DIR = "checkpoints"
 LAST_CHECKPOINT = "last.pt"
 INDEX_FILE = "index.json"
 TENSORBOARD_DIR = "tensorboard"
+EVERY_DIR = "every"  # checkpoints/every/: learning-curve checkpoints (keep_every_epochs)
+METRICS_FILE = "metrics.jsonl"  # one line per epoch: losses, validation, open-loop metrics
+VAL_METRICS = {
+    "loss": "val_loss (mean 'total' of compute_losses over the validation frames)",
+    "tcp": "TCP's val_loss: waypoint L1 + L1(throttle) + 5 L1(steer) + L1(brake) of the control branch",
+}
 # train-config keys that may change between a run and its resumption (training for longer, other hardware)
 RESUMABLE_CHANGES = frozenset({"epochs", "num_workers", "device"})
 
@@ -67,25 +75,75 @@ class TrainConfig:
     batch_size: int = 32  # frames per step (TCP: 32 per GPU)
     lr: float = 1e-4  # Adam learning rate
     weight_decay: float = 1e-7  # Adam weight decay
-    schedule: Literal["step", "none"] = "step"  # StepLR (TCP) or a constant learning rate
+    schedule: Literal["step", "none", "cosine"] = "step"  # StepLR (TCP), constant, or per-step cosine decay
     lr_step_epochs: int = 30  # [epochs] StepLR step size
     lr_gamma: float = 0.5  # StepLR factor per step
+    warmup_steps: int = 0  # [optimiser steps] linear warm-up from 0 to lr before the schedule (not in TCP)
+    min_lr_factor: float = 0.0  # [-] the cosine schedule ends at lr × this
     val_fraction: float = 0.1  # share of episodes held out for validation (whole episodes, at least 1)
+    val_metric: Literal["loss", "tcp"] = "loss"  # ranks the top-k: "loss" = mean total of compute_losses;
+    # "tcp" = TCP's val_loss: waypoint L1 + L1(throttle) + 5·L1(steer) + L1(brake) of the control branch
     num_workers: int = 0  # DataLoader worker processes
     device: str = "auto"  # "auto" (CUDA when present), "cpu", "cuda", "cuda:1", ...
     amp: bool = False  # float16 autocast + GradScaler, CUDA only
+    bf16: bool = False  # bfloat16 autocast on any device (weights and optimiser stay float32; not in TCP)
     keep_top_k: int = 3  # checkpoints kept by validation loss
+    keep_every_epochs: int = 0  # also keep checkpoints/every/epoch_NNN.pt every this many epochs (0: none),
+    # whatever their validation loss: the points of a learning curve
     diversity_weight: float | None = None  # λ_div of DTCP; None: the preset's 5e-5 (the λ_div sweep sets it)
+    # --- which frames are trained on, and how often (none of these is in TCP; defaults change nothing)
+    frame_stride: int = 1  # [frames] train on every n-th frame of each episode (consecutive 10 Hz frames
+    # are near duplicates; TCP's data is 2 Hz)
+    samples_per_epoch: int | None = None  # frames drawn per epoch, with replacement by weight; None: one
+    # shuffled pass over the training frames (when every weight is 1)
+    standstill_speed: float = 0.1  # [m/s] a frame at or below this speed is a standstill frame
+    standstill_weight: float = 1.0  # sampling weight of standstill frames where the expert holds the brake
+    restart_weight: float = 1.0  # sampling weight of standstill frames where the expert moves off
+    # (throttle > 0): the inertia problem is a model that learns "stopped means stay stopped"
+    speed_input_noise: float = 0.0  # [m/s] std of Gaussian noise on the speed fed to the network in training
+    # --- photometric augmentation of the camera image, per frame (TCP: mild photometric, tcp_dtcp.md §2)
+    augment_prob: float = 0.0  # [-] probability of each transform below, drawn per frame
+    augment_brightness: float = 0.15  # [-] ± shift of the [0, 1] pixel values
+    augment_contrast: float = 0.25  # [-] contrast factor in 1 ± this
+    augment_noise: float = 0.03  # [-] std of additive Gaussian pixel noise on the [0, 1] scale
     network: TCPConfig = field(default_factory=TCPConfig)  # sizes of the network
 
     def __post_init__(self) -> None:
         if self.model not in MODEL_KINDS:
             raise UnknownNameError("model", self.model, MODEL_KINDS)
-        if self.schedule not in ("step", "none"):
-            raise ConfigError(None, "schedule", "'step' or 'none'", self.schedule)
-        for name in ("epochs", "batch_size", "lr_step_epochs", "keep_top_k"):
-            if getattr(self, name) < 1:
-                raise ConfigError(None, name, "a positive integer", getattr(self, name))
+        if self.schedule not in ("step", "none", "cosine"):
+            raise ConfigError(None, "schedule", "'step', 'none' or 'cosine'", self.schedule)
+        if self.val_metric not in ("loss", "tcp"):
+            raise ConfigError(None, "val_metric", "'loss' or 'tcp'", self.val_metric)
+        for name in ("epochs", "batch_size", "lr_step_epochs", "keep_top_k", "frame_stride"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ConfigError(None, name, "a positive integer", value)
+        for name in ("warmup_steps", "keep_every_epochs"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+                raise ConfigError(None, name, "an integer >= 0", value)
+        if self.samples_per_epoch is not None and (
+            not isinstance(self.samples_per_epoch, int) or self.samples_per_epoch < 1
+        ):
+            raise ConfigError(None, "samples_per_epoch", "a positive integer or None", self.samples_per_epoch)
+        for name in (
+            "lr",
+            "min_lr_factor",
+            "standstill_speed",
+            "standstill_weight",
+            "restart_weight",
+            "speed_input_noise",
+            "augment_prob",
+            "augment_brightness",
+            "augment_contrast",
+            "augment_noise",
+        ):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not value >= 0.0:
+                raise ConfigError(None, name, "a non-negative number", value)
+        if self.augment_prob > 1.0:
+            raise ConfigError(None, "augment_prob", "a probability in [0, 1]", self.augment_prob)
         if not 0.0 <= self.val_fraction < 1.0:
             raise ConfigError(None, "val_fraction", "a fraction in [0, 1)", self.val_fraction)
         if self.num_workers < 0:
@@ -167,10 +225,6 @@ def _to_device(batch: FrameItem, device: torch.device) -> FrameItem:
     return FrameItem(**moved)
 
 
-def _forward(model: TCP, batch: FrameItem) -> Any:
-    return model(batch.image, batch.speed, batch.target_point, batch.command)
-
-
 def _check_finite(terms: dict[str, torch.Tensor], where: str, last_good: Path) -> None:
     bad = {name: float(v.detach()) for name, v in terms.items() if not math.isfinite(float(v.detach()))}
     if bad:
@@ -182,6 +236,55 @@ def _check_finite(terms: dict[str, torch.Tensor], where: str, last_good: Path) -
 
 def _last_good(path: Path) -> str:
     return str(path) if path.is_file() else "none (no epoch finished)"
+
+
+def frame_weights(dataset: FrameDataset, rows: np.ndarray, config: TrainConfig) -> np.ndarray:
+    """Sampling weight of each frame (rows into ``dataset``): 1, except standstill frames, which get
+    ``standstill_weight`` when the expert holds the brake and ``restart_weight`` when it moves off."""
+    speed = dataset.field_values("speed", rows)
+    action = dataset.field_values("action", rows)  # (throttle, brake, steer)
+    still = speed <= config.standstill_speed
+    weights = np.ones(len(rows), dtype=np.float64)
+    weights[still & (action[:, 0] <= 0.0)] = config.standstill_weight
+    weights[still & (action[:, 0] > 0.0)] = config.restart_weight
+    return weights
+
+
+class PhotometricAugment:
+    """TCP-style mild photometric augmentation of a normalised (B, 3, H, W) batch, per frame and transform
+    with probability ``prob``: a brightness shift, a contrast change around the frame's per-channel mean and
+    additive Gaussian noise, all on the [0, 1] pixel scale, then clipped back to the valid pixel range. Draws
+    from torch's global generator (seeded per epoch by the loop), so a run is reproducible."""
+
+    def __init__(self, config: TrainConfig, normalisation: Normalisation) -> None:
+        self.prob = config.augment_prob
+        self.brightness, self.contrast, self.noise = (
+            config.augment_brightness,
+            config.augment_contrast,
+            config.augment_noise,
+        )
+        self.std = torch.tensor(normalisation.std).view(1, 3, 1, 1)
+        mean = torch.tensor(normalisation.mean).view(1, 3, 1, 1)
+        self.low, self.high = (0.0 - mean) / self.std, (1.0 - mean) / self.std
+
+    def __call__(self, images: torch.Tensor) -> torch.Tensor:
+        if self.prob <= 0:
+            return images
+        batch = images.shape[0]
+        device = images.device
+        std, low, high = (t.to(device) for t in (self.std, self.low, self.high))
+
+        def fires() -> torch.Tensor:
+            return (torch.rand(batch, 1, 1, 1) < self.prob).to(device, images.dtype)
+
+        shift = (torch.rand(batch, 1, 1, 1) * 2 - 1).to(device) * self.brightness
+        factor = 1.0 + (torch.rand(batch, 1, 1, 1) * 2 - 1).to(device) * self.contrast * fires()
+        out = images + fires() * shift / std
+        centre = out.mean(dim=(2, 3), keepdim=True)
+        out = (out - centre) * factor + centre
+        noise = torch.randn(images.shape, dtype=images.dtype).to(device) * self.noise
+        out = out + fires() * noise / std
+        return torch.maximum(torch.minimum(out, high), low).contiguous(memory_format=torch.channels_last)
 
 
 class _Run:
@@ -197,31 +300,54 @@ class _Run:
         if config.diversity_weight is not None:
             self.weights = replace(self.weights, diversity=config.diversity_weight)
 
-        dataset = self._dataset(config.data)
+        self.dataset = dataset = self._dataset(config.data)
         ids = [ep.episode_id for ep in dataset.episodes]
         train_ids, val_ids = split_episodes(ids, config.val_fraction, config.seed)
         self.split = {"train": train_ids, "val": val_ids}
-        self.train_set = self._subset(dataset, set(train_ids))
-        self.val_set = self._subset(dataset, set(val_ids))
-        if len(self.train_set) == 0:
+        self.train_rows = self._rows(dataset, set(train_ids), config.frame_stride)
+        self.val_rows = self._rows(dataset, set(val_ids), config.frame_stride)
+        if len(self.train_rows) == 0:
             raise TrainingError(f"{config.data}: no training frames (episodes {train_ids})")
+        self.train_set: Subset[FrameItem] = Subset(dataset, self.train_rows.tolist())
+        self.val_set: Subset[FrameItem] = Subset(dataset, self.val_rows.tolist())
+        self.sample_weights = frame_weights(dataset, self.train_rows, config)
+        uniform = bool(np.all(self.sample_weights == 1.0))
+        self.resample = config.samples_per_epoch is not None or not uniform
+        samples = config.samples_per_epoch or (
+            len(self.train_rows) if uniform else max(1, round(float(self.sample_weights.sum())))
+        )
+        self.samples_per_epoch = int(samples)
+        self.steps_per_epoch = math.ceil(self.samples_per_epoch / config.batch_size)
+        self.total_steps = self.steps_per_epoch * config.epochs
+        self.augment = PhotometricAugment(config, dataset.normalisation)
 
         _seed_everything(config.seed)
         self.model = TCP(config.network).to(self.device)
+        self.model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # fastest for the encoder
         self.optimizer = torch.optim.Adam(
             self.model.parameters(), lr=config.lr, weight_decay=config.weight_decay
         )
-        self.scheduler: torch.optim.lr_scheduler.LRScheduler | None = (
-            torch.optim.lr_scheduler.StepLR(
-                self.optimizer, step_size=config.lr_step_epochs, gamma=config.lr_gamma
-            )
-            if config.schedule == "step"
-            else None
-        )
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, self.lr_factor)
         self.scaler = torch.amp.GradScaler(self.device.type, enabled=self.use_amp)
         self.epoch = 0  # epochs finished
         self.top: list[dict[str, Any]] = []  # [{"epoch", "val_loss", "file"}], best first
         self.step = 0
+
+    def lr_factor(self, step: int) -> float:
+        """The learning rate of optimiser step ``step`` (0-based) as a factor of ``lr``: the schedule, after a
+        linear warm-up of ``warmup_steps``. "step" is TCP's StepLR (× ``lr_gamma`` every ``lr_step_epochs``
+        epochs), "cosine" decays to ``min_lr_factor`` over the whole run, "none" is constant."""
+        c = self.config
+        warmup = min(1.0, (step + 1) / c.warmup_steps) if c.warmup_steps else 1.0
+        if c.schedule == "step":
+            return warmup * c.lr_gamma ** ((step // self.steps_per_epoch) // c.lr_step_epochs)
+        if c.schedule == "cosine":
+            span = max(1, self.total_steps - c.warmup_steps)
+            progress = min(1.0, max(0, step - c.warmup_steps) / span)
+            return warmup * (
+                c.min_lr_factor + (1 - c.min_lr_factor) * 0.5 * (1 + math.cos(math.pi * progress))
+            )
+        return warmup
 
     @staticmethod
     def _dataset(root: Path) -> FrameDataset:
@@ -232,13 +358,19 @@ class _Run:
         missing = sorted(set(EXPERT_TARGETS) - set(optional))
         if missing:
             log.warning("%s: not every episode has %s; those loss terms are off", root, ", ".join(missing))
+        if all("expert_reason" in ep.fields for ep in episodes):
+            optional.append("reason")
         return FrameDataset(root, optional=optional)
 
     @staticmethod
-    def _subset(dataset: FrameDataset, episode_ids: set[str]) -> Subset[FrameItem]:
-        keep = {i for i, ep in enumerate(dataset.episodes) if ep.episode_id in episode_ids}
-        indices = [i for i, (episode, _) in enumerate(dataset._index) if int(episode) in keep]
-        return Subset(dataset, indices)
+    def _rows(dataset: FrameDataset, episode_ids: set[str], stride: int) -> np.ndarray:
+        """Dataset rows of the frames of ``episode_ids`` whose frame index is a multiple of ``stride``."""
+        keep = np.array([ep.episode_id in episode_ids for ep in dataset.episodes], dtype=bool)
+        index = dataset.frame_index
+        if len(index) == 0:
+            return np.zeros(0, dtype=np.int64)
+        chosen = keep[index[:, 0]] & (index[:, 1] % stride == 0)
+        return np.flatnonzero(chosen).astype(np.int64)
 
     # -- checkpoints --------------------------------------------------------------------------------
     def _payload(self) -> dict[str, Any]:
@@ -249,7 +381,7 @@ class _Run:
             "versions": versions(),
             "epoch": self.epoch,
             "optimizer": self.optimizer.state_dict(),
-            "scheduler": None if self.scheduler is None else self.scheduler.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
             "scaler": self.scaler.state_dict(),
             "state": {"top": self.top, "step": self.step, "split": self.split},
         }
@@ -271,10 +403,9 @@ class _Run:
         load_state_strict(self.model, payload["model"], self.last_path)
         try:
             self.optimizer.load_state_dict(payload["optimizer"])
-            if self.scheduler is not None:
-                self.scheduler.load_state_dict(payload["scheduler"])
+            self.scheduler.load_state_dict(payload["scheduler"])
             self.scaler.load_state_dict(payload["scaler"])
-        except (ValueError, KeyError, RuntimeError) as exc:
+        except (ValueError, KeyError, RuntimeError, TypeError) as exc:
             raise CheckpointError(self.last_path, f"optimiser state does not fit: {exc}") from None
         self.epoch = int(payload["epoch"])
         self.top = list(payload["state"]["top"])
@@ -283,7 +414,8 @@ class _Run:
         return True
 
     def save(self, val_loss: float) -> None:
-        """Write this epoch's checkpoint if it is top-k, then ``last.pt``, then prune and index."""
+        """Write this epoch's checkpoint if it is top-k (or a learning-curve point), then ``last.pt``, then
+        prune and index."""
         name = f"epoch_{self.epoch:03d}.pt"
         entry = {"epoch": self.epoch, "val_loss": val_loss, "file": name}
         ranked = sorted([*self.top, entry], key=lambda e: (e["val_loss"], e["epoch"]))
@@ -291,6 +423,9 @@ class _Run:
         payload = self._payload()
         if entry in self.top:
             save_atomic(payload, self.ckpt_dir / name)
+        every = self.config.keep_every_epochs
+        if every and self.epoch % every == 0:
+            save_atomic(payload, self.ckpt_dir / EVERY_DIR / name)
         save_atomic(payload, self.last_path)
         self.prune_and_index()
 
@@ -303,8 +438,11 @@ class _Run:
             "top": self.top,
             "best": self.top[0]["file"] if self.top else None,
             "last": LAST_CHECKPOINT,
+            "every": sorted(p.name for p in (self.ckpt_dir / EVERY_DIR).glob("epoch_*.pt")),
             "epochs_done": self.epoch,
-            "metric": "val_loss (mean 'total' of compute_losses over the validation frames)",
+            "steps_done": self.step,
+            "samples_seen": self.step * self.config.batch_size,
+            "metric": VAL_METRICS[self.config.val_metric],
         }
         tmp = self.ckpt_dir / f".{INDEX_FILE}.tmp"
         tmp.write_text(json.dumps(index, indent=2) + "\n")
@@ -314,10 +452,16 @@ class _Run:
     def _loader(self, subset: Subset[FrameItem], shuffle: bool, seed: int) -> DataLoader[FrameItem]:
         generator = torch.Generator()
         generator.manual_seed(seed)
+        sampler = None
+        if shuffle and self.resample:
+            sampler = WeightedRandomSampler(
+                self.sample_weights.tolist(), self.samples_per_epoch, replacement=True, generator=generator
+            )
         return DataLoader(
             subset,
             batch_size=self.config.batch_size,
-            shuffle=shuffle,
+            shuffle=shuffle and sampler is None,
+            sampler=sampler,
             num_workers=self.config.num_workers,
             collate_fn=collate_frames,
             generator=generator,
@@ -325,10 +469,20 @@ class _Run:
             pin_memory=self.device.type == "cuda",
         )
 
-    def _losses(self, batch: FrameItem, where: str) -> dict[str, torch.Tensor]:
-        with torch.autocast(self.device.type, dtype=torch.float16, enabled=self.use_amp):
-            outputs = _forward(self.model, batch)
-        outputs = type(outputs)(*(v.float() for v in outputs))
+    def _outputs(self, batch: FrameItem, training: bool) -> TCPOutputs:
+        speed = batch.speed
+        if training and self.config.speed_input_noise > 0:
+            noise = torch.randn(speed.shape, dtype=speed.dtype).to(speed.device)
+            speed = (speed + noise * self.config.speed_input_noise).clamp_min(0.0)
+        image = self.augment(batch.image) if training else batch.image
+        with (
+            torch.autocast(self.device.type, dtype=torch.float16, enabled=self.use_amp),
+            torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.config.bf16),
+        ):
+            outputs = self.model(image, speed, batch.target_point, batch.command)
+        return type(outputs)(*(v.float() for v in outputs))
+
+    def _losses(self, outputs: TCPOutputs, batch: FrameItem, where: str) -> dict[str, torch.Tensor]:
         bad = [name for name, v in outputs._asdict().items() if not bool(torch.isfinite(v).all())]
         if bad:  # Beta(NaN) would raise a bare ValueError inside compute_losses
             raise NonFiniteLossError(
@@ -337,52 +491,147 @@ class _Run:
             )
         return compute_losses(outputs, batch, self.weights, speed_scale=self.config.network.speed_scale)
 
-    def train_epoch(self, writer: SummaryWriter) -> None:
+    def train_epoch(self, writer: SummaryWriter) -> dict[str, float]:
+        """One epoch; returns the frame-weighted mean of each loss term over it."""
         epoch = self.epoch + 1
         seed = _epoch_seed(self.config.seed, epoch)
         _seed_everything(seed)
         self.model.train()
         loader = self._loader(self.train_set, shuffle=True, seed=seed)
         bar = tqdm(loader, desc=f"epoch {epoch}/{self.config.epochs}", leave=False, disable=None)
+        sums: dict[str, float] = {}
+        count = 0
         for batch in bar:
             batch = _to_device(batch, self.device)
             where = f"epoch {epoch}, step {self.step}"
-            terms = self._losses(batch, where)
+            terms = self._losses(self._outputs(batch, training=True), batch, where)
             _check_finite(terms, where, self.last_path)
             self.optimizer.zero_grad(set_to_none=True)
             self.scaler.scale(terms["total"]).backward()
             self.scaler.step(self.optimizer)
             self.scaler.update()
-            self.step += 1
-            for name, value in terms.items():
-                writer.add_scalar(f"train/{name}", float(value.detach()), self.step)
-            bar.set_postfix(loss=f"{float(terms['total'].detach()):.4f}")
-        writer.add_scalar("train/lr", self.optimizer.param_groups[0]["lr"], epoch)
-        if self.scheduler is not None:
             self.scheduler.step()
+            self.step += 1
+            size = batch.image.shape[0]
+            for name, value in terms.items():
+                scalar = float(value.detach())
+                writer.add_scalar(f"train/{name}", scalar, self.step)
+                sums[name] = sums.get(name, 0.0) + scalar * size
+            count += size
+            bar.set_postfix(loss=f"{float(terms['total'].detach()):.4f}")
+        writer.add_scalar("train/lr", self.optimizer.param_groups[0]["lr"], self.step)
+        return {name: total / max(count, 1) for name, total in sums.items()}
 
     @torch.no_grad()
-    def validate(self, writer: SummaryWriter) -> float:
-        """Frame-weighted mean of every term of ``compute_losses`` over the validation (else train) set."""
+    def validate(self, writer: SummaryWriter) -> tuple[float, dict[str, Any]]:
+        """(ranking metric, every validation figure): the frame-weighted mean of each term of
+        ``compute_losses`` and the open-loop metrics (:func:`open_loop_metrics`) over the validation (else
+        train) set. The ranking metric is ``val_metric``'s."""
         epoch = self.epoch + 1
         subset = self.val_set if len(self.val_set) else self.train_set
         self.model.eval()
         sums: dict[str, float] = {}
         count = 0
+        collected: dict[str, list[torch.Tensor]] = {}
         for batch in self._loader(subset, shuffle=False, seed=0):
             batch = _to_device(batch, self.device)
-            terms = self._losses(batch, f"validation of epoch {epoch}")
+            outputs = self._outputs(batch, training=False)
+            terms = self._losses(outputs, batch, f"validation of epoch {epoch}")
             size = batch.image.shape[0]
             for name, value in terms.items():
                 sums[name] = sums.get(name, 0.0) + float(value) * size
             count += size
+            for name, value in per_frame_outputs(outputs, batch).items():
+                collected.setdefault(name, []).append(value.cpu())
         means = {name: total / count for name, total in sums.items()}
+        frames = {name: torch.cat(values).numpy() for name, values in collected.items()}
+        means["tcp_val_loss"] = float(frames["tcp_val_loss"].mean())
         _check_finite(
             {k: torch.tensor(v) for k, v in means.items()}, f"validation of epoch {epoch}", self.last_path
         )
         for name, mean in means.items():
             writer.add_scalar(f"val/{name}", mean, epoch)
-        return means["total"]
+        open_loop = open_loop_metrics(frames)
+        for name, value in open_loop.items():
+            if value is not None:
+                writer.add_scalar(f"open_loop/{name}", value, epoch)
+        metric = means["tcp_val_loss"] if self.config.val_metric == "tcp" else means["total"]
+        return metric, {"val": means, "open_loop": open_loop, "val_frames": count}
+
+
+def per_frame_outputs(outputs: TCPOutputs, batch: FrameItem) -> dict[str, torch.Tensor]:
+    """What :func:`open_loop_metrics` needs of each validation frame (predictions and expert labels)."""
+    controls = actions_to_controls(decode_beta_actions(outputs.alpha, outputs.beta))
+    out = {
+        "tcp_val_loss": tcp_val_loss(outputs, batch),
+        "waypoint_l1": (outputs.waypoints - batch.future_waypoints).abs().mean(dim=(1, 2)),
+        "control": controls,
+        "expert": batch.action,
+        "speed": batch.speed,
+        "waypoints": outputs.waypoints,
+    }
+    if batch.reason is not None:
+        out["reason"] = batch.reason.to(torch.int64)
+    return out
+
+
+def open_loop_metrics(frames: dict[str, np.ndarray], brake_threshold: float = 0.1) -> dict[str, Any]:
+    """Open-loop figures of held-out frames, from :func:`per_frame_outputs` stacked over the set:
+
+    - ``waypoint_l1`` [m]: mean L1 of the 4 predicted waypoints;
+    - ``throttle_l1``, ``brake_l1``, ``steer_l1``: the decoded control branch against the expert's control;
+    - ``brake_recall``: of the frames where the expert brakes (brake > ``brake_threshold``), the share where
+      the control branch brakes too, and ``brake_precision`` the other way round; ``brake_recall_<reason>``
+      per binding reason of the rule-based expert (red light, pedestrian, ...), where the dataset has them;
+    - ``go_recall``: of standstill frames (speed ≤ 0.1 m/s) where the expert moves off, the share where the
+      control branch gives throttle (the inertia failure shows here first).
+    """
+    from dtcp_bench.data.schema import EXPERT_REASONS
+
+    control, expert = frames["control"], frames["expert"]
+
+    def share(mask: np.ndarray, hit: np.ndarray) -> float | None:
+        return float(hit[mask].mean()) if mask.any() else None
+
+    expert_brakes = expert[:, 1] > brake_threshold
+    student_brakes = control[:, 1] > brake_threshold
+    restart = (frames["speed"] <= 0.1) & (expert[:, 0] > 0.0)
+    out: dict[str, Any] = {
+        "frames": len(expert),
+        "waypoint_l1": float(frames["waypoint_l1"].mean()),
+        "throttle_l1": float(np.abs(control[:, 0] - expert[:, 0]).mean()),
+        "brake_l1": float(np.abs(control[:, 1] - expert[:, 1]).mean()),
+        "steer_l1": float(np.abs(control[:, 2] - expert[:, 2]).mean()),
+        "brake_recall": share(expert_brakes, student_brakes),
+        "brake_precision": share(student_brakes, expert_brakes),
+        "go_recall": share(restart, control[:, 0] > 0.0),
+        "expert_brake_frames": int(expert_brakes.sum()),
+    }
+    if "reason" in frames:
+        for code, name in enumerate(EXPERT_REASONS):
+            mask = expert_brakes & (frames["reason"] == code)
+            if mask.sum() >= 1:
+                out[f"brake_recall_{name}"] = share(mask, student_brakes)
+                out[f"brake_frames_{name}"] = int(mask.sum())
+    return out
+
+
+def _append_metrics(out: Path, row: dict[str, Any]) -> None:
+    """One line per epoch in ``OUT/metrics.jsonl`` (the learning curve); a resumed run drops the lines of
+    epochs after its checkpoint first, so the file always matches the weights."""
+    path = out / METRICS_FILE
+    rows = [r for r in read_metrics(out) if int(r.get("epoch", 0)) < int(row["epoch"])] + [row]
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in rows))
+    os.replace(tmp, path)
+
+
+def read_metrics(run_dir: str | Path) -> list[dict[str, Any]]:
+    """The rows of a run's ``metrics.jsonl`` (empty when it has none)."""
+    path = Path(run_dir) / METRICS_FILE
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
 def train(config: TrainConfig, out: str | Path) -> Path:
@@ -403,11 +652,25 @@ def train(config: TrainConfig, out: str | Path) -> Path:
             (out / "train_config.json").write_text(json.dumps(config.to_dict(), indent=2) + "\n")
             with SummaryWriter(str(out / TENSORBOARD_DIR)) as writer:
                 while run.epoch < config.epochs:
-                    run.train_epoch(writer)
-                    val_loss = run.validate(writer)
+                    started = time.perf_counter()
+                    train_terms = run.train_epoch(writer)
+                    val_loss, figures = run.validate(writer)
                     run.epoch += 1
                     run.save(val_loss)
-                    log.info("epoch %d/%d: val_loss %.5f", run.epoch, config.epochs, val_loss)
+                    _append_metrics(
+                        out,
+                        {
+                            "epoch": run.epoch,
+                            "step": run.step,
+                            "samples_seen": run.step * config.batch_size,
+                            "lr": run.optimizer.param_groups[0]["lr"],
+                            "val_metric": val_loss,
+                            "train": train_terms,
+                            **figures,
+                            "wallclock": {"epoch_s": round(time.perf_counter() - started, 2)},
+                        },
+                    )
+                    log.info("epoch %d/%d: %s %.5f", run.epoch, config.epochs, config.val_metric, val_loss)
     if not run.top:
         raise TrainingError(f"{out}: no checkpoint was written")
     return run.ckpt_dir / run.top[0]["file"]

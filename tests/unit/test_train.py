@@ -241,3 +241,94 @@ def test_diversity_weight_overrides_the_dtcp_preset(data_root: Path) -> None:
         _config(data_root, model="tcp", diversity_weight=5e-3)
     with pytest.raises(ConfigError, match="diversity_weight"):
         _config(data_root, diversity_weight=-1.0)
+
+
+def test_lr_schedule_warmup_then_cosine(data_root: Path) -> None:
+    config = _config(data_root, epochs=2, schedule="cosine", warmup_steps=2, min_lr_factor=0.1)
+    run = loop._Run(config, Path("unused"))
+    assert run.steps_per_epoch == 3 and run.total_steps == 6  # 10 frames (ep_a or ep_b) / batch 4
+    factors = [run.lr_factor(step) for step in range(7)]
+    # warm-up 1/2, 2/2; then the cosine from step 2 (= warmup_steps) over the 4 steps left, down to 0.1
+    cosine = [0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * k / 4)) for k in range(4)]
+    expected = [0.5, 1.0, *cosine, 0.1]
+    assert factors == pytest.approx(expected)
+    step = loop._Run(_config(data_root, epochs=4, lr_step_epochs=2, lr_gamma=0.5), Path("unused"))
+    assert [step.lr_factor(k * step.steps_per_epoch) for k in range(4)] == [
+        1.0,
+        1.0,
+        0.5,
+        0.5,
+    ]  # TCP's StepLR
+
+
+def test_standstill_frames_are_weighted_and_sampled(tmp_path: Path) -> None:
+    root = tmp_path / "still"
+    writer = EpisodeWriter(root, "ep")
+    for i, frame in enumerate(_frames(0)):
+        if i < 10:  # ten standstill frames: 0-5 holding the brake, 6-9 moving off
+            frame["speed"] = np.array([0.0], dtype=np.float32)
+            frame["action"] = np.array([0.0, 1.0, 0.0] if i < 6 else [0.6, 0.0, 0.0], dtype=np.float32)
+        writer.add(frame)
+    writer.close(EpisodeMetadata(route_id="r", town="t", weather="ClearNoon", seeds={}, outcome="completed"))
+    config = _config(root, val_fraction=0.0, standstill_weight=0.25, restart_weight=3.0)
+    run = loop._Run(config, Path("unused"))
+    assert run.sample_weights.tolist() == [0.25] * 6 + [3.0] * 4  # only the first 10 have full futures
+    assert run.resample and run.samples_per_epoch == round(6 * 0.25 + 4 * 3.0)
+    strided = loop._Run(replace(config, frame_stride=3), Path("unused"))
+    assert strided.train_rows.tolist() == [0, 3, 6, 9]
+
+
+def test_tcp_val_loss_and_open_loop_metrics_on_hand_values() -> None:
+    from dtcp_bench.data.schema import EXPERT_REASONS
+    from dtcp_bench.models.losses import decode_beta_actions, tcp_val_loss
+    from dtcp_bench.policy.controllers import decode_beta
+
+    alpha = torch.tensor([[3.0, 2.0], [0.5, 0.5], [0.8, 3.0], [4.0, 0.9]])
+    beta = torch.tensor([[1.5, 2.0], [1.5, 0.5], [5.5, 3.0], [2.0, 0.9]])
+    np.testing.assert_allclose(
+        decode_beta_actions(alpha, beta).numpy(), decode_beta(alpha.numpy(), beta.numpy()), atol=1e-6
+    )
+    # frame 0: acc = 2·(2/2.5) − 1 = 0.6, steer 0: control (0.6, 0, 0) against the expert's (0.5, 0.2, 0.1)
+    outputs = loop.TCPOutputs(*([None] * len(loop.TCPOutputs._fields)))._replace(
+        alpha=alpha[:1], beta=beta[:1], waypoints=torch.zeros(1, 4, 2)
+    )
+    batch = FrameItem(
+        image=torch.zeros(1),
+        speed=torch.zeros(1),
+        command=torch.zeros(1, 6),
+        target_point=torch.zeros(1, 2),
+        action=torch.tensor([[0.5, 0.2, 0.1]]),
+        future_waypoints=torch.ones(1, 4, 2),
+        future_action=torch.zeros(1, 4, 3),
+    )
+    assert float(tcp_val_loss(outputs, batch)[0]) == pytest.approx(1.0 + 0.1 + 5 * 0.1 + 0.2)
+
+    red, ped = EXPERT_REASONS.index("red"), EXPERT_REASONS.index("pedestrian")
+    frames = {
+        "waypoint_l1": np.array([1.0, 2.0, 3.0, 0.0]),
+        # student control (throttle, brake, steer) and the expert's
+        "control": np.array([[0, 0.5, 0], [0.4, 0, 0], [0, 0.9, 0], [0.3, 0, 0.1]]),
+        "expert": np.array([[0, 1.0, 0], [0, 0.6, 0], [0, 0.0, 0], [0.5, 0, 0.0]]),
+        "speed": np.array([3.0, 4.0, 0.0, 0.0]),
+        "reason": np.array([red, ped, red, 0]),
+    }
+    m = loop.open_loop_metrics(frames)
+    assert m["waypoint_l1"] == 1.5 and m["expert_brake_frames"] == 2
+    assert m["brake_recall"] == 0.5 and m["brake_precision"] == 0.5  # frame 0 hit, 1 missed, 2 false alarm
+    assert m["brake_recall_red"] == 1.0 and m["brake_recall_pedestrian"] == 0.0
+    assert m["go_recall"] == 1.0  # frame 3: standstill, expert throttles, student throttles
+    assert m["steer_l1"] == pytest.approx(0.025)
+
+
+def test_metrics_file_and_learning_curve_checkpoints(data_root: Path, tmp_path: Path) -> None:
+    out = tmp_path / "curve"
+    train(_config(data_root, epochs=3, keep_every_epochs=2, keep_top_k=1), out)
+    rows = loop.read_metrics(out)
+    assert [r["epoch"] for r in rows] == [1, 2, 3]
+    assert rows[-1]["step"] == 9 and rows[-1]["samples_seen"] == 36
+    assert {"waypoint_l1", "brake_recall", "steer_l1"} <= set(rows[0]["open_loop"])
+    index = json.loads((out / "checkpoints" / "index.json").read_text())
+    assert index["every"] == ["epoch_002.pt"] and (out / "checkpoints" / "every" / "epoch_002.pt").is_file()
+    # a resume from epoch 2 rewrites epoch 3's line instead of appending a second one
+    loop._append_metrics(out, {**rows[1], "epoch": 2})
+    assert [r["epoch"] for r in loop.read_metrics(out)] == [1, 2]
