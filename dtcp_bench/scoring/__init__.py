@@ -7,14 +7,17 @@ anywhere.
 from __future__ import annotations
 
 from dtcp_bench.scoring.criteria import (
+    CRITERIA_PRESETS,
     CRITERIA_VERSION,
     DEFAULT_CRITERIA,
     GLOBAL_LABELS,
     INFRACTION_KEYS,
     INFRACTION_LABELS,
+    LB1_CRITERIA,
     Criteria,
     InfractionKind,
     criteria_table_dict,
+    get_criteria,
 )
 from dtcp_bench.scoring.monitors import (
     BlockedMonitor,
@@ -31,6 +34,7 @@ from dtcp_bench.scoring.monitors import (
 )
 from dtcp_bench.scoring.route import DenseRoute, RouteCompletion, densify, keypoint_length
 from dtcp_bench.scoring.scores import (
+    PER_KM_SOURCES,
     PER_KM_VARIANTS,
     GlobalScore,
     RouteScore,
@@ -43,11 +47,14 @@ from dtcp_bench.scoring.scores import (
 )
 
 __all__ = [
+    "CRITERIA_PRESETS",
     "CRITERIA_VERSION",
     "DEFAULT_CRITERIA",
     "GLOBAL_LABELS",
     "INFRACTION_KEYS",
     "INFRACTION_LABELS",
+    "LB1_CRITERIA",
+    "PER_KM_SOURCES",
     "PER_KM_VARIANTS",
     "BlockedMonitor",
     "CollisionMonitor",
@@ -69,6 +76,7 @@ __all__ = [
     "criteria_table_dict",
     "densify",
     "driving_score",
+    "get_criteria",
     "infraction_penalty",
     "infractions_per_km",
     "keypoint_length",

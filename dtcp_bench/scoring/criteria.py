@@ -9,10 +9,13 @@ from LB 1.0 (scenario_runner ``atomic_criteria.py`` and leaderboard ``statistics
 from __future__ import annotations
 
 import enum
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
+from dtcp_bench.errors import UnknownNameError
+
 CRITERIA_VERSION = "dtcp-lb1-v1"
+LB1_CRITERIA_VERSION = "carla-lb1-v1"
 
 
 class InfractionKind(str, enum.Enum):
@@ -75,6 +78,16 @@ class Criteria:
     """
 
     version: str = CRITERIA_VERSION
+
+    # --- how often the criteria look at the world ---------------------------------------------------------
+    tick_frequency: float = _value(
+        10.0,
+        "Hz",
+        "LB ticks CARLA and every criterion at 20 Hz (leaderboard_evaluator frame_rate). This world and its "
+        "agents run at 10 Hz, so the monitors look once per policy step; at 20 Hz the evaluator steps the "
+        "world at 20 Hz and asks the agent every second tick, repeating its action in between, as TCP's "
+        "10 Hz Roach agent runs inside LB.",
+    )
 
     # --- penalty factors, one multiplication per recorded event (LB statistics_manager) ---------------------
     penalty_collision_pedestrian: float = _value(0.50, "factor", "LB PENALTY_COLLISION_PEDESTRIAN")
@@ -172,6 +185,30 @@ class Criteria:
 
 
 DEFAULT_CRITERIA = Criteria()
+
+# LB 1.0's own values wherever this world's defaults rescale them (protocol.md §1.1, §1.6); everything else
+# is LB's already. For measuring how much the rescaling moves a score (`evaluate --criteria lb1`).
+LB1_CRITERIA = replace(
+    DEFAULT_CRITERIA,
+    version=LB1_CRITERIA_VERSION,
+    tick_frequency=20.0,  # LB frame_rate
+    deviation_hard=30.0,  # LB offroad_max
+    deviation_soft=15.0,  # LB offroad_max / 2
+    blocked_time=180.0,  # LB ActorSpeedAboveThresholdTest below_threshold_max_time
+)
+
+CRITERIA_PRESETS: dict[str, Criteria] = {"dtcp": DEFAULT_CRITERIA, "lb1": LB1_CRITERIA}
+CRITERIA_PRESET_DOCS: dict[str, str] = {
+    "dtcp": "this world's table: route deviation 8/4 m, blocked 60 s, criteria at 10 Hz (the default)",
+    "lb1": "LB 1.0's own values: route deviation 30/15 m, blocked 180 s, criteria at 20 Hz",
+}
+
+
+def get_criteria(name: str) -> Criteria:
+    """A criteria table by preset name (:data:`CRITERIA_PRESETS`)."""
+    if name not in CRITERIA_PRESETS:
+        raise UnknownNameError("criteria preset", name, CRITERIA_PRESETS, where="--criteria")
+    return CRITERIA_PRESETS[name]
 
 
 def criteria_table_dict(criteria: Criteria = DEFAULT_CRITERIA) -> dict[str, Any]:

@@ -30,9 +30,15 @@ FAILURE_AGENT_CRASHED = "Agent crashed"
 FAILURE_SIMULATION_CRASHED = "Simulation crashed"
 FAILURE_AGENT_SETUP = "Agent couldn't be set up"
 
-PerKmVariant = Literal["tcp_leaderboard", "per_km"]
-_VARIANTS: tuple[PerKmVariant, ...] = ("tcp_leaderboard", "per_km")
+PerKmVariant = Literal["lb1", "tcp_leaderboard", "per_km"]
+_VARIANTS: tuple[PerKmVariant, ...] = ("lb1", "tcp_leaderboard", "per_km")
 PER_KM_VARIANTS: dict[str, str] = {
+    "lb1": (
+        "protocol.md §1.11 variant B, what CARLA leaderboard 1.0 itself computes (statistics_manager.py "
+        "compute_global_statistics at 8956c4e, the commit LAV pins): "
+        "sum_i n_i / max(RC_i / 100 * L_i / 1000, 0.001), a SUM of per-route rates (not divided by the "
+        "number of routes), L_i the keypoint length [m]; the leaderboard-layout `values`"
+    ),
     "tcp_leaderboard": (
         "protocol.md §1.11 variant A, what TCP/DTCP's vendored leaderboard computes: "
         "sum_i n_i / max(RC_i * L_i / 1000, 0.001) with RC_i in PERCENT (each term is 1/100 of a true rate) "
@@ -43,6 +49,13 @@ PER_KM_VARIANTS: dict[str, str] = {
         "sum_i n_i / sum_i (RC_i / 100 * L_i / 1000); NaN when no distance was driven"
     ),
 }
+# Where each variant comes from, short enough for a column header.
+PER_KM_SOURCES: dict[str, str] = {
+    "lb1": "CARLA LB 1.0",
+    "tcp_leaderboard": "TCP's LB copy",
+    "per_km": "total/total km",
+}
+LB_KM_FLOOR = 0.001  # [km] LB 1.0's floor on a route's km in the per-route rate (a route with RC = 0)
 
 
 def _kind(key: str | InfractionKind) -> InfractionKind:
@@ -240,26 +253,29 @@ def _records(records: Iterable[RecordLike]) -> list[RouteScore]:
     return [r if isinstance(r, RouteScore) else RouteScore.from_dict(r) for r in records]
 
 
-def _sample_std(values: Sequence[float]) -> float:
-    """Sample standard deviation (N - 1), NaN for fewer than two values (LB writes 'NaN')."""
-    n = len(values)
+def _lb_std(values: Sequence[float], mean: float, n: int) -> float:
+    """LB 1.0's std: sqrt(sum over the records there are of (v - mean)^2 / (n - 1)), n the planned total.
+
+    With every record present it is the sample standard deviation (N - 1). NaN for n < 2 (LB: 'NaN').
+    """
     if n < 2:
         return math.nan
-    mean = sum(values) / n
     return math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
 
 
 def infractions_per_km(records: Iterable[RecordLike], variant: PerKmVariant) -> dict[str, float]:
     """Per-km rate of each of the nine infraction keys over route records, in the named variant.
 
-    "tcp_leaderboard" and "per_km" are explained in :data:`PER_KM_VARIANTS`. Both count every key as events,
-    including ``outside_route_lanes`` (0 or 1 per route) and the three terminal keys.
+    The variants are explained in :data:`PER_KM_VARIANTS`. All count every key as events, including
+    ``outside_route_lanes`` (0 or 1 per route) and the three terminal keys.
     """
     recs = _records(records)
-    if variant == "tcp_leaderboard":
+    if variant in ("lb1", "tcp_leaderboard"):
+        # LB 1.0 sums per-route rates; TCP's copy does the same with RC left in percent (no /100)
+        rc_scale = 100.0 if variant == "lb1" else 1.0
         out = dict.fromkeys(INFRACTION_KEYS, 0.0)
         for r in recs:
-            km = max(r.rc * r.route_length / 1000.0, 0.001)  # RC in percent: TCP/DTCP's missing /100
+            km = max(r.rc / rc_scale * r.route_length / 1000.0, LB_KM_FLOOR)
             for key in INFRACTION_KEYS:
                 out[key] += r.counts.get(key, 0) / km
         return out
@@ -274,7 +290,7 @@ def infractions_per_km(records: Iterable[RecordLike], variant: PerKmVariant) -> 
 class GlobalScore:
     """LB's global record: plain means over records (so DS != RC x IP), their sample stds, per-km tables."""
 
-    n_routes: int
+    n_routes: int  # the planned route runs the means divide by (LB total_routes)
     ds: float
     rc: float
     ip: float
@@ -287,6 +303,7 @@ class GlobalScore:
     odometer_km: float
     status: str  # "Completed" when every record completed, else "Failed"
     exceptions: list[tuple[str, int, str]]  # (route_id, index, status) of records not completed
+    n_records: int = -1  # the records there were (< n_routes when some are missing); -1: not given
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -294,6 +311,7 @@ class GlobalScore:
             "index": -1,
             "status": self.status,
             "n_routes": self.n_routes,
+            "n_records": self.n_records,
             "scores": {"score_route": self.rc, "score_penalty": self.ip, "score_composed": self.ds},
             "scores_std_dev": {
                 "score_route": self.rc_std,
@@ -302,6 +320,7 @@ class GlobalScore:
             },
             "infractions_per_km": {v: dict(t) for v, t in self.infractions_per_km.items()},
             "per_km_variants": dict(PER_KM_VARIANTS),
+            "per_km_sources": dict(PER_KM_SOURCES),
             "infraction_counts": dict(self.infraction_counts),
             "meta": {
                 "km_driven": self.km_driven,
@@ -312,27 +331,36 @@ class GlobalScore:
 
 
 def aggregate(records: Iterable[RecordLike], total_routes: int | None = None) -> GlobalScore:
-    """Global record over route records: means divided by ``total_routes`` (LB; default: len(records))."""
+    """Global record over route records, as LB 1.0's ``compute_global_statistics``.
+
+    Means (and the std's N - 1) use ``total_routes``, the planned number of route runs (default: the records
+    given), so a missing record counts as 0 as in LB; the per-km tables and counts are over the records
+    there are.
+    """
     recs = _records(records)
     n = len(recs) if total_routes is None else int(total_routes)
     if n <= 0:
         raise ValueError("aggregate needs at least one route record (or total_routes > 0)")
+    if len(recs) > n:
+        raise ValueError(f"aggregate got {len(recs)} records for total_routes={n}")
     ds = [r.ds for r in recs]
     rc = [r.rc for r in recs]
     ip = [r.ip for r in recs]
     exceptions = [(r.route_id, r.index, r.status) for r in recs if not r.completed]
+    ds_mean, rc_mean, ip_mean = sum(ds) / n, sum(rc) / n, sum(ip) / n
     return GlobalScore(
         n_routes=n,
-        ds=sum(ds) / n,
-        rc=sum(rc) / n,
-        ip=sum(ip) / n,
-        ds_std=_sample_std(ds),
-        rc_std=_sample_std(rc),
-        ip_std=_sample_std(ip),
+        ds=ds_mean,
+        rc=rc_mean,
+        ip=ip_mean,
+        ds_std=_lb_std(ds, ds_mean, n),
+        rc_std=_lb_std(rc, rc_mean, n),
+        ip_std=_lb_std(ip, ip_mean, n),
         infractions_per_km={v: infractions_per_km(recs, v) for v in _VARIANTS},
         infraction_counts={key: sum(r.counts.get(key, 0) for r in recs) for key in INFRACTION_KEYS},
         km_driven=sum(r.km_driven for r in recs),
         odometer_km=sum(r.odometer_km for r in recs),
         status=STATUS_FAILED if exceptions else STATUS_COMPLETED,  # LB: missing records do not fail it
         exceptions=exceptions,
+        n_records=len(recs),
     )

@@ -17,6 +17,9 @@ from dtcp_bench.scoring import (
     DEFAULT_CRITERIA,
     GLOBAL_LABELS,
     INFRACTION_KEYS,
+    LB1_CRITERIA,
+    PER_KM_SOURCES,
+    PER_KM_VARIANTS,
     BlockedMonitor,
     CollisionMonitor,
     Infraction,
@@ -34,6 +37,7 @@ from dtcp_bench.scoring import (
     criteria_table_dict,
     densify,
     driving_score,
+    get_criteria,
     infraction_penalty,
     infractions_per_km,
     keypoint_length,
@@ -527,6 +531,39 @@ def test_per_km_variant_is_total_count_over_total_km() -> None:
         infractions_per_km(MATRIX, "per_route")  # type: ignore[arg-type]
 
 
+def test_three_per_km_variants_on_the_issue_case_sixteen_one_km_routes_one_collision_each() -> None:
+    routes = [_record(f"r{i % 10}", 100.0, 0.6, 1000.0, collisions_vehicle=1) for i in range(16)]
+    assert infractions_per_km(routes, "lb1")["collisions_vehicle"] == pytest.approx(16.0)  # sum of 1/km rates
+    assert infractions_per_km(routes, "tcp_leaderboard")["collisions_vehicle"] == pytest.approx(0.16)
+    assert infractions_per_km(routes, "per_km")["collisions_vehicle"] == pytest.approx(1.0)
+
+
+def test_per_km_lb1_variant_sums_per_route_rates_with_rc_as_a_fraction_and_the_floor() -> None:
+    rates = infractions_per_km(MATRIX, "lb1")
+    # 1 / (1.0 x 1 km) + 2 / (0.5 x 2 km) + 2 / max(0 km, 0.001 km)
+    assert rates["collisions_vehicle"] == pytest.approx(1.0 + 2.0 + 2000.0)
+    assert rates["red_light"] == pytest.approx(1.0)
+    assert rates["collisions_pedestrian"] == 0.0
+    assert set(PER_KM_SOURCES) == set(PER_KM_VARIANTS) == {"lb1", "tcp_leaderboard", "per_km"}
+    assert PER_KM_SOURCES["lb1"] == "CARLA LB 1.0"
+
+
+def test_missing_records_count_as_zero_in_the_means_and_the_std_as_lb_computes_it() -> None:
+    # two records of four planned: LB divides the sums by 4 and the squared deviations by 4 - 1
+    g = aggregate(MATRIX[:2], total_routes=4)
+    ds = [60.0, 50.0 * 0.252]
+    mean = sum(ds) / 4
+    assert g.ds == pytest.approx(18.15) == pytest.approx(mean)
+    assert g.rc == pytest.approx(37.5)
+    assert g.ds_std == pytest.approx(math.sqrt(((60.0 - mean) ** 2 + (12.6 - mean) ** 2) / 3))
+    assert g.n_routes == 4 and g.n_records == 2
+    assert g.infraction_counts["collisions_vehicle"] == 3  # counts and per-km: over the records there are
+    assert g.infractions_per_km["lb1"]["collisions_vehicle"] == pytest.approx(1.0 + 2.0)
+    assert g.to_dict()["n_records"] == 2
+    with pytest.raises(ValueError, match="3 records for total_routes=2"):
+        aggregate(MATRIX, total_routes=2)
+
+
 def test_global_scores_are_plain_means_not_a_product() -> None:
     g = aggregate(MATRIX)
     ds = [60.0, 50.0 * 0.252, 0.0]
@@ -539,7 +576,7 @@ def test_global_scores_are_plain_means_not_a_product() -> None:
     assert g.status == "Failed" and [e[0] for e in g.exceptions] == ["r1", "r2"]
     assert g.infraction_counts["collisions_vehicle"] == 5
     assert g.km_driven == pytest.approx(2.0)
-    assert set(g.infractions_per_km) == {"tcp_leaderboard", "per_km"}
+    assert set(g.infractions_per_km) == {"lb1", "tcp_leaderboard", "per_km"}
     as_dict = g.to_dict()
     assert "per_km_variants" in as_dict and as_dict["scores"]["score_route"] == pytest.approx(50.0)
 
@@ -583,3 +620,31 @@ def test_importing_scoring_loads_no_heavy_module() -> None:
         f"sorted({{m.split('.')[0] for m in sys.modules}} & set({_HEAVY!r}))"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# The lb1 criteria preset
+# ------------------------------------------------------------------------------------------------------------
+
+
+def test_lb1_criteria_take_lb_own_values_where_the_default_rescales_them() -> None:
+    assert get_criteria("lb1") is LB1_CRITERIA and get_criteria("dtcp") is DEFAULT_CRITERIA
+    assert (DEFAULT_CRITERIA.deviation_hard, DEFAULT_CRITERIA.deviation_soft) == (8.0, 4.0)
+    assert (LB1_CRITERIA.deviation_hard, LB1_CRITERIA.deviation_soft) == (30.0, 15.0)
+    assert (DEFAULT_CRITERIA.blocked_time, LB1_CRITERIA.blocked_time) == (60.0, 180.0)
+    assert (DEFAULT_CRITERIA.tick_frequency, LB1_CRITERIA.tick_frequency) == (10.0, 20.0)
+    assert LB1_CRITERIA.version != DEFAULT_CRITERIA.version  # a resume never mixes the two
+    same = {"version", "deviation_hard", "deviation_soft", "blocked_time", "tick_frequency"}
+    table, lb1 = criteria_table_dict(DEFAULT_CRITERIA), criteria_table_dict(LB1_CRITERIA)
+    assert table["penalties"] == lb1["penalties"]
+    for name, entry in table["thresholds"].items():
+        if name not in same:
+            assert lb1["thresholds"][name]["value"] == entry["value"], name
+    with pytest.raises(KeyError, match=r"unknown criteria preset 'lb2'.*Did you mean \"lb1\""):
+        get_criteria("lb2")
+
+
+def test_lb1_blocked_monitor_waits_180_s() -> None:
+    monitor = BlockedMonitor(LB1_CRITERIA)
+    events = [e for k in range(3700) for e in monitor.update(k * DT, (0.0, 0.0), 0.0)]
+    assert [round(e.time, 2) for e in events] == [180.05]  # first tick past 180 s at 20 Hz
