@@ -51,6 +51,10 @@ class RouteError(ConfigError):
     """A route or route suite is malformed."""
 
 
+class ResultsError(ConfigError):
+    """A results file (``records.jsonl``, ``manifest.json``, ``summary.json``) is malformed."""
+
+
 class UnknownNameError(DtcpBenchError, KeyError):
     """A name (town, route, weather, agent, scenario) that does not exist."""
 
@@ -67,3 +71,22 @@ class UnknownNameError(DtcpBenchError, KeyError):
 
 class SimulationError(DtcpBenchError):
     """The simulation reached a state it cannot continue from (a bug, not a user error)."""
+
+
+def check_out_dir(out: str | Path, key: str = "--out") -> None:
+    """Refuse an output folder that cannot be made, before any work: it, or the nearest existing folder
+    above it, is a file, or that folder is not writable. Creates nothing."""
+    import os
+
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(None, key, "a folder (or a path where one can be made)", f"{out} (a file)")
+    parent = out
+    while not parent.exists() and not parent.is_symlink():
+        if parent.parent == parent:
+            return
+        parent = parent.parent
+    if not parent.is_dir():
+        raise ConfigError(None, key, "a path under a folder", f"{out} ({parent} is a file, not a folder)")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ConfigError(None, key, "a path inside a writable folder", f"{out} ({parent} is not writable)")

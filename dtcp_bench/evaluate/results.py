@@ -25,12 +25,14 @@ from typing import Any
 from dtcp_bench.scoring import (
     GLOBAL_LABELS,
     INFRACTION_KEYS,
+    PER_KM_SOURCES,
     PER_KM_VARIANTS,
     aggregate,
     criteria_table_dict,
 )
 from dtcp_bench.scoring.criteria import DEFAULT_CRITERIA, Criteria
-from dtcp_bench.scoring.scores import FAILURE_AGENT_CRASHED, STATUS_COMPLETED
+from dtcp_bench.scoring.records_file import latest_records, read_record_lines
+from dtcp_bench.scoring.scores import FAILURE_SIMULATION_CRASHED, STATUS_COMPLETED
 
 RECORDS_FILE = "records.jsonl"
 MANIFEST_FILE = "manifest.json"
@@ -39,7 +41,7 @@ TABLES_FILE = "tables.txt"
 VIDEOS_DIR = "videos"
 STATUS_STARTED = "Started"
 NONDETERMINISTIC_KEYS: tuple[str, ...] = ("wallclock",)
-VALUES_VARIANT = "per_km"  # the per-km variant behind the leaderboard-style ``values`` list
+VALUES_VARIANT = "lb1"  # the per-km variant behind the leaderboard-style ``values`` list: LB 1.0's own
 RESULTS_FORMAT = "dtcp-eval-v1"
 
 # Episode seeds: a documented function of (route index, evaluation seed), so any record can be re-run alone.
@@ -128,19 +130,12 @@ def record_key(record: Mapping[str, Any]) -> tuple[str, int]:
 
 
 def read_records(path: Path) -> dict[tuple[str, int], dict[str, Any]]:
-    """Latest line per (route_id, seed) in a records file; a torn last line (a crash mid-write) is skipped."""
-    out: dict[tuple[str, int], dict[str, Any]] = {}
-    if not path.exists():
-        return out
-    for line in path.read_text().splitlines():
-        if not line.strip():
-            continue
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        out[record_key(rec)] = rec
-    return out
+    """Latest line per (route_id, seed) in a records file; a torn last line (a crash mid-write) is skipped.
+
+    Any other line that is not a record is refused (:class:`~dtcp_bench.errors.ResultsError` naming the
+    line), so a damaged file is never resumed or scored silently.
+    """
+    return latest_records(read_record_lines(path))
 
 
 def finished_records(path: Path) -> dict[tuple[str, int], dict[str, Any]]:
@@ -175,24 +170,51 @@ def _values(global_dict: Mapping[str, Any], variant: str) -> list[str]:
     return [_fmt(float(v)) for v in head] + [_fmt(float(per_km[k])) for k in INFRACTION_KEYS]
 
 
-def _entry_status(records: Sequence[Mapping[str, Any]], total: int) -> str:
+# entry_status values, as LB 1.0's evaluator writes them
+ENTRY_FINISHED = "Finished"
+ENTRY_AGENT_ERRORS = "Finished with agent errors"
+ENTRY_MISSING_DATA = "Finished with missing data"
+ENTRY_CRASHED = "Crashed"
+
+
+def simulation_crashed(record: Mapping[str, Any]) -> bool:
+    """The run ended because the simulation failed: LB stops there and re-runs the route on resume, so the
+    record is not a result (it is kept in ``records.jsonl`` as a trace and listed in the summary)."""
+    return FAILURE_SIMULATION_CRASHED in str(record.get("status", ""))
+
+
+def entry_status(records: Sequence[Mapping[str, Any]], total: int, crashed: int = 0) -> tuple[str, bool]:
+    """LB 1.0's ``entry_status`` and ``eligible`` for ``records`` (results) out of ``total`` planned runs.
+
+    ``crashed`` route runs ended in a simulation crash: LB's evaluator then writes "Crashed" and stops, so the
+    entry is not eligible until a resume re-runs them. Otherwise, as ``save_global_record``: missing runs give
+    "Finished with missing data" (not eligible); any route status naming the agent ("Agent crashed", "Agent
+    got blocked", "Agent deviated from the route", "Agent timed out", "Agent couldn't be set up") gives
+    "Finished with agent errors", which LB still counts as eligible.
+    """
+    if crashed:
+        return ENTRY_CRASHED, False
     if len(records) < total:
-        return "Finished with missing data"
-    if any(FAILURE_AGENT_CRASHED in str(r["status"]) for r in records):
-        return "Finished with agent errors"
-    return "Finished"
+        return ENTRY_MISSING_DATA, False
+    if any("Agent" in str(r["status"]) for r in records):
+        return ENTRY_AGENT_ERRORS, True
+    return ENTRY_FINISHED, True
 
 
-def _per_seed(records: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
-    """The global scores of each evaluation seed's pass over the suite (the paper's 'runs')."""
-    by_seed: dict[int, list[Mapping[str, Any]]] = {}
+def _per_seed(records: Sequence[Mapping[str, Any]], seeds: Sequence[int], n_routes: int) -> dict[str, Any]:
+    """The global scores of each evaluation seed's pass over the suite (the paper's 'runs'), each mean over
+    the suite's ``n_routes`` (LB: missing runs count as 0)."""
+    by_seed: dict[int, list[Mapping[str, Any]]] = {int(s): [] for s in seeds}
     for r in records:
         by_seed.setdefault(int(r["seed"]), []).append(r)
     out = {}
     for seed in sorted(by_seed):
-        g = aggregate(by_seed[seed])
+        if not by_seed[seed]:
+            continue
+        g = aggregate(by_seed[seed], total_routes=max(n_routes, len(by_seed[seed])))
         out[str(seed)] = {
             "n_routes": g.n_routes,
+            "n_records": g.n_records,
             "scores": {"score_composed": g.ds, "score_route": g.rc, "score_penalty": g.ip},
             "infractions_per_km": g.infractions_per_km,
             "km_driven": g.km_driven,
@@ -207,11 +229,17 @@ def build_summary(
     manifest: Mapping[str, Any],
     criteria: Criteria = DEFAULT_CRITERIA,
 ) -> dict[str, Any]:
-    """The leaderboard-style summary of finished records (in grid order) out of ``total`` planned runs."""
-    recs = list(records)
+    """The leaderboard-style summary of finished records (in grid order) out of ``total`` planned runs.
+
+    As LB 1.0: the means divide by ``total`` (a missing run counts as 0), ``values`` hold LB's own per-km
+    table, and records ended by a simulation crash are not results: they are listed under ``crashed`` and
+    make the entry "Crashed" (``evaluate --resume`` re-runs them).
+    """
+    crashed = [r for r in records if simulation_crashed(r)]
+    recs = [r for r in records if not simulation_crashed(r)]
     summary: dict[str, Any] = {"format": RESULTS_FORMAT}
     if recs:
-        g = aggregate(recs).to_dict()
+        g = aggregate(recs, total_routes=max(total, len(recs))).to_dict()
         g["infractions"] = dict(g["infractions_per_km"][VALUES_VARIANT])  # LB: per-km floats per key
         g["meta"]["duration_game"] = sum(float(r["meta"].get("duration_game", 0.0)) for r in recs)
         g["meta"]["total_steps"] = sum(int(r["meta"].get("total_steps", 0)) for r in recs)
@@ -219,16 +247,22 @@ def build_summary(
         values_by_variant = {v: _values(g, v) for v in PER_KM_VARIANTS}
     else:
         g, values, values_by_variant = {}, [], {}
-    summary["_checkpoint"] = {"progress": [len(recs), total], "records": recs, "global_record": g}
-    summary["entry_status"] = _entry_status(recs, total)
-    summary["eligible"] = summary["entry_status"] == "Finished"
+    seeds = [int(s) for s in manifest.get("seeds", [])] or sorted({int(r["seed"]) for r in recs})
+    n_routes = int((manifest.get("suite") or {}).get("n_routes") or (total // max(len(seeds), 1)))
+    summary["_checkpoint"] = {"progress": [len(recs), total], "records": list(recs), "global_record": g}
+    summary["entry_status"], summary["eligible"] = entry_status(recs, total, len(crashed))
+    summary["crashed"] = [
+        {"route_id": r["route_id"], "seed": r["seed"], "index": r.get("index"), "failure": r.get("failure")}
+        for r in crashed
+    ]
     summary["sensors"] = ["camera_rgb", "speed", "command", "target_point"]
     summary["labels"] = list(GLOBAL_LABELS)
     summary["values"] = values
     summary["values_variant"] = VALUES_VARIANT
     summary["values_by_variant"] = values_by_variant
     summary["per_km_variants"] = dict(PER_KM_VARIANTS)
-    summary["per_seed"] = _per_seed(recs) if recs else {}
+    summary["per_km_sources"] = dict(PER_KM_SOURCES)
+    summary["per_seed"] = _per_seed(recs, seeds, n_routes) if recs else {}
     summary["n_completed"] = sum(1 for r in recs if r["status"] == STATUS_COMPLETED)
     summary["criteria"] = criteria_table_dict(criteria)
     summary["criteria_version"] = criteria.version

@@ -5,7 +5,13 @@ Each (route, seed) run is independent: the env is reset with :func:`~dtcp_bench.
 and the agent with the same seed, so a run's record depends only on (agent, route, seed, env config) and the
 grid can be split over processes in any order. A run where the agent raises or returns a malformed action is
 recorded as "Failed - Agent crashed" (with the reason) and the grid goes on; an exception inside the simulator
-is "Failed - Simulation crashed".
+is "Failed - Simulation crashed": as in LB 1.0 that run is not a result (the entry is "Crashed") and
+``--resume`` runs it again. The grid still goes on with the other routes (here a route cannot take a simulator
+server down with it; the env is rebuilt for the next route).
+
+The criteria decide how often the world is looked at (:attr:`Criteria.tick_frequency`): the env is stepped
+at that rate and the agent is asked at its own rate (the env config's ``policy_frequency``, 10 Hz by
+default), its action repeated on the ticks between.
 """
 
 from __future__ import annotations
@@ -25,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from dtcp_bench.errors import ConfigError, DtcpBenchError
+from dtcp_bench.errors import ConfigError, DtcpBenchError, ResultsError, check_out_dir
 from dtcp_bench.evaluate.agent_spec import AgentSpec, instantiate, load_agent_spec
 from dtcp_bench.evaluate.results import (
     EPISODE_SEED_RULE,
@@ -43,9 +49,11 @@ from dtcp_bench.evaluate.results import (
     finished_records,
     package_versions,
     read_records,
+    simulation_crashed,
     write_json,
 )
 from dtcp_bench.scoring import DEFAULT_CRITERIA, Criteria, RouteScore, criteria_table_dict, score_route
+from dtcp_bench.scoring.records_file import set_torn_tail_aside
 from dtcp_bench.scoring.scores import FAILURE_AGENT_CRASHED, FAILURE_SIMULATION_CRASHED
 from dtcp_bench.types import Agent
 
@@ -124,7 +132,10 @@ class RouteRunner:
         records_path: Path | None,
         criteria: Criteria = DEFAULT_CRITERIA,
         render_mode: str | None = None,
+        agent_period: int = 1,
     ) -> None:
+        if agent_period < 1:
+            raise ValueError(f"agent_period must be >= 1 tick, got {agent_period}")
         self.spec = spec
         self.agent = agent
         self.env_config = env_config
@@ -132,6 +143,7 @@ class RouteRunner:
         self.records_path = records_path
         self.criteria = criteria
         self.render_mode = render_mode
+        self.agent_period = int(agent_period)  # env ticks per agent decision
         self._env: Any = None
 
     @property
@@ -200,6 +212,7 @@ class RouteRunner:
                 failure=FAILURE_SIMULATION_CRASHED,
                 criteria=self.criteria,
             )
+            self.close()  # a world that failed is not reused: the next route builds a fresh one
             return score, {"failure": detail, "infraction_events": [], "_meta": {"duration_game": 0.0}}
         unwrapped = env.unwrapped
         try:
@@ -210,25 +223,27 @@ class RouteRunner:
             on_step(unwrapped)
         policy_hz = float(unwrapped.config["policy_frequency"])
         max_steps = scorer.max_steps(policy_hz)
+        action: Any = None
         while failure is None and not scorer.done and scorer.steps < max_steps:
-            agent_obs = dict(obs)
-            if self.spec.privileged:
-                agent_obs["privileged"] = unwrapped.privileged(bev=self.spec.bev)
-            try:
-                action = self.agent.act(agent_obs)
-            except Exception as exc:
-                failure = {"reason": FAILURE_AGENT_CRASHED, "where": "act", **_exception_detail(exc)}
-                break
-            problem = check_action(action)
-            if problem is not None:
-                failure = {
-                    "reason": FAILURE_AGENT_CRASHED,
-                    "where": "action",
-                    "exception": "MalformedAction",
-                    "message": problem,
-                    "traceback": "",
-                }
-                break
+            if scorer.steps % self.agent_period == 0:  # the agent's own rate; the action holds in between
+                agent_obs = dict(obs)
+                if self.spec.privileged:
+                    agent_obs["privileged"] = unwrapped.privileged(bev=self.spec.bev)
+                try:
+                    action = self.agent.act(agent_obs)
+                except Exception as exc:
+                    failure = {"reason": FAILURE_AGENT_CRASHED, "where": "act", **_exception_detail(exc)}
+                    break
+                problem = check_action(action)
+                if problem is not None:
+                    failure = {
+                        "reason": FAILURE_AGENT_CRASHED,
+                        "where": "action",
+                        "exception": "MalformedAction",
+                        "message": problem,
+                        "traceback": "",
+                    }
+                    break
             try:
                 obs, _, _, _, info = env.step(np.asarray(action, dtype=np.float64))
             except Exception as exc:
@@ -264,6 +279,8 @@ class RouteRunner:
                 "timeout_limit": scorer.timeout.limit,
             },
         }
+        if failure is not None and failure["reason"] == FAILURE_SIMULATION_CRASHED:
+            self.close()  # a world that failed is not reused: the next route builds a fresh one
         return score, extra
 
 
@@ -283,7 +300,12 @@ def _limit_threads() -> None:
 
 
 def _init_worker(
-    spec_path: str, env_config: dict[str, Any], header: dict[str, Any], records_path: str, criteria: Criteria
+    spec_path: str,
+    env_config: dict[str, Any],
+    header: dict[str, Any],
+    records_path: str,
+    criteria: Criteria,
+    agent_period: int = 1,
 ) -> None:
     global _WORKER, _WORKER_ERROR
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
@@ -294,7 +316,9 @@ def _init_worker(
         _WORKER_ERROR = exc
         return
     _limit_threads()
-    _WORKER = RouteRunner(spec, agent, env_config, header, Path(records_path), criteria)
+    _WORKER = RouteRunner(
+        spec, agent, env_config, header, Path(records_path), criteria, agent_period=agent_period
+    )
 
 
 def _run_in_worker(task: RouteTask) -> dict[str, Any]:
@@ -345,9 +369,7 @@ def _prepare_out_dir(out: Path, manifest: dict[str, Any], resume: bool, overwrit
                 "cannot be identified; pass --overwrite to start fresh"
             )
         return
-    import json
-
-    old = json.loads(manifest_path.read_text())
+    old = _read_old_manifest(manifest_path)
     checks = [
         ("suite hash", old.get("suite", {}).get("hash"), manifest["suite"]["hash"]),
         ("agent spec hash", old.get("agent", {}).get("spec_hash"), manifest["agent"]["spec_hash"]),
@@ -360,6 +382,53 @@ def _prepare_out_dir(out: Path, manifest: dict[str, Any], resume: bool, overwrit
             f"refusing to resume in {out}: it holds a different run ({'; '.join(diffs)}). "
             "Use another --out, or --overwrite to start fresh"
         )
+
+
+def _read_old_manifest(path: Path) -> dict[str, Any]:
+    """The manifest of the run being resumed, or a ResultsError saying what is wrong with it."""
+    import json
+
+    remedy = "Pass --overwrite to start fresh (or restore the file)."
+    try:
+        old = json.loads(path.read_bytes().decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ResultsError(
+            path, MANIFEST_FILE, "the JSON manifest of an evaluation run", f"{exc}", remedy
+        ) from None
+    if not isinstance(old, dict):
+        raise ResultsError(
+            path, MANIFEST_FILE, "a JSON object (the run's manifest)", type(old).__name__, remedy
+        )
+    for key in ("suite", "agent"):
+        if not isinstance(old.get(key), dict):
+            raise ResultsError(path, key, "a JSON object", old.get(key, "missing"), remedy)
+    return old
+
+
+def ticked_env_config(env_config: dict[str, Any], criteria: Criteria) -> tuple[dict[str, Any], int]:
+    """(the env config stepped at the criteria's tick rate, env ticks per agent decision).
+
+    The agent keeps the rate of ``env_config`` (its ``policy_frequency``); when the criteria tick faster (LB's
+    20 Hz), the env's policy and simulation frequencies become the tick rate and the agent acts every
+    ``tick / policy_frequency`` ticks. At the default 10 Hz criteria the config is returned unchanged.
+    """
+    agent_hz = float(env_config["policy_frequency"])
+    sim_hz = float(env_config["simulation_frequency"])
+    tick = float(criteria.tick_frequency)
+    if tick == agent_hz:
+        return env_config, 1
+    period = tick / agent_hz
+    if tick < agent_hz or abs(period - round(period)) > 1e-9:
+        raise ConfigError(
+            None,
+            "criteria.tick_frequency",
+            f"a multiple of the agent's policy_frequency ({agent_hz:g} Hz)",
+            tick,
+        )
+    new_sim = sim_hz if sim_hz >= tick and abs(sim_hz / tick - round(sim_hz / tick)) < 1e-9 else tick
+    as_config = int if float(tick).is_integer() else float
+    ticked = {**env_config, "policy_frequency": as_config(tick), "simulation_frequency": as_config(new_sim)}
+    return ticked, round(period)
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -430,11 +499,12 @@ def evaluate(
         if max_routes < 1:
             raise ConfigError(None, "max_routes", "an integer >= 1", max_routes)
         routes = routes[:max_routes]
-    env_resolved = resolve_config(dict(env_config or {}))
+    env_resolved, agent_period = ticked_env_config(resolve_config(dict(env_config or {})), criteria)
     env_hash = canonical_hash(env_resolved)
     versions = package_versions()
 
     out = Path(out_dir)
+    check_out_dir(out, "out_dir")
     out.mkdir(parents=True, exist_ok=True)
     manifest = {
         "format": RESULTS_FORMAT,
@@ -444,12 +514,19 @@ def evaluate(
         "episode_seed_rule": EPISODE_SEED_RULE,
         "env_config": env_resolved,
         "env_config_hash": env_hash,
+        "agent_period": agent_period,
         "criteria_version": criteria.version,
         "criteria": criteria_table_dict(criteria),
         "versions": versions,
         "tags": dict(tags or {}),
     }
     _prepare_out_dir(out, manifest, resume, overwrite)
+    records_path = out / RECORDS_FILE
+    done: dict[tuple[str, int], dict[str, Any]] = {}
+    if resume:
+        set_torn_tail_aside(records_path)  # else the next append would continue a torn last line
+        # a run ended by a simulation crash is not a result: LB re-runs it on resume
+        done = {k: r for k, r in finished_records(records_path).items() if not simulation_crashed(r)}
     write_json(out / MANIFEST_FILE, {**manifest, "wallclock": {"written_at": _now()}})
 
     header = {
@@ -459,14 +536,14 @@ def evaluate(
         "criteria_version": criteria.version,
         "versions": versions,
     }
-    records_path = out / RECORDS_FILE
     grid = [RouteTask(i, rid, req, s) for i, (rid, req) in enumerate(routes) for s in seeds]
-    done = finished_records(records_path) if resume else {}
     todo = [t for t in grid if (t.route_id, t.seed) not in done]
     if done:
         log.info("resume: %d of %d route runs already finished in %s", len(grid) - len(todo), len(grid), out)
 
-    _run_grid(todo, spec, agent, env_resolved, header, records_path, criteria, workers, progress)
+    _run_grid(
+        todo, spec, agent, env_resolved, header, records_path, criteria, workers, progress, agent_period
+    )
 
     latest = read_records(records_path)
     records = [
@@ -485,7 +562,7 @@ def evaluate(
 
         by_key = {(t.route_id, t.seed): t for t in grid}
         summary["videos"] = record_worst_routes(
-            records, by_key, spec, agent, env_resolved, out / VIDEOS_DIR, record_worst, criteria
+            records, by_key, spec, agent, env_resolved, out / VIDEOS_DIR, record_worst, criteria, agent_period
         )
         write_json(out / SUMMARY_FILE, summary)
     return summary
@@ -501,20 +578,23 @@ def _run_grid(
     criteria: Criteria,
     workers: int,
     progress: bool,
+    agent_period: int = 1,
 ) -> None:
     from tqdm import tqdm
 
     bar = tqdm(total=len(todo), unit="route", desc=f"evaluate {spec.name}", disable=not progress)
     try:
         if workers == 1 or len(todo) <= 1:
-            runner = RouteRunner(spec, agent, env_config, header, records_path, criteria)
+            runner = RouteRunner(
+                spec, agent, env_config, header, records_path, criteria, agent_period=agent_period
+            )
             try:
                 for task in todo:
                     _report(runner.run(task), bar)
             finally:
                 runner.close()
             return
-        initargs = (str(spec.path), env_config, header, str(records_path), criteria)
+        initargs = (str(spec.path), env_config, header, str(records_path), criteria, agent_period)
         pool = single_threaded_pool(min(workers, len(todo)), _init_worker, initargs)
         with pool:
             for record in pool.imap_unordered(_run_in_worker, todo, chunksize=1):

@@ -8,7 +8,7 @@ from typing import Any
 
 import pandas as pd
 
-from dtcp_bench.scoring import INFRACTION_KEYS, PER_KM_VARIANTS
+from dtcp_bench.scoring import INFRACTION_KEYS, PER_KM_SOURCES, PER_KM_VARIANTS, infractions_per_km
 from dtcp_bench.scoring.criteria import InfractionKind
 
 
@@ -68,19 +68,36 @@ def scores_frame(summary: Mapping[str, Any]) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=columns).set_index("run")
 
 
+def per_km_column(variant: str) -> str:
+    """A per-km column's header: the variant's source, then its key in the summary."""
+    return f"{PER_KM_SOURCES.get(variant, variant)} [{variant}]"
+
+
 def per_km_frame(summary: Mapping[str, Any]) -> pd.DataFrame:
-    """Rows: the nine infraction kinds. Columns: raw count, then one column per per-km variant."""
+    """Rows: the nine infraction kinds. Columns: raw count, then one column per per-km variant, by source.
+
+    A summary written before a variant existed (no ``lb1`` in older runs) gets it computed from its records.
+    """
     g = summary["_checkpoint"].get("global_record") or {}
+    stored = g.get("infractions_per_km", {}) if g else {}
+    records = summary["_checkpoint"].get("records") or []
+    tables: dict[str, dict[str, Any]] = {}
+    for variant in PER_KM_VARIANTS:
+        if variant in stored:
+            tables[variant] = stored[variant]
+        elif records:
+            tables[variant] = infractions_per_km(records, variant)  # type: ignore[arg-type]
+        else:
+            tables[variant] = {}
     data: dict[str, list[Any]] = {"count": []}
     for variant in PER_KM_VARIANTS:
-        data[variant] = []
+        data[per_km_column(variant)] = []
     index = []
     for key in INFRACTION_KEYS:
         index.append(InfractionKind(key).label)
         data["count"].append(int(g.get("infraction_counts", {}).get(key, 0)) if g else 0)
         for variant in PER_KM_VARIANTS:
-            value = g.get("infractions_per_km", {}).get(variant, {}).get(key) if g else None
-            data[variant].append(_num(value))
+            data[per_km_column(variant)].append(_num(tables[variant].get(key)))
     frame = pd.DataFrame(data, index=index)
     frame.index.name = "infraction"
     return frame
@@ -99,6 +116,11 @@ def render_tables(summary: Mapping[str, Any]) -> str:
     suite = summary.get("suite", {}).get("name", "?")
     done, total = summary["_checkpoint"]["progress"]
     head = f"agent {agent} on suite {suite}: {done}/{total} route runs, {summary.get('entry_status', '')}"
+    crashed = summary.get("crashed") or []
+    if crashed:
+        head += f" ({len(crashed)} simulation crash(es): `evaluate --resume` re-runs them)"
+    if summary.get("criteria_version"):
+        head += f"; criteria {summary['criteria_version']}"
     if g:
         km = g["meta"]["km_driven"]
         odo = g["meta"]["odometer_km"]
@@ -106,6 +128,6 @@ def render_tables(summary: Mapping[str, Any]) -> str:
     scores = scores_frame(summary).to_string(
         formatters={c: _fmt for c in ["DS", "DS ± std", "RC", "RC ± std", "IP", "IP ± std"]}
     )
-    per_km = per_km_frame(summary).to_string(formatters={v: _fmt for v in PER_KM_VARIANTS})
-    legend = "\n".join(f"  {v}: {text}" for v, text in PER_KM_VARIANTS.items())
+    per_km = per_km_frame(summary).to_string(formatters={per_km_column(v): _fmt for v in PER_KM_VARIANTS})
+    legend = "\n".join(f"  {per_km_column(v)}: {text}" for v, text in PER_KM_VARIANTS.items())
     return f"{head}\n\n{scores}\n\nInfractions per km\n{per_km}\n{legend}"

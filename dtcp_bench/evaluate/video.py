@@ -72,13 +72,21 @@ def record_worst_routes(
     out_dir: Path,
     k: int,
     criteria: Criteria = DEFAULT_CRITERIA,
+    agent_period: int = 1,
     stride: int = VIDEO_STRIDE,
 ) -> list[dict[str, Any]]:
-    """Re-run the ``k`` lowest-DS route runs and write ``out_dir/<route>_seed<k>.gif`` for each."""
+    """Re-run the ``k`` lowest-DS route runs and write ``out_dir/<route>_seed<k>.gif`` for each.
+
+    ``agent_period`` is the evaluation's env ticks per agent decision; frames are taken every ``stride``
+    agent decisions, so a GIF plays at the same pace whatever the criteria's tick rate.
+    """
     from dtcp_bench.evaluate.runner import RouteRunner
 
     config = {**env_config, "screen_width": VIDEO_VIEW_SIZE, "screen_height": VIDEO_VIEW_SIZE}
-    runner = RouteRunner(spec, agent, config, {}, None, criteria, render_mode="rgb_array")
+    runner = RouteRunner(
+        spec, agent, config, {}, None, criteria, render_mode="rgb_array", agent_period=agent_period
+    )
+    stride = stride * agent_period
     index: list[dict[str, Any]] = []
     try:
         for rec in worst_records(records, k):

@@ -17,8 +17,10 @@ from typing import Any, NamedTuple
 
 import pandas as pd
 
-from dtcp_bench.errors import ConfigError
+from dtcp_bench.errors import ResultsError
 from dtcp_bench.scoring import INFRACTION_KEYS
+from dtcp_bench.scoring.records_file import parse_records
+from dtcp_bench.scoring.scores import FAILURE_SIMULATION_CRASHED
 
 log = logging.getLogger(__name__)
 
@@ -47,7 +49,7 @@ COLUMNS: tuple[str, ...] = (
 )
 
 
-class ReportError(ConfigError):
+class ReportError(ResultsError):
     """A results folder cannot be reported: a file is missing or malformed, or two folders overlap."""
 
 
@@ -119,6 +121,12 @@ def _number(value: Any, file: Path, key: str) -> float:
     return float(value)
 
 
+def _integer(value: Any, file: Path, key: str, expected: str = "an integer") -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ReportError(file, key, expected, value)
+    return int(value)
+
+
 def _read_manifest(folder: Path) -> dict[str, Any]:
     path = folder / MANIFEST_FILE
     if not path.is_file():
@@ -126,36 +134,26 @@ def _read_manifest(folder: Path) -> dict[str, Any]:
             path, MANIFEST_FILE, "a results folder written by `dtcp-bench evaluate`", "no such file"
         )
     try:
-        manifest = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ReportError(path, MANIFEST_FILE, "valid JSON", f"parse error: {exc}") from None
+        manifest = json.loads(path.read_bytes().decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ReportError(path, MANIFEST_FILE, "valid JSON (UTF-8)", f"parse error: {exc}") from None
     if not isinstance(manifest, dict):
         raise ReportError(path, MANIFEST_FILE, "a JSON object", type(manifest).__name__)
     return manifest
 
 
-def _read_lines(path: Path) -> list[dict[str, Any]]:
-    """Every record line; a torn *last* line (a crash mid-write) is skipped with a warning, others refused."""
+def _read_lines(path: Path) -> list[tuple[int, dict[str, Any]]]:
+    """Every record line with its line number; a torn *last* line (a crash mid-write) is skipped with a
+    warning, and a line a resume continued after a torn write is read as the record after it; any other line
+    that is not a record is refused (:mod:`dtcp_bench.scoring.records_file`)."""
     if not path.is_file():
         raise ReportError(
             path, RECORDS_FILE, "the JSON-lines records of `dtcp-bench evaluate`", "no such file"
         )
-    lines = [(i + 1, line) for i, line in enumerate(path.read_text().splitlines()) if line.strip()]
-    out: list[dict[str, Any]] = []
-    for pos, (lineno, line) in enumerate(lines):
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError as exc:
-            if pos == len(lines) - 1:
-                log.warning("%s: line %d is not valid JSON (a torn last line?); skipped", path, lineno)
-                continue
-            raise ReportError(path, f"line {lineno}", "one JSON object per line", f"{exc}") from None
-        if not isinstance(rec, dict):
-            raise ReportError(path, f"line {lineno}", "a JSON object", type(rec).__name__)
-        for key in ("route_id", "seed", "status"):
-            _get(rec, key, path, "a record key", where=f"line {lineno}: ")
-        out.append(rec)
-    return out
+    try:
+        return parse_records(path.read_bytes(), path).records
+    except ResultsError as exc:
+        raise ReportError(exc.file, exc.key, exc.expected, exc.got, exc.hint) from None
 
 
 def _train_seed(tags: Mapping[str, Any], path: Path) -> int | None:
@@ -166,6 +164,59 @@ def _train_seed(tags: Mapping[str, Any], path: Path) -> int | None:
         return int(value)
     except (TypeError, ValueError):
         raise ReportError(path, "tags.train_seed", "an integer", value) from None
+
+
+def _row(
+    rec: dict[str, Any],
+    lineno: int,
+    rpath: Path,
+    folder: Path,
+    method: str,
+    train_seed: int | None,
+    suite: str,
+    agent: str,
+    role: str,
+) -> dict[str, Any]:
+    """One tidy row of a finished record, every field checked: a malformed one names its line and key."""
+    route_id, seed = str(rec["route_id"]), int(rec["seed"])
+    where = f"record {lineno} ({route_id}, seed {seed}): "
+
+    def field(key: str, expected: str) -> Any:
+        return _get(rec, key, rpath, expected, where=where)
+
+    counts = field("counts", "the infraction counts")
+    if not isinstance(counts, dict):
+        raise ReportError(rpath, where + "counts", "a JSON object of infraction key -> count", counts)
+    route = rec.get("route") or {}
+    if not isinstance(route, dict):
+        raise ReportError(rpath, where + "route", "a JSON object (town, weather)", route)
+    index = rec.get("index", -1)
+    off_pct = rec.get("off_pct", 0.0)
+    row: dict[str, Any] = {
+        "method": method,
+        "train_seed": train_seed,
+        "eval_seed": seed,
+        "suite": suite,
+        "route_id": route_id,
+        "route_index": _integer(index, rpath, where + "index"),
+        "agent": agent,
+        "role": role,
+        "town": str(route.get("town", "")),
+        "weather": str(route.get("weather", "")),
+        "ds": _number(field("scores.score_composed", "DS"), rpath, where + "scores.score_composed"),
+        "rc": _number(field("scores.score_route", "RC"), rpath, where + "scores.score_route"),
+        "ip": _number(field("scores.score_penalty", "IP"), rpath, where + "scores.score_penalty"),
+        "km": _number(field("meta.km_driven", "km driven"), rpath, where + "meta.km_driven"),
+        "off_pct": 0.0 if off_pct is None else _number(off_pct, rpath, where + "off_pct"),
+        "status": str(rec["status"]),
+        "failed": rec.get("failure") is not None,
+        "folder": str(folder),
+    }
+    for key in INFRACTION_KEYS:
+        row[key] = _integer(counts.get(key, 0), rpath, f"{where}counts.{key}", "an integer count >= 0")
+        if row[key] < 0:
+            raise ReportError(rpath, f"{where}counts.{key}", "an integer count >= 0", row[key])
+    return row
 
 
 def read_run(folder: str | Path) -> tuple[RunInfo, list[dict[str, Any]]]:
@@ -184,7 +235,9 @@ def read_run(folder: str | Path) -> tuple[RunInfo, list[dict[str, Any]]]:
     agent = str(_get(manifest, "agent.name", mpath, "the agent's name"))
     suite = str(_get(manifest, "suite.name", mpath, "the suite's name"))
     seeds_raw = _get(manifest, "seeds", mpath, "the list of evaluation seeds")
-    if not isinstance(seeds_raw, list) or not all(isinstance(s, int) for s in seeds_raw):
+    if not isinstance(seeds_raw, list) or not all(
+        isinstance(s, int) and not isinstance(s, bool) for s in seeds_raw
+    ):
         raise ReportError(mpath, "seeds", "a list of integers", seeds_raw)
     tags = manifest.get("tags") or {}
     if not isinstance(tags, dict):
@@ -195,43 +248,23 @@ def read_run(folder: str | Path) -> tuple[RunInfo, list[dict[str, Any]]]:
 
     rpath = folder / RECORDS_FILE
     latest: dict[tuple[str, int], tuple[int, dict[str, Any]]] = {}
-    for lineno, rec in enumerate(_read_lines(rpath), start=1):
+    for lineno, rec in _read_lines(rpath):
         latest[(str(rec["route_id"]), int(rec["seed"]))] = (lineno, rec)
     rows: list[dict[str, Any]] = []
     for (route_id, seed), (lineno, rec) in latest.items():
         if rec["status"] == STATUS_STARTED:
             continue
-        where = f"record {lineno} ({route_id}, seed {seed}): "
+        if FAILURE_SIMULATION_CRASHED in rec["status"]:  # LB: not a result; `evaluate --resume` re-runs it
+            log.warning("%s: %s seed %d ended in a simulation crash; counted missing", folder, route_id, seed)
+            continue
+        rows.append(_row(rec, lineno, rpath, folder, method, train_seed, suite, agent, role))
 
-        def field(key: str, expected: str, rec: dict[str, Any] = rec, where: str = where) -> Any:
-            return _get(rec, key, rpath, expected, where=where)
-
-        counts = field("counts", "the infraction counts")
-        row: dict[str, Any] = {
-            "method": method,
-            "train_seed": train_seed,
-            "eval_seed": seed,
-            "suite": suite,
-            "route_id": route_id,
-            "route_index": int(rec.get("index", -1)),
-            "agent": agent,
-            "role": role,
-            "town": str((rec.get("route") or {}).get("town", "")),
-            "weather": str((rec.get("route") or {}).get("weather", "")),
-            "ds": _number(field("scores.score_composed", "DS"), rpath, where + "scores.score_composed"),
-            "rc": _number(field("scores.score_route", "RC"), rpath, where + "scores.score_route"),
-            "ip": _number(field("scores.score_penalty", "IP"), rpath, where + "scores.score_penalty"),
-            "km": _number(field("meta.km_driven", "km driven"), rpath, where + "meta.km_driven"),
-            "off_pct": float(rec.get("off_pct", 0.0) or 0.0),
-            "status": str(rec["status"]),
-            "failed": rec.get("failure") is not None,
-            "folder": str(folder),
-        }
-        for key in INFRACTION_KEYS:
-            row[key] = int(counts.get(key, 0))
-        rows.append(row)
-
-    n_routes_raw = (manifest.get("suite") or {}).get("n_routes")
+    suite_info = manifest.get("suite")
+    if not isinstance(suite_info, dict):
+        raise ReportError(mpath, "suite", "a JSON object (name, hash, n_routes)", suite_info)
+    n_routes_raw = suite_info.get("n_routes")
+    if n_routes_raw is not None:
+        _integer(n_routes_raw, mpath, "suite.n_routes", "an integer >= 1")
     n_routes = int(n_routes_raw) if isinstance(n_routes_raw, int) else len({r["route_id"] for r in rows})
     info = RunInfo(
         folder=str(folder),
@@ -240,7 +273,7 @@ def read_run(folder: str | Path) -> tuple[RunInfo, list[dict[str, Any]]]:
         role=role,
         train_seed=train_seed,
         suite=suite,
-        suite_hash=(manifest.get("suite") or {}).get("hash"),
+        suite_hash=suite_info.get("hash"),
         eval_seeds=tuple(int(s) for s in seeds_raw),
         n_routes=n_routes,
         n_finished=len(rows),

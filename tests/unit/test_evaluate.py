@@ -487,9 +487,16 @@ def test_summary_means_match_the_records_by_hand(tmp_path, suite):
             for r in recs
         )
         assert g["infractions_per_km"]["tcp_leaderboard"][key] == pytest.approx(tcp)
+        lb1 = sum(
+            r["counts"][key] / max(r["scores"]["score_route"] / 100 * r["meta"]["route_length"] / 1000, 0.001)
+            for r in recs
+        )
+        assert g["infractions_per_km"]["lb1"][key] == pytest.approx(lb1)
+        assert g["infractions"][key] == pytest.approx(lb1)  # LB's own table in the LB layout
     assert saved["labels"] == list(GLOBAL_LABELS) and len(saved["values"]) == 12
     assert saved["values"][0] == f"{g['scores']['score_composed']:.3f}"
-    assert set(saved["values_by_variant"]) == {"tcp_leaderboard", "per_km"}
+    assert saved["values_variant"] == "lb1" and saved["values"] == saved["values_by_variant"]["lb1"]
+    assert set(saved["values_by_variant"]) == {"lb1", "tcp_leaderboard", "per_km"}
     assert saved["criteria"]["version"] == saved["criteria_version"]
     assert saved["_checkpoint"]["progress"] == [4, 4] and summary["entry_status"] == "Finished"
     assert set(saved["per_seed"]) == {"0", "1"}
@@ -510,3 +517,126 @@ def test_record_worst_writes_a_gif_of_the_lowest_ds_run(tmp_path, suite):
         # the start frame and every second of the 8 steps before the crash (VIDEO_STRIDE = 2)
         assert gif.n_frames == video["frames"] == 5
         assert gif.size[0] > gif.size[1]  # camera beside the top-down view
+
+
+# ------------------------------------------------------------------------------------------------------------
+# LB's crash rule, torn records, malformed run folders, the lb1 criteria's 20 Hz ticks
+# ------------------------------------------------------------------------------------------------------------
+
+
+def const_spec(tmp_path: Path) -> Path:
+    return write_spec(tmp_path, "const", f"{SCRIPTED}:ConstantThrottle", "[kwargs]\nthrottle = 0.6\n")
+
+
+def test_a_simulation_crash_makes_the_entry_crashed_and_resume_runs_that_route_again(
+    tmp_path, suite, monkeypatch
+):
+    from dtcp_bench.world.env import RouteDriveEnv
+
+    real_step = RouteDriveEnv.step
+    crashes = {"left": 1}
+
+    def flaky_step(self: Any, action: Any) -> Any:
+        if self.episode_seed == episode_seed(1, 0) and self.steps >= 3 and crashes["left"]:
+            crashes["left"] -= 1
+            raise RuntimeError("the world broke")
+        return real_step(self, action)
+
+    monkeypatch.setattr(RouteDriveEnv, "step", flaky_step)
+    out = tmp_path / "out"
+    spec = const_spec(tmp_path)
+    summary = evaluate(spec, suite, [0], out, env_config=FAST_ENV, progress=False)
+    assert summary["entry_status"] == "Crashed" and summary["eligible"] is False
+    assert [c["route_id"] for c in summary["crashed"]] == ["junction"]
+    assert summary["crashed"][0]["failure"]["message"] == "the world broke"
+    assert summary["_checkpoint"]["progress"] == [1, 2]  # the crashed run is not a result
+    ds_straight = records_by_key(summary)[("straight", 0)]["scores"]["score_composed"]
+    assert summary["_checkpoint"]["global_record"]["scores"]["score_composed"] == pytest.approx(ds_straight / 2)
+    n_lines = len((out / RECORDS_FILE).read_text().splitlines())
+    again = evaluate(spec, suite, [0], out, env_config=FAST_ENV, progress=False, resume=True)
+    new_lines = [json.loads(x) for x in (out / RECORDS_FILE).read_text().splitlines()[n_lines:]]
+    assert [(x["route_id"], x["status"]) for x in new_lines][0] == ("junction", STATUS_STARTED)
+    assert len(new_lines) == 2  # only the crashed route ran again
+    assert again["entry_status"] != "Crashed" and again["crashed"] == []
+    assert again["_checkpoint"]["progress"] == [2, 2]
+
+
+def test_a_torn_records_file_survives_a_resume_and_still_reports(tmp_path, suite, caplog):
+    from dtcp_bench.report.load import load_runs
+    from dtcp_bench.scoring.records_file import TORN_SUFFIX
+
+    out = tmp_path / "out"
+    spec = const_spec(tmp_path)
+    evaluate(spec, suite, [0], out, env_config=FAST_ENV, progress=False)
+    records = out / RECORDS_FILE
+    text = records.read_text()
+    finished = [json.loads(x) for x in text.splitlines()][:3]  # straight: Started + final; junction: Started
+    torn = text.splitlines()[-1][:200]
+    records.write_text("\n".join(text.splitlines()[:-1]) + "\n" + torn)  # killed while writing the last record
+    summary = evaluate(spec, suite, [0], out, env_config=FAST_ENV, progress=False, resume=True)
+    assert summary["_checkpoint"]["progress"] == [2, 2] and summary["entry_status"] == "Finished"
+    lines = [json.loads(x) for x in records.read_text().splitlines()]  # every line whole again
+    assert lines[:3] == finished  # nothing already finished was lost or changed
+    assert (out / (RECORDS_FILE + TORN_SUFFIX)).read_text() == torn + "\n"
+    results = load_runs([out])
+    assert len(results.frame) == 2 and results.runs[0].complete
+
+
+def test_resume_refuses_a_garbage_manifest_or_a_last_line_that_is_not_a_record(tmp_path, suite):
+    from dtcp_bench.errors import ResultsError
+
+    out = tmp_path / "out"
+    spec = const_spec(tmp_path)
+    evaluate(spec, suite, [0], out, env_config=FAST_ENV, progress=False, max_routes=1)
+    manifest = (out / "manifest.json").read_text()
+    for garbage, got in (("{not json", "Expecting property name"), ("[1, 2]", "list"), (b"\xff\xfe", "utf-8")):
+        if isinstance(garbage, bytes):
+            (out / "manifest.json").write_bytes(garbage)
+        else:
+            (out / "manifest.json").write_text(garbage)
+        with pytest.raises(ResultsError, match=rf"manifest\.json: key 'manifest\.json': expected .*{got}"):
+            evaluate(spec, suite, [0], out, env_config=FAST_ENV, progress=False, resume=True)
+    (out / "manifest.json").write_text(manifest)
+    with (out / RECORDS_FILE).open("a") as handle:
+        handle.write("[1, 2, 3]\n")
+    with pytest.raises(ResultsError, match=r"records\.jsonl: key 'line 3': expected a record.*got 'list"):
+        evaluate(spec, suite, [0], out, env_config=FAST_ENV, progress=False, resume=True)
+
+
+class TimeProbe:
+    """Privileged; appends the world time of every act() to a file, so a test can check the agent's rate."""
+
+    def __init__(self, log: str) -> None:
+        self.log = Path(log)
+
+    def reset(self, seed: int | None = None) -> None:
+        pass
+
+    def act(self, obs: dict[str, Any]) -> np.ndarray:
+        with self.log.open("a") as handle:
+            handle.write(f"{obs['privileged']['time']:.3f}\n")
+        return np.array([0.6, 0.0, 0.0])
+
+
+def test_lb1_criteria_tick_the_world_at_20_hz_and_the_agent_still_acts_at_10_hz(tmp_path, suite):
+    from dtcp_bench.scoring import LB1_CRITERIA
+
+    log = tmp_path / "times.txt"
+    spec = write_spec(
+        tmp_path, "probe", f"{THIS_FILE}:TimeProbe", f'privileged = true\n[kwargs]\nlog = "{log}"\n'
+    )
+    out = tmp_path / "out"
+    summary = evaluate(
+        spec, suite, [0], out, env_config=FAST_ENV, progress=False, max_routes=1, criteria=LB1_CRITERIA
+    )
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["env_config"]["policy_frequency"] == 20
+    assert manifest["env_config"]["simulation_frequency"] == 20
+    assert manifest["agent_period"] == 2 and manifest["criteria_version"] == LB1_CRITERIA.version
+    assert summary["criteria"]["thresholds"]["blocked_time"]["value"] == 180.0
+    times = [float(x) for x in log.read_text().split()]
+    assert times[:3] == [0.0, 0.1, 0.2]  # every second 20 Hz tick
+    assert all(b - a == pytest.approx(0.1) for a, b in zip(times, times[1:], strict=False))
+    (rec,) = summary["_checkpoint"]["records"]
+    assert rec["meta"]["total_steps"] in (2 * len(times) - 1, 2 * len(times))
+    assert rec["status"] == "Completed"
