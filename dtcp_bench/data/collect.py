@@ -1,6 +1,8 @@
 """Collect expert demonstrations: drive an agent over a route suite and record every frame into a dataset.
 
-Episode ``k`` (0-based) drives route ``k mod len(suite)`` with the env (and agent) seeded by
+Episode ``k`` (0-based) drives route ``order[k mod len(suite)]`` of the suite's routes in *stratified order*
+(:func:`stratified_order`: round-robin over the towns, each town's routes in file order, so any first ``k``
+episodes spread over every town instead of filling up the first town), with the env (and agent) seeded by
 :func:`collect_episode_seed` ``= seed * 1_000_003 + k``: every episode of a collection has its own seed, the
 same (seed, k) always replays the same episode, and two collection seeds never share an episode seed for
 ``k < 1_000_003``. Its id is ``<route id>.s<episode seed>`` (:func:`episode_id`), so a re-run of the same
@@ -33,7 +35,10 @@ from dtcp_bench.errors import ConfigError, DtcpBenchError
 log = logging.getLogger(__name__)
 
 COLLECT_SEED_STRIDE = 1_000_003  # episode indices per collection seed
-EPISODE_SEED_RULE = f"episode_seed = seed * {COLLECT_SEED_STRIDE} + k; route = suite[k mod len(suite)]"
+EPISODE_SEED_RULE = (
+    f"episode_seed = seed * {COLLECT_SEED_STRIDE} + k; route = stratified(suite)[k mod len(suite)] "
+    "(round-robin over towns, file order within a town)"
+)
 
 
 class CollectionError(DtcpBenchError):
@@ -200,12 +205,29 @@ def provenance(spec: Any, suite: Any, seed: int, semantic: bool) -> dict[str, An
     }
 
 
+def stratified_order(towns: list[str]) -> list[int]:
+    """Indices of a suite's routes (given their towns, in file order) in round-robin order over the towns:
+    the first route of each town (towns in order of first appearance), then the second of each, ...
+
+    >>> stratified_order(["a", "a", "a", "b", "c", "c"])
+    [0, 3, 4, 1, 5, 2]
+    """
+    by_town: dict[str, list[int]] = {}
+    for index, town in enumerate(towns):
+        by_town.setdefault(town, []).append(index)
+    order: list[int] = []
+    for rank in range(max((len(v) for v in by_town.values()), default=0)):
+        order += [indices[rank] for indices in by_town.values() if rank < len(indices)]
+    return order
+
+
 def plan(suite: Any, episodes: int, seed: int) -> list[EpisodeTask]:
     """The episodes of a collection, in order (see the module docstring)."""
     routes = list(suite.routes)
+    order = stratified_order([str(route.request.town) for route in routes])
     tasks = []
     for k in range(episodes):
-        index = k % len(routes)
+        index = order[k % len(routes)]
         route_id, request = routes[index]
         tasks.append(EpisodeTask(k, index, str(route_id), request, collect_episode_seed(seed, k)))
     return tasks

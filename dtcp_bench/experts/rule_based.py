@@ -217,13 +217,13 @@ class RuleBasedExpert:
             v_target = min(v_target, cfg.creep_speed)
 
         a_cap = math.inf  # an upper bound on acceleration from stopping constraints
-        reason = stop_reason
+        reason, reason_distance = stop_reason, None
         for d, v_there, why, _ in constraints:
             v_allow = math.sqrt(max(v_there, 0.0) ** 2 + 2 * cfg.stop_decel * max(d, 0.0))
             if d <= 0.0 and v_there <= 0.0:
                 v_allow = 0.0
             if v_allow < v_target:
-                v_target, reason = v_allow, why
+                v_target, reason, reason_distance = v_allow, why, d
             if speed > v_there:
                 need = (speed**2 - v_there**2) / (2 * max(d, 0.05))
                 if need > cfg.stop_decel:
@@ -250,6 +250,9 @@ class RuleBasedExpert:
             "lat": lat_e,
             "v_target": v_target,
             "reason": reason,
+            # [m] along the route, front bumper to where the binding stop constraint wants it stopped (gaps
+            # included); None when a speed limit or curve binds
+            "reason_distance": reason_distance,
             "creeping": creeping,
             "offset_now": float(np.interp(s_e, geo.s, offsets)),
         }
