@@ -2,13 +2,19 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
+import math
 import os
+import re
+import types
+import typing
 from pathlib import Path
+from typing import Any, NoReturn
 
 import typer
 
-from dtcp_bench.errors import DtcpBenchError
+from dtcp_bench.errors import ConfigError, DtcpBenchError, check_out_dir
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
@@ -19,6 +25,172 @@ app = typer.Typer(
     add_completion=False,
 )
 log = logging.getLogger("dtcp_bench")
+
+
+def _fail(exc: DtcpBenchError) -> NoReturn:
+    """Every refused input ends here: one line on stderr, exit status 2, no traceback."""
+    typer.echo(f"error: {exc}", err=True)
+    raise typer.Exit(2) from None
+
+
+def _at_least(value: int | float | None, minimum: float, option: str, what: str = "an integer") -> None:
+    if value is not None and not value >= minimum:
+        raise ConfigError(None, option, f"{what} >= {minimum:g}", value)
+
+
+RENDER_SIZES = (16, 4096)  # [px] camera image sizes `render` accepts
+DEVICE_PATTERN = re.compile(r"^(auto|cpu|mps|cuda(:\d+)?)$")
+
+
+def check_device(name: str, option: str = "--device") -> None:
+    """Refuse a torch device name that is malformed or not on this machine, before any work starts."""
+    if not DEVICE_PATTERN.match(name):
+        raise ConfigError(None, option, "auto, cpu, cuda, cuda:N or mps", name)
+    if name.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise ConfigError(
+                None, option, "a device this machine has (CUDA is not available: use cpu or auto)", name
+            )
+        index = int(name.partition(":")[2] or 0)
+        if index >= torch.cuda.device_count():
+            raise ConfigError(
+                None, option, f"cuda:0 .. cuda:{torch.cuda.device_count() - 1} (the GPUs here)", name
+            )
+    if name == "mps":
+        import torch
+
+        if not torch.backends.mps.is_available():
+            raise ConfigError(None, option, "a device this machine has (MPS is not available)", name)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Study profiles: every field checked before any step runs
+# ------------------------------------------------------------------------------------------------------------
+
+
+def _describe_type(tp: Any) -> str:
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_describe_type(a) for a in typing.get_args(tp))
+    if origin is typing.Literal:
+        return "one of " + ", ".join(repr(a) for a in typing.get_args(tp))
+    if origin is tuple:
+        return f"a list of {_describe_type(typing.get_args(tp)[0]).removeprefix('a ').removeprefix('an ')}s"
+    if origin is dict:
+        return "a JSON object"
+    return {bool: "true or false", int: "an integer", float: "a number", str: "text"}.get(
+        tp, "null" if tp is type(None) else str(tp)
+    )
+
+
+def _fits(value: Any, tp: Any) -> bool:
+    """Whether ``value`` (as parsed from JSON, tuples for lists) has the declared type ``tp``."""
+    origin = typing.get_origin(tp)
+    if tp is Any:
+        return True
+    if origin in (typing.Union, types.UnionType):
+        return any(_fits(value, a) for a in typing.get_args(tp))
+    if origin is typing.Literal:
+        return value in typing.get_args(tp)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        return isinstance(value, tuple) and all(_fits(v, args[0]) for v in value)
+    if origin is dict:
+        return isinstance(value, dict) and all(isinstance(k, str) for k in value)
+    if tp is type(None):
+        return value is None
+    if tp is bool:
+        return isinstance(value, bool)
+    if tp is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if tp is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if tp is str:
+        return isinstance(value, str)
+    return True
+
+
+_POSITIVE = (
+    "collect_episodes",
+    "epochs",
+    "batch_size",
+    "keep_top_k",
+    "interpret_max_steps",
+    "interpret_stride",
+    "workers",
+    "n_boot",
+)
+_MAX_ROUTES = ("qualify_max_routes", "select_max_routes", "eval_max_routes", "interpret_max_routes")
+_SEED_LISTS = ("train_seeds", "select_seeds", "eval_seeds")
+
+
+def check_profile(profile: Any) -> None:
+    """Refuse a study profile (after ``--set``) with a field of the wrong type or value, a suite that does
+    not load, an agent spec that does not read, or network settings TCP does not take: all before the first
+    step, so a typo costs seconds, not the minutes of work before the step that reads it."""
+    hints = typing.get_type_hints(type(profile))
+    for f in dataclasses.fields(profile):
+        value = getattr(profile, f.name)
+        if not _fits(value, hints[f.name]):
+            raise ConfigError(None, f"--set {f.name}", _describe_type(hints[f.name]), value)
+    for name in _POSITIVE:
+        _at_least(getattr(profile, name), 1, f"--set {name}")
+    for name in _MAX_ROUTES:
+        _at_least(getattr(profile, name), 1, f"--set {name}", "null or an integer")
+    _at_least(profile.collect_seed, 0, "--set collect_seed")
+    for name in _SEED_LISTS:
+        seeds = getattr(profile, name)
+        if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+            raise ConfigError(
+                None, f"--set {name}", "a non-empty list of distinct integers >= 0", list(seeds)
+            )
+    if not profile.lr > 0:
+        raise ConfigError(None, "--set lr", "a number > 0", profile.lr)
+    if not 0.0 <= profile.qualify_threshold <= 100.0:
+        raise ConfigError(
+            None, "--set qualify_threshold", "a driving score in [0, 100]", profile.qualify_threshold
+        )
+    for lam in profile.diversity_weights:
+        if not lam >= 0:
+            raise ConfigError(
+                None, "--set diversity_weights", "numbers >= 0", list(profile.diversity_weights)
+            )
+    from dtcp_bench.evaluate.agent_spec import load_agent_spec
+    from dtcp_bench.world.suite import load_suite
+
+    for key in ("qualify_suite", "collect_suite", "select_suite", "eval_suite"):
+        try:
+            load_suite(getattr(profile, key))
+        except DtcpBenchError as exc:
+            raise ConfigError(None, f"--set {key}", "a route suite that loads", f"{exc}") from None
+    for key, spec in [("expert", profile.expert)] + [("expert_rows", s) for s in profile.expert_rows]:
+        try:
+            load_agent_spec(spec)
+        except DtcpBenchError as exc:
+            raise ConfigError(None, f"--set {key}", "an agent spec that loads", f"{exc}") from None
+    from dtcp_bench.models.config import TCPConfig
+
+    known = {f.name for f in dataclasses.fields(TCPConfig)}
+    for key in profile.network:
+        if key not in known:
+            from dtcp_bench.errors import did_you_mean
+
+            raise ConfigError(
+                None,
+                f"--set network.{key}",
+                f"a TCPConfig field ({sorted(known)})",
+                key,
+                did_you_mean(key, known),
+            )
+    network = dict(profile.network)
+    if isinstance(network.get("image_size"), list):
+        network["image_size"] = tuple(network["image_size"])
+    try:
+        TCPConfig(**network)
+    except (DtcpBenchError, TypeError, ValueError) as exc:
+        raise ConfigError(None, "--set network", "settings TCPConfig accepts", f"{exc}") from None
 
 
 @app.callback()
@@ -39,10 +211,15 @@ def render(
     from dtcp_bench.world.render import render_town_views
 
     try:
+        check_out_dir(out)
+        _at_least(seed, 0, "--seed")
+        _at_least(steps, 0, "--steps")
+        low, high = RENDER_SIZES
+        if not low <= size <= high:
+            raise ConfigError(None, "--size", f"an image size in [{low}, {high}] px", size)
         paths = render_town_views(town, seed, weather, out, steps=steps, size=size)
     except DtcpBenchError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
+        _fail(exc)
     for p in paths:
         typer.echo(str(p))
 
@@ -77,14 +254,22 @@ def evaluate_cmd(
     tag: list[str] = typer.Option(
         [], help="KEY=VALUE label stored in the manifest (repeatable), e.g. method=dtcp, train_seed=0."
     ),
+    criteria: str = typer.Option(
+        "dtcp",
+        help="Criteria table: dtcp (this world's: deviation 8/4 m, blocked 60 s, 10 Hz) or lb1 (LB 1.0's "
+        "own: 30/15 m, 180 s, 20 Hz).",
+    ),
 ) -> None:
     """Evaluate an agent on every route x seed of a suite, scored as CARLA Leaderboard 1.0."""
     from dtcp_bench.evaluate import evaluate, parse_seeds
     from dtcp_bench.evaluate.tables import render_tables
+    from dtcp_bench.scoring import get_criteria
 
     try:
         from dtcp_bench.study import parse_overrides
 
+        check_out_dir(out)
+        table = get_criteria(criteria)
         tags = parse_overrides(tag, option="--tag")  # KEY=VALUE, JSON values (numbers stay numbers)
         summary = evaluate(
             agent,
@@ -98,10 +283,10 @@ def evaluate_cmd(
             max_routes=max_routes,
             progress=progress,
             tags=tags,
+            criteria=table,
         )
     except DtcpBenchError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
+        _fail(exc)
     typer.echo(render_tables(summary))
     typer.echo(f"results: {out / 'summary.json'}")
 
@@ -123,12 +308,12 @@ def collect_cmd(
     from dtcp_bench.data.collect import collect
 
     try:
+        check_out_dir(out)
         summary = collect(
             agent, suite, episodes, seed, out, workers=workers, semantic=semantic, progress=progress
         )
     except DtcpBenchError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
+        _fail(exc)
     ds = summary["mean_driving_score"]
     typer.echo(
         f"{summary['written']} episodes written, {summary['skipped']} already finished; "
@@ -151,10 +336,10 @@ def data_export_minari_cmd(
     from dtcp_bench.data.minari_io import export_minari
 
     try:
+        check_out_dir(out)
         path = export_minari(root, dataset_id, out)
     except DtcpBenchError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
+        _fail(exc)
     typer.echo(f"minari dataset: {path}")
 
 
@@ -167,10 +352,10 @@ def data_import_minari_cmd(
     from dtcp_bench.data.minari_io import import_minari
 
     try:
+        check_out_dir(out)
         path = import_minari(source, out)
     except DtcpBenchError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
+        _fail(exc)
     typer.echo(f"dataset: {path}")
 
 
@@ -182,7 +367,10 @@ def data_verify_cmd(
     """Check a dataset on disk; exit 1 listing the problems found."""
     from dtcp_bench.data.verify import verify
 
-    problems = verify(root, checksums=checksums)
+    try:
+        problems = verify(root, checksums=checksums)
+    except DtcpBenchError as exc:
+        _fail(exc)
     for problem in problems:
         typer.echo(str(problem), err=True)
     if problems:
@@ -206,9 +394,15 @@ def train_cmd(
     ),
 ) -> None:
     """Train TCP or DTCP on a dataset; keeps the top-3 checkpoints by validation loss."""
+    from dtcp_bench.data.verify import check_for_training
     from dtcp_bench.train import TrainConfig, train
 
     try:
+        check_out_dir(out)
+        check_device(device)
+        _at_least(seed, 0, "--seed")
+        _at_least(workers, 0, "--workers")
+        check_for_training(data)  # a damaged dataset is refused here, not minutes into an epoch
         config = TrainConfig(
             data=data,
             model=model,  # type: ignore[arg-type]  # checked by TrainConfig
@@ -222,8 +416,7 @@ def train_cmd(
         )
         best = train(config, out)
     except DtcpBenchError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
+        _fail(exc)
     typer.echo(f"best checkpoint: {best}")
 
 
@@ -252,10 +445,11 @@ def study_cmd(
         if workers is not None:
             overrides["workers"] = workers
         prof = get_profile(profile, overrides)
+        check_profile(prof)
+        check_out_dir(out or Path("runs/study") / prof.name)
         ledger = run_study(prof, out or Path("runs/study") / prof.name, progress=progress, echo=typer.echo)
     except DtcpBenchError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
+        _fail(exc)
     folder = out or Path("runs/study") / prof.name
     report = ledger["steps"].get("report", {}).get("outputs", {}).get("report")
     if report and Path(report).exists():
@@ -282,10 +476,10 @@ def report_cmd(
     from dtcp_bench.report.build import build_report
 
     try:
+        check_out_dir(out)
         path = build_report(results, out, n_boot=n_boot, seed=seed)
     except DtcpBenchError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
+        _fail(exc)
     typer.echo(path.read_text())
     typer.echo(f"report: {path}")
 
@@ -312,6 +506,7 @@ def interpret_cmd(
     from dtcp_bench.report.interpret import InterpretConfig
 
     try:
+        check_out_dir(out)
         interpret(
             [Path(p.strip()) for p in agents.split(",") if p.strip()],
             suite,
@@ -325,8 +520,7 @@ def interpret_cmd(
             progress=progress,
         )
     except DtcpBenchError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
+        _fail(exc)
     typer.echo((out / TABLES_MD).read_text())
     typer.echo(f"results: {out / 'interpret.json'}")
 

@@ -56,6 +56,58 @@ def sha256_file(path: Path) -> str:
     return digest.hexdigest()
 
 
+def dataset_error(file: str | Path, key: str, expected: str, got: object) -> DatasetError:
+    """A DatasetError in the harness's idiom: the file, the key, what was expected and what came."""
+    return DatasetError(f"{file}: key '{key}': expected {expected}, got {got!r}.")
+
+
+def read_json_file(path: Path, expected: str = "a JSON object") -> dict[str, Any]:
+    """A dataset JSON file that must hold an object: a DatasetError naming it when it is unreadable."""
+    try:
+        data = json.loads(path.read_bytes().decode("utf-8"))
+    except FileNotFoundError:
+        raise dataset_error(path, "<file>", expected, "no such file") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise dataset_error(path, "<file>", f"{expected} (valid UTF-8 JSON)", f"{exc}") from None
+    if not isinstance(data, dict):
+        raise dataset_error(path, "<file>", expected, f"a JSON {type(data).__name__}")
+    return data
+
+
+def _is_count(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
+def check_episode_record(record: dict[str, Any], path: Path) -> dict[str, Any]:
+    """``record`` (an ``episode.json``) when its keys have the schema's types, else a DatasetError naming the
+    key. Readers index these keys directly, so a damaged file is refused here rather than deep inside."""
+    if record.get("schema_version") != SCHEMA_VERSION:
+        raise dataset_error(path, "schema_version", str(SCHEMA_VERSION), record.get("schema_version"))
+    if not isinstance(record.get("episode_id"), str) or not record["episode_id"]:
+        raise dataset_error(path, "episode_id", "the episode's id (text)", record.get("episode_id"))
+    if not _is_count(record.get("num_frames")):
+        raise dataset_error(path, "num_frames", "an integer >= 0", record.get("num_frames"))
+    files = record.get("fields")
+    if not isinstance(files, dict):
+        raise dataset_error(path, "fields", "a table of field name -> file info", files)
+    for name, info in files.items():
+        if not isinstance(info, dict):
+            raise dataset_error(path, f"fields.{name}", "a table with dtype, shape, bytes, sha256", info)
+        shape = info.get("shape")
+        if not isinstance(shape, list) or not all(_is_count(d) for d in shape) or not shape:
+            raise dataset_error(path, f"fields.{name}.shape", "a list of integers >= 0", shape)
+        if not _is_count(info.get("bytes")):
+            raise dataset_error(path, f"fields.{name}.bytes", "an integer >= 0", info.get("bytes"))
+        if not isinstance(info.get("sha256"), str):
+            raise dataset_error(path, f"fields.{name}.sha256", "a sha256 hex digest", info.get("sha256"))
+    image = files.get("image")
+    if image is not None and len(image["shape"]) != 4:
+        raise dataset_error(path, "fields.image.shape", "[frames, height, width, 3]", image["shape"])
+    if not isinstance(record.get("metadata"), dict):
+        raise dataset_error(path, "metadata", "a table of episode metadata", record.get("metadata"))
+    return record
+
+
 def _write_json_atomic(path: Path, data: Any) -> None:
     tmp = path.with_name(f"{TEMP_PREFIX}{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}")
     with open(tmp, "w") as f:
@@ -224,20 +276,25 @@ class Episode:
                 f"(its agent {self.record['metadata'].get('agent', '')!r} does not expose it); "
                 f"it has {sorted(self.record['fields'])}"
             )
-        return np.load(self.path / f"{name}.npy", mmap_mode="r" if mmap else None)
+        file = self.path / f"{name}.npy"
+        try:
+            return np.load(file, mmap_mode="r" if mmap else None)
+        except FileNotFoundError:
+            raise dataset_error(
+                file, f"fields.{name}", "the field's .npy file (listed in episode.json)", "no such file"
+            ) from None
+        except (ValueError, OSError, EOFError) as exc:  # a truncated file or a damaged header
+            raise dataset_error(file, f"fields.{name}", "a whole .npy file", f"unreadable ({exc})") from None
 
 
 def load_episode(path: str | Path) -> Episode:
     path = Path(path)
-    try:
-        record = json.loads((path / EPISODE_FILE).read_text())
-    except FileNotFoundError:
-        raise DatasetError(f"{path / EPISODE_FILE}: missing; not a finished episode") from None
-    if record.get("schema_version") != SCHEMA_VERSION:
-        raise DatasetError(
-            f"{path / EPISODE_FILE}: key 'schema_version': expected {SCHEMA_VERSION}, "
-            f"got {record.get('schema_version')!r}"
-        )
+    record_path = path / EPISODE_FILE
+    if not record_path.is_file():
+        raise DatasetError(f"{record_path}: missing; not a finished episode")
+    record = check_episode_record(
+        read_json_file(record_path, "an episode record (a JSON object)"), record_path
+    )
     return Episode(path, record)
 
 
@@ -326,10 +383,11 @@ class DatasetRoot:
     def read_manifest(self) -> dict[str, Any] | None:
         if not self.manifest_path.is_file():
             return None
-        try:
-            data: dict[str, Any] = json.loads(self.manifest_path.read_text())
-        except json.JSONDecodeError as e:
-            raise DatasetError(f"{self.manifest_path}: not valid JSON ({e})") from None
+        data = read_json_file(self.manifest_path, "a dataset manifest (a JSON object)")
+        if not isinstance(data.get("provenance", {}), dict):
+            raise dataset_error(self.manifest_path, "provenance", "a table", data.get("provenance"))
+        if not isinstance(data.get("resumed_with", []), list):
+            raise dataset_error(self.manifest_path, "resumed_with", "a list", data.get("resumed_with"))
         return data
 
     def update_manifest(self) -> dict[str, Any]:

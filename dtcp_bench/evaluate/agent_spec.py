@@ -21,6 +21,7 @@ from __future__ import annotations
 import hashlib
 import importlib
 import importlib.util
+import inspect
 import sys
 import tomllib
 from dataclasses import dataclass, field
@@ -218,22 +219,76 @@ def resolve_entry_point(spec: AgentSpec) -> type:
     return cls  # type: ignore[no-any-return]
 
 
+def _check_arguments(spec: AgentSpec, cls: type, kwargs: dict[str, Any]) -> None:
+    """Refuse kwargs the class does not take, or a required argument the spec does not give, by key."""
+    try:
+        signature = inspect.signature(cls)
+    except (TypeError, ValueError):  # a builtin or extension class without a signature: let it decide
+        return
+    params = signature.parameters
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+        accepted = None
+    else:
+        accepted = [n for n, p in params.items() if p.kind is not inspect.Parameter.VAR_POSITIONAL]
+    if accepted is not None:
+        for name in kwargs:
+            if name not in accepted:
+                key = "checkpoint" if name == "checkpoint" else f"kwargs.{name}"
+                expected = f"an argument of {spec.entry_point}, one of {[n for n in accepted if n != 'self']}"
+                raise ConfigError(spec.path, key, expected, name, did_you_mean(name, accepted))
+    for name, param in params.items():
+        required = param.default is inspect.Parameter.empty and param.kind in (
+            inspect.Parameter.POSITIONAL_OR_KEYWORD,
+            inspect.Parameter.KEYWORD_ONLY,
+        )
+        if required and name not in kwargs:
+            key = "checkpoint" if name == "checkpoint" else f"kwargs.{name}"
+            raise ConfigError(spec.path, key, f"a value ({spec.entry_point} requires {name!r})", "<missing>")
+
+
+def _names_checkpoint(exc: BaseException, checkpoint: Path) -> bool:
+    """Whether an error raised while constructing the agent is about its checkpoint file."""
+    path = getattr(exc, "path", None) or getattr(exc, "filename", None) or getattr(exc, "file", None)
+    if path is not None:
+        try:
+            if Path(str(path)).resolve() == checkpoint:
+                return True
+        except (OSError, ValueError):
+            pass
+    return str(checkpoint) in str(exc)
+
+
 def instantiate(spec: AgentSpec) -> Agent:
-    """``Class(**kwargs)`` (plus ``checkpoint=<path>`` if the spec has one), checked against Agent."""
+    """``Class(**kwargs)`` (plus ``checkpoint=<path>`` if the spec has one), checked against Agent.
+
+    Errors name the spec and the key at fault: a kwarg the class does not take (``kwargs.NAME``), a
+    checkpoint the agent cannot load (``checkpoint``), a ConfigError of the agent's own (its key, in this
+    spec), a wrong value for a kwarg (``kwargs``); anything else is ``entry_point`` (the agent could not be
+    set up).
+    """
     cls = resolve_entry_point(spec)
     kwargs = dict(spec.kwargs)
     if spec.checkpoint is not None:
         kwargs["checkpoint"] = str(spec.checkpoint)
+    _check_arguments(spec, cls, kwargs)
     try:
         agent = cls(**kwargs)
-    except TypeError as exc:
-        raise ConfigError(
-            spec.path, "kwargs", f"arguments accepted by {spec.entry_point}", str(exc)
-        ) from None
+    except ConfigError as exc:  # the agent's own check of its arguments: keep its key, name this spec
+        if exc.file != "<in-memory>":  # about a file of its own: say which spec led there
+            hint = f"{exc.hint} (setting up the agent of {spec.path})".strip()
+            raise ConfigError(exc.file, exc.key, exc.expected, exc.got, hint) from None
+        raise ConfigError(spec.path, exc.key, exc.expected, exc.got, exc.hint) from None
     except Exception as exc:  # the agent could not be set up (LB: "Agent couldn't be set up")
-        raise ConfigError(
-            spec.path, "entry_point", "an agent that constructs", f"{type(exc).__name__}: {exc}"
-        ) from exc
+        detail = f"{type(exc).__name__}: {exc}"
+        if spec.checkpoint is not None and _names_checkpoint(exc, spec.checkpoint):
+            raise ConfigError(
+                spec.path, "checkpoint", f"a checkpoint {spec.entry_point} can load", detail
+            ) from None
+        if isinstance(exc, (TypeError, ValueError)) and spec.kwargs:
+            raise ConfigError(
+                spec.path, "kwargs", f"argument values {spec.entry_point} accepts", detail
+            ) from None
+        raise ConfigError(spec.path, "entry_point", "an agent that constructs", detail) from exc
     missing = [m for m in ("reset", "act") if not callable(getattr(agent, m, None))]
     if missing or not isinstance(agent, Agent):
         raise ConfigError(

@@ -143,7 +143,11 @@ def load_suite(name_or_path: str | Path, directory: Path = SUITES_DIR) -> RouteS
     """Load and validate a suite by name (``routes/NAME.toml``) or path. Raises RouteError naming the key."""
     path = suite_path(name_or_path, directory)
     try:
-        raw = tomllib.loads(path.read_text())
+        raw = tomllib.loads(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise RouteError(path, "<file>", "a UTF-8 text file (TOML)", f"undecodable bytes ({exc})") from None
+    except OSError as exc:
+        raise RouteError(path, "<file>", "a readable TOML file", f"{type(exc).__name__}: {exc}") from None
     except tomllib.TOMLDecodeError as exc:
         raise RouteError(path, "<file>", "valid TOML", str(exc)) from None
     return parse_suite_dict(raw, path)
@@ -327,7 +331,8 @@ def _flatten_scenarios(value: object, file: str | None, prefix: str) -> list[dic
             err = exc.errors()[0]
             loc = ".".join(str(x) for x in err["loc"])
             sub = loc if loc in ("kind", "at") else f"params.{loc}"
-            raise RouteError(file, f"{key}.{sub}", err["msg"], err.get("input")) from None
+            got = "<missing>" if err["type"] == "missing" else err.get("input")
+            raise RouteError(file, f"{key}.{sub}", err["msg"], got) from None
         out.append(flat)
     return out
 

@@ -458,7 +458,11 @@ def load_town(name_or_path: str | Path, directory: Path = TOWNS_DIR) -> Town:
 
 def parse_town(path: Path) -> TownSpec:
     try:
-        raw = tomllib.loads(Path(path).read_text())
+        raw = tomllib.loads(Path(path).read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise TownError(path, "<file>", "a UTF-8 text file (TOML)", f"undecodable bytes ({exc})") from None
+    except OSError as exc:
+        raise TownError(path, "<file>", "a readable TOML file", f"{type(exc).__name__}: {exc}") from None
     except tomllib.TOMLDecodeError as exc:
         raise TownError(path, "<file>", "valid TOML", str(exc)) from None
     return parse_town_dict(raw, path)
@@ -473,7 +477,10 @@ def parse_town_dict(raw: dict, path: Path | str | None = None) -> TownSpec:
         expected = err["msg"]
         got = err.get("input")
         hint = ""
-        if err["type"] == "extra_forbidden":
+        if err["type"] == "missing":  # pydantic's input is then the enclosing table, not the key's value
+            expected = f"a value for the required key {str(err['loc'][-1])!r}"
+            got = "<missing>"
+        elif err["type"] == "extra_forbidden":
             expected = "a known key"
             parent_fields = _fields_at(err["loc"])
             hint = did_you_mean(str(err["loc"][-1]), parent_fields)
@@ -560,9 +567,16 @@ def validate_town(spec: TownSpec, path: Path | str | None = None) -> None:
                 )
         if road.from_ == road.to:
             raise TownError(path, f"roads.{k}.to", "a junction other than 'from'", road.to)
-        arm = _arm_of(by_id[road.from_], by_id[road.to])
+        a, b = by_id[road.from_], by_id[road.to]
+        if abs(a.x - b.x) < 1e-6 and abs(a.y - b.y) < 1e-6:
+            raise TownError(
+                path,
+                f"roads.{k}",
+                "a road of non-zero length (its two junctions at different places)",
+                f"{a.id!r} and {b.id!r} both at ({a.x}, {a.y})",
+            )
+        arm = _arm_of(a, b)
         if arm is None:
-            a, b = by_id[road.from_], by_id[road.to]
             raise TownError(
                 path,
                 f"roads.{k}",

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import itertools
 import json
 import math
 import re
@@ -202,7 +203,7 @@ def test_bad_kwargs_are_a_config_error(tmp_path):
     spec = write_spec(tmp_path, "a", f"{SCRIPTED}:ConstantThrottle", "[kwargs]\nthrotle = 0.3\n")
     with pytest.raises(ConfigError, match="throtle") as info:
         load_agent(spec)
-    assert info.value.key == "kwargs"
+    assert info.value.key == "kwargs.throtle"
 
 
 def test_user_agent_file_outside_the_package_loads_with_kwargs_and_checkpoint(tmp_path):
@@ -551,11 +552,13 @@ def test_a_simulation_crash_makes_the_entry_crashed_and_resume_runs_that_route_a
     assert summary["crashed"][0]["failure"]["message"] == "the world broke"
     assert summary["_checkpoint"]["progress"] == [1, 2]  # the crashed run is not a result
     ds_straight = records_by_key(summary)[("straight", 0)]["scores"]["score_composed"]
-    assert summary["_checkpoint"]["global_record"]["scores"]["score_composed"] == pytest.approx(ds_straight / 2)
+    assert summary["_checkpoint"]["global_record"]["scores"]["score_composed"] == pytest.approx(
+        ds_straight / 2
+    )
     n_lines = len((out / RECORDS_FILE).read_text().splitlines())
     again = evaluate(spec, suite, [0], out, env_config=FAST_ENV, progress=False, resume=True)
     new_lines = [json.loads(x) for x in (out / RECORDS_FILE).read_text().splitlines()[n_lines:]]
-    assert [(x["route_id"], x["status"]) for x in new_lines][0] == ("junction", STATUS_STARTED)
+    assert (new_lines[0]["route_id"], new_lines[0]["status"]) == ("junction", STATUS_STARTED)
     assert len(new_lines) == 2  # only the crashed route ran again
     assert again["entry_status"] != "Crashed" and again["crashed"] == []
     assert again["_checkpoint"]["progress"] == [2, 2]
@@ -572,7 +575,9 @@ def test_a_torn_records_file_survives_a_resume_and_still_reports(tmp_path, suite
     text = records.read_text()
     finished = [json.loads(x) for x in text.splitlines()][:3]  # straight: Started + final; junction: Started
     torn = text.splitlines()[-1][:200]
-    records.write_text("\n".join(text.splitlines()[:-1]) + "\n" + torn)  # killed while writing the last record
+    records.write_text(
+        "\n".join(text.splitlines()[:-1]) + "\n" + torn
+    )  # killed while writing the last record
     summary = evaluate(spec, suite, [0], out, env_config=FAST_ENV, progress=False, resume=True)
     assert summary["_checkpoint"]["progress"] == [2, 2] and summary["entry_status"] == "Finished"
     lines = [json.loads(x) for x in records.read_text().splitlines()]  # every line whole again
@@ -589,7 +594,11 @@ def test_resume_refuses_a_garbage_manifest_or_a_last_line_that_is_not_a_record(t
     spec = const_spec(tmp_path)
     evaluate(spec, suite, [0], out, env_config=FAST_ENV, progress=False, max_routes=1)
     manifest = (out / "manifest.json").read_text()
-    for garbage, got in (("{not json", "Expecting property name"), ("[1, 2]", "list"), (b"\xff\xfe", "utf-8")):
+    for garbage, got in (
+        ("{not json", "Expecting property name"),
+        ("[1, 2]", "list"),
+        (b"\xff\xfe", "utf-8"),
+    ):
         if isinstance(garbage, bytes):
             (out / "manifest.json").write_bytes(garbage)
         else:
@@ -636,7 +645,7 @@ def test_lb1_criteria_tick_the_world_at_20_hz_and_the_agent_still_acts_at_10_hz(
     assert summary["criteria"]["thresholds"]["blocked_time"]["value"] == 180.0
     times = [float(x) for x in log.read_text().split()]
     assert times[:3] == [0.0, 0.1, 0.2]  # every second 20 Hz tick
-    assert all(b - a == pytest.approx(0.1) for a, b in zip(times, times[1:], strict=False))
+    assert all(b - a == pytest.approx(0.1) for a, b in itertools.pairwise(times))
     (rec,) = summary["_checkpoint"]["records"]
     assert rec["meta"]["total_steps"] in (2 * len(times) - 1, 2 * len(times))
     assert rec["status"] == "Completed"

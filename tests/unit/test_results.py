@@ -1,5 +1,5 @@
-"""Results files without simulating: the leaderboard summary's status rules, LB's means over the planned total,
-the three per-km tables, and the records file's torn lines."""
+"""Results files without simulating: the leaderboard summary's status rules, LB's means over the planned
+total, the three per-km tables, and the records file's torn lines."""
 
 from __future__ import annotations
 
@@ -146,9 +146,13 @@ def test_a_torn_last_line_is_skipped_and_others_are_refused_by_line(tmp_path: Pa
     torn = whole + _lines(record("r2"))[:30]
     lines = parse_records(torn, "records.jsonl")
     assert [rec["route_id"] for _, rec in lines.records] == ["r0", "r1"] and lines.torn == 3
-    with pytest.raises(ResultsError, match=r"records\.jsonl: key 'line 2': expected one JSON object per line"):
+    with pytest.raises(
+        ResultsError, match=r"records\.jsonl: key 'line 2': expected one JSON object per line"
+    ):
         parse_records(_lines(a) + b"garbage\n" + _lines(b), "records.jsonl")
-    with pytest.raises(ResultsError, match=r"key 'line 2': expected a record: a JSON object.*got 'list \[1, 2\]'"):
+    with pytest.raises(
+        ResultsError, match=r"key 'line 2': expected a record: a JSON object.*got 'list \[1, 2\]'"
+    ):
         parse_records(_lines(a) + b"[1, 2]\n", "records.jsonl")
     bad_seed = {**b, "seed": "one"}
     with pytest.raises(ResultsError, match=r"key 'line 2: seed': expected an evaluation seed.*got 'one'"):
