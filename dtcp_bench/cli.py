@@ -77,7 +77,9 @@ def _describe_type(tp: Any) -> str:
     if origin is typing.Literal:
         return "one of " + ", ".join(repr(a) for a in typing.get_args(tp))
     if origin is tuple:
-        return f"a list of {_describe_type(typing.get_args(tp)[0]).removeprefix('a ').removeprefix('an ')}s"
+        plural = {int: "integers", float: "numbers", str: "strings", bool: "true/false values"}
+        item = typing.get_args(tp)[0]
+        return f"a list of {plural.get(item, _describe_type(item))}"
     if origin is dict:
         return "a JSON object"
     return {bool: "true or false", int: "an integer", float: "a number", str: "text"}.get(
@@ -124,6 +126,18 @@ _POSITIVE = (
 )
 _MAX_ROUTES = ("qualify_max_routes", "select_max_routes", "eval_max_routes", "interpret_max_routes")
 _SEED_LISTS = ("train_seeds", "select_seeds", "eval_seeds")
+
+
+def check_overrides(profile_type: type, overrides: dict[str, Any]) -> None:
+    """Refuse a ``--set`` value of the wrong type before the profile is built from it (JSON lists stand for
+    tuples); unknown keys are left to ``get_profile``, which suggests the nearest field."""
+    hints = typing.get_type_hints(profile_type)
+    for key, value in overrides.items():
+        if key not in hints:
+            continue
+        as_field = tuple(value) if isinstance(value, list) else value
+        if not _fits(as_field, hints[key]):
+            raise ConfigError(None, f"--set {key}", _describe_type(hints[key]), value)
 
 
 def check_profile(profile: Any) -> None:
@@ -437,13 +451,14 @@ def study_cmd(
     """Expert -> dataset -> TCP and DTCP x training seeds -> selection -> held-out evaluation -> report."""
     import time
 
-    from dtcp_bench.study import get_profile, parse_overrides, run_study
+    from dtcp_bench.study import StudyProfile, get_profile, parse_overrides, run_study
 
     start = time.perf_counter()
     try:
         overrides = parse_overrides(set_)
         if workers is not None:
             overrides["workers"] = workers
+        check_overrides(StudyProfile, overrides)
         prof = get_profile(profile, overrides)
         check_profile(prof)
         check_out_dir(out or Path("runs/study") / prof.name)

@@ -318,6 +318,11 @@ def test_out_under_a_file_is_refused_by_every_stage(tmp_path: Path, dataset: Pat
         (["study", "--profile", "smoke", "--set", 'epochs="many"'], ["--set epochs", "an integer", "'many'"]),
         (["study", "--profile", "smoke", "--set", "epochs=many"], ["--set epochs", "'many'"]),
         (["study", "--profile", "smoke", "--set", "lr=-1"], ["--set lr", "> 0"]),
+        (["study", "--profile", "smoke", "--set", "methods=5"], ["--set methods", "a list of strings"]),
+        (
+            ["study", "--profile", "smoke", "--set", "train_seeds=3"],
+            ["--set train_seeds", "a list of integers"],
+        ),
         (["study", "--profile", "smoke", "--set", "eval_seeds=[0,0]"], ["--set eval_seeds", "distinct"]),
         (["study", "--profile", "smoke", "--set", "train_seeds=[0,1.5]"], ["--set train_seeds", "integers"]),
         (["study", "--profile", "smoke", "--set", "eval_suite=lavv"], ["--set eval_suite", "lavv"]),
