@@ -17,6 +17,7 @@ must match for a re-run to write into the same root.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import subprocess
@@ -78,6 +79,55 @@ def git_sha() -> str | None:
 
 
 @dataclass(frozen=True)
+class PerturbConfig:
+    """Recovery data (DART, Laskey et al. 2017, in the form driving datasets use: LBC, TransFuser): at random
+    moments the steer actually executed is the expert's plus a constant offset for a short while; the expert
+    keeps driving from the states this leads to, and every frame is labelled with the expert's own clean
+    action. Frames recorded while an offset is on carry ``perturbed = 1``; the dataset drops them and every
+    frame whose 2 s of future waypoints run through one (those labels show the offset, not the expert), and
+    keeps the recovery that follows. Seeded from the episode seed."""
+
+    rate: float = 0.1  # [1/s] perturbations started per second of driving (at speed)
+    min_duration: float = 0.5  # [s]
+    max_duration: float = 1.5  # [s]
+    min_steer: float = 0.1  # [-] |steer offset| drawn uniformly in [min_steer, max_steer], random sign
+    max_steer: float = 0.3  # [-]
+    min_speed: float = 2.0  # [m/s] no perturbation starts below this speed
+
+    def __post_init__(self) -> None:
+        for name in ("rate", "min_duration", "max_duration", "min_steer", "max_steer", "min_speed"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not value >= 0:
+                raise ConfigError(None, f"perturb.{name}", "a non-negative number", value)
+        if self.max_duration < self.min_duration or self.max_steer < self.min_steer:
+            raise ConfigError(None, "perturb", "min_* <= max_*", dataclasses.asdict(self))
+
+
+class Perturber:
+    """The offset process of :class:`PerturbConfig` for one episode."""
+
+    def __init__(self, config: PerturbConfig, seed: int, dt: float) -> None:
+        self.config, self.dt = config, dt
+        self.rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xDA27]))
+        self.remaining = 0  # steps left of the current offset
+        self.offset = 0.0
+
+    def __call__(self, action: np.ndarray, speed: float) -> tuple[np.ndarray, bool]:
+        """(executed action, whether an offset is on) for the expert's ``action``."""
+        c = self.config
+        if self.remaining == 0 and speed >= c.min_speed and self.rng.random() < c.rate * self.dt:
+            duration = self.rng.uniform(c.min_duration, c.max_duration)
+            self.remaining = max(1, round(duration / self.dt))
+            self.offset = float(self.rng.uniform(c.min_steer, c.max_steer) * self.rng.choice([-1.0, 1.0]))
+        if self.remaining == 0:
+            return action, False
+        self.remaining -= 1
+        executed = np.array(action, dtype=np.float64)
+        executed[2] = float(np.clip(executed[2] + self.offset, -1.0, 1.0))
+        return executed, True
+
+
+@dataclass(frozen=True)
 class EpisodeTask:
     k: int
     route_index: int
@@ -93,13 +143,21 @@ class EpisodeTask:
 class Collector:
     """One agent, one env, one recorder: drives episodes one after the other (one per worker process)."""
 
-    def __init__(self, spec_path: str | Path, root: Path, seed: int, semantic: bool) -> None:
+    def __init__(
+        self,
+        spec_path: str | Path,
+        root: Path,
+        seed: int,
+        semantic: bool,
+        perturb: PerturbConfig | None = None,
+    ) -> None:
         from dtcp_bench.evaluate.agent_spec import load_agent
         from dtcp_bench.world.env import RouteDriveEnv
 
         self.spec, self.agent = load_agent(spec_path)
         self.root = root
         self.seed = seed
+        self.perturb = perturb
         self.dataset = DatasetRoot(root)  # provenance already written by the parent
         self.env = RecordingWrapper(
             RouteDriveEnv(), root, agent=self.agent, semantic=semantic, agent_name=self.spec.name
@@ -119,7 +177,9 @@ class Collector:
             obs, _ = env.reset(seed=task.episode_seed, options={"route": task.request})
             scorer = RouteScorer(unwrapped)
             self.agent.reset(seed=task.episode_seed)
-            max_steps = scorer.max_steps(float(unwrapped.config["policy_frequency"]))  # type: ignore[attr-defined]
+            hz = float(unwrapped.config["policy_frequency"])  # type: ignore[attr-defined]
+            max_steps = scorer.max_steps(hz)
+            perturber = None if self.perturb is None else Perturber(self.perturb, task.episode_seed, 1.0 / hz)
             while not scorer.done and scorer.steps < max_steps:
                 agent_obs = dict(obs)
                 if self.spec.privileged:
@@ -128,7 +188,13 @@ class Collector:
                 problem = check_action(action)
                 if problem is not None:
                     raise CollectionError(f"episode {task.episode_id}, step {scorer.steps}: {problem}")
-                obs, _, _, _, info = env.step(np.asarray(action, dtype=np.float64))
+                label = np.asarray(action, dtype=np.float64)
+                if perturber is not None:
+                    executed, on = perturber(label, float(np.asarray(obs["speed"]).reshape(-1)[0]))
+                    env.label_next(label, perturbed=on)
+                    obs, _, _, _, info = env.step(executed)
+                else:
+                    obs, _, _, _, info = env.step(label)
                 scorer.update(info.get("events", ()))
             score = scorer.finish(task.route_id, task.route_index)
             path = env.end_episode(score.status, score.ds, extra={"route_completion": score.rc})
@@ -160,11 +226,11 @@ _WORKER: Collector | None = None
 _WORKER_ERROR: Exception | None = None
 
 
-def _init_worker(spec_path: str, root: str, seed: int, semantic: bool) -> None:
+def _init_worker(spec_path: str, root: str, seed: int, semantic: bool, perturb: PerturbConfig | None) -> None:
     global _WORKER, _WORKER_ERROR
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
     try:
-        _WORKER = Collector(spec_path, Path(root), seed, semantic)
+        _WORKER = Collector(spec_path, Path(root), seed, semantic, perturb)
     except Exception as exc:  # raised from the first task instead: a failing initializer respawns forever
         _WORKER_ERROR = exc
 
@@ -181,7 +247,9 @@ def _run_in_worker(task: EpisodeTask) -> dict[str, Any]:
 # ------------------------------------------------------------------------------------------------------------
 
 
-def provenance(spec: Any, suite: Any, seed: int, semantic: bool) -> dict[str, Any]:
+def provenance(
+    spec: Any, suite: Any, seed: int, semantic: bool, perturb: PerturbConfig | None = None
+) -> dict[str, Any]:
     """What the dataset is, for the manifest; a re-run must produce the same to write into the same root."""
     from dtcp_bench.evaluate.results import canonical_hash, package_versions
     from dtcp_bench.world.env import resolve_config
@@ -200,6 +268,7 @@ def provenance(spec: Any, suite: Any, seed: int, semantic: bool) -> dict[str, An
         "episode_seed_rule": EPISODE_SEED_RULE,
         "env_config_hash": canonical_hash(resolve_config({})),
         "semantic": bool(semantic),
+        **({} if perturb is None else {"perturb": dataclasses.asdict(perturb)}),
         "git_sha": git_sha(),
         "versions": versions,
     }
@@ -242,11 +311,13 @@ def collect(
     workers: int = 1,
     semantic: bool = False,
     progress: bool = True,
+    perturb: PerturbConfig | None = None,
 ) -> dict[str, Any]:
     """Record ``episodes`` episodes of the agent of ``agent_spec`` on ``suite`` into the dataset ``out``.
 
     Resumes: finished episodes of the same plan are skipped and half-written ones removed first. Returns a
     summary: counts (requested, written now, skipped), frames, mean DS and one row per planned episode.
+    ``perturb``: record recovery data (:class:`PerturbConfig`); it is part of the dataset's provenance.
     """
     from tqdm import tqdm
 
@@ -264,7 +335,7 @@ def collect(
     if not loaded.routes:
         raise ConfigError(loaded.path, "routes", "at least one route", "none")
     root = Path(out)
-    dataset = DatasetRoot(root, provenance(spec, loaded, seed, semantic))
+    dataset = DatasetRoot(root, provenance(spec, loaded, seed, semantic, perturb))
     removed = dataset.cleanup()
     if removed:
         log.warning("removed %d unfinished episode write(s) from a previous run", len(removed))
@@ -277,7 +348,7 @@ def collect(
     rows: dict[str, dict[str, Any]] = {}
     bar = tqdm(total=len(todo), unit="episode", desc=f"collect {spec.name}", disable=not progress)
     try:
-        for row in _run(todo, spec.path, root, seed, semantic, workers):
+        for row in _run(todo, spec.path, root, seed, semantic, workers, perturb):
             rows[row["episode_id"]] = row
             bar.update(1)
             ds = row["driving_score"]
@@ -308,12 +379,18 @@ def collect(
 
 
 def _run(
-    todo: list[EpisodeTask], spec_path: Path, root: Path, seed: int, semantic: bool, workers: int
+    todo: list[EpisodeTask],
+    spec_path: Path,
+    root: Path,
+    seed: int,
+    semantic: bool,
+    workers: int,
+    perturb: PerturbConfig | None,
 ) -> Iterable[dict[str, Any]]:
     if not todo:
         return
     if workers == 1 or len(todo) == 1:
-        collector = Collector(spec_path, root, seed, semantic)
+        collector = Collector(spec_path, root, seed, semantic, perturb)
         try:
             for task in todo:
                 yield collector.run(task)
@@ -323,7 +400,7 @@ def _run(
     from dtcp_bench.evaluate.runner import single_threaded_pool
 
     pool = single_threaded_pool(
-        min(workers, len(todo)), _init_worker, (str(spec_path), str(root), seed, semantic)
+        min(workers, len(todo)), _init_worker, (str(spec_path), str(root), seed, semantic, perturb)
     )
     with pool:
         yield from pool.imap_unordered(_run_in_worker, todo, chunksize=1)

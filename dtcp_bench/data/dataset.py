@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from dtcp_bench.data.schema import FIELDS, DatasetError
+from dtcp_bench.data.schema import FIELDS, FUTURE_STEPS, DatasetError, future_stride
 from dtcp_bench.data.writer import Episode, finished_episodes
 from dtcp_bench.errors import UnknownNameError
 from dtcp_bench.types import RoadOption
@@ -130,6 +130,18 @@ def collate_frames(items: Sequence[FrameItem] | FrameItem) -> FrameItem:
     return FrameItem(**stacked)
 
 
+def clean_label_frames(episode: Episode) -> np.ndarray:
+    """(N,) bool: frames of a recovery-data episode whose labels are the expert's own driving: not recorded
+    under a steer offset, and no offset within the frames its future waypoints are taken from (2 s)."""
+    perturbed = np.asarray(episode.array("perturbed")).astype(bool)
+    horizon = FUTURE_STEPS * future_stride(float(episode.metadata.frame_rate_hz))
+    # frame i is dirty when any of perturbed[i .. i + horizon] is set: a running count over that window
+    counts = np.concatenate([[0], np.cumsum(perturbed)])
+    upper = np.minimum(np.arange(len(perturbed)) + horizon + 1, len(perturbed))
+    dirty = counts[upper] - counts[np.arange(len(perturbed))] > 0
+    return ~dirty
+
+
 class FrameDataset(Dataset[FrameItem]):
     """Every frame of every finished episode under ``root``, in episode-id order, memory-mapped.
 
@@ -165,6 +177,8 @@ class FrameDataset(Dataset[FrameItem]):
             keep = np.arange(episode.num_frames)
             if full_future_only:
                 keep = keep[np.asarray(episode.array("future_valid")) == 1]
+            if "perturbed" in episode.fields:
+                keep = keep[clean_label_frames(episode)[keep]]
             frames.append(np.stack([np.full_like(keep, i), keep], axis=1))
             if arrays["image"].shape[0] != episode.num_frames:
                 raise DatasetError(f"{episode.path}: image.npy has {arrays['image'].shape[0]} frames")

@@ -72,6 +72,7 @@ class RecordingWrapper(gymnasium.Wrapper):  # type: ignore[type-arg]
         self._seeds: dict[str, int] = {}
         self._extra: dict[str, Any] = {}
         self._obs: dict[str, Any] | None = None
+        self._label: tuple[np.ndarray, bool] | None = None
 
     @property
     def recording(self) -> bool:
@@ -102,11 +103,21 @@ class RecordingWrapper(gymnasium.Wrapper):  # type: ignore[type-arg]
         self._obs = obs
         return obs, info
 
+    def label_next(self, action: Any, perturbed: bool) -> None:
+        """Record ``action`` (the expert's clean action) and the ``perturbed`` flag for the next ``step``,
+        whose executed action differs (recovery data, ``collect --perturb``)."""
+        self._label = (np.asarray(action, dtype=np.float32), bool(perturbed))
+
     def step(self, action: Any) -> Any:
         if self._writer is not None:
             if self._obs is None:
                 raise DatasetError("RecordingWrapper.step() before reset()")
-            self._writer.add(self._frame(self._obs, action))
+            frame = self._frame(self._obs, action)
+            if self._label is not None:
+                frame["action"], flag = self._label
+                frame["perturbed"] = np.uint8(flag)
+                self._label = None
+            self._writer.add(frame)
         obs, reward, terminated, truncated, info = self.env.step(action)
         self._obs = obs
         return obs, reward, terminated, truncated, info

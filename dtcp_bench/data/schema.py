@@ -78,6 +78,14 @@ _FIELDS = (
     FieldSpec("value", "float32", (), False, False, "expert value head"),
     FieldSpec("latent", "float32", (LATENT_DIM,), False, False, "expert 256-d feature"),
     FieldSpec(
+        "perturbed",
+        "uint8",
+        (),
+        False,
+        False,
+        "1 while the executed steer carried a recovery-data offset (the action stored is the clean one)",
+    ),
+    FieldSpec(
         "expert_reason",
         "int8",
         (),

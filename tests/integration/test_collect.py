@@ -176,3 +176,28 @@ def test_collect_two_workers_merge_into_one_manifest(tmp_path: Path) -> None:
             b["num_frames"],
             b["driving_score"],
         )
+
+
+def test_recovery_data_records_the_clean_expert_action_and_flags_the_offsets(tmp_path: Path) -> None:
+    from dtcp_bench.data.collect import PerturbConfig
+    from dtcp_bench.data.schema import EXPERT_REASONS
+
+    out = tmp_path / "dart"
+    perturb = PerturbConfig(rate=0.5, min_duration=0.5, max_duration=0.5, min_steer=0.3, max_steer=0.3)
+    summary = collect(RULE_BASED, SMOKE, 1, seed=0, out=out, workers=1, progress=False, perturb=perturb)
+    episode = finished_episodes(out)[0]
+    flags = np.asarray(episode.array("perturbed"))
+    assert 0 < flags.sum() < len(flags)
+    # the stored action is the expert's own: its steer never carries the 0.3 offset beyond full lock
+    steer = np.asarray(episode.array("action"))[:, 2]
+    assert np.all(np.abs(steer) <= 1.0)
+    poses = np.asarray(episode.array("ego_pose"))
+    assert poses.shape[0] == len(flags) == summary["frames"]
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["provenance"]["perturb"]["rate"] == 0.5
+    reasons = np.asarray(episode.array("expert_reason"))
+    assert set(reasons.tolist()) <= set(range(len(EXPERT_REASONS)))
+    # frames under an offset, and frames whose 2 s of future run through one, are not trained on
+    dataset = FrameDataset(out)
+    kept = {int(f) for _, f in dataset.frame_index}
+    assert not kept & set(np.flatnonzero(flags).tolist())

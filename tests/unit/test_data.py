@@ -385,3 +385,42 @@ def test_resume_after_a_new_commit_keeps_episodes_and_records_the_sha(tmp_path: 
     assert manifest["provenance"] == PROVENANCE  # what the first episodes were made with
     assert manifest["resumed_with"] == [{"git_sha": "4567"}]
     assert DatasetRoot(root).resumed_with == [{"git_sha": "4567"}]
+
+
+def test_perturber_offsets_steer_for_a_while_and_is_seeded() -> None:
+    from dtcp_bench.data.collect import PerturbConfig, Perturber
+
+    config = PerturbConfig(rate=2.0, min_duration=0.3, max_duration=0.3, min_steer=0.2, max_steer=0.2)
+    runs = []
+    for _ in range(2):
+        perturber = Perturber(config, seed=5, dt=0.1)
+        runs.append([perturber(np.array([0.3, 0.0, 0.9]), speed=5.0) for _ in range(200)])
+    assert [on for _, on in runs[0]] == [on for _, on in runs[1]]  # same seed, same offsets
+    flags = np.array([on for _, on in runs[0]])
+    steers = np.array([a[2] for a, _ in runs[0]])
+    assert flags.any() and not flags.all()
+    assert set(np.round(steers[flags], 6)) <= {0.7, 1.0}  # 0.9 ± 0.2, clipped to 1
+    assert np.all(steers[~flags] == 0.9)
+    starts = np.flatnonzero(flags & ~np.r_[False, flags[:-1]])
+    ends = np.flatnonzero(flags & ~np.r_[flags[1:], False])
+    assert np.all((ends - starts + 1) % 3 == 0)  # 0.3 s at 10 Hz = 3 steps (back-to-back ones merge)
+    slow = Perturber(config, seed=5, dt=0.1)
+    assert not any(slow(np.zeros(3), speed=1.0)[1] for _ in range(200))  # never below min_speed
+
+
+def test_recovery_frames_whose_future_runs_through_an_offset_are_dropped(tmp_path: Path) -> None:
+    from dtcp_bench.data.dataset import FrameDataset, clean_label_frames
+
+    root = tmp_path / "ds"
+    DatasetRoot(root, PROVENANCE)
+    frames = make_frames(60, 0)
+    for i, frame in enumerate(frames):
+        frame["perturbed"] = np.uint8(30 <= i < 33)
+    write_episode(root, "p", frames)
+    episode = load_episode(root / EPISODES_DIR / "p")
+    clean = clean_label_frames(episode)
+    # the 2 s of future labels at 10 Hz reach 20 frames ahead: frames 10..32 see the offset
+    assert np.flatnonzero(~clean).tolist() == list(range(10, 33))
+    ds = FrameDataset(root)
+    kept = [int(f) for _, f in ds.frame_index]
+    assert kept == list(range(0, 10)) + list(range(33, 40))  # and future_valid ends at frame 39
