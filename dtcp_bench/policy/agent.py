@@ -14,7 +14,12 @@ TCP's agent returns zero control on its first tick; so does this one (``warmup_s
 After every ``act`` the agent's :attr:`debug` holds what interpretability needs: the image it saw, the
 layer-4 feature map (C, H', W'), the control branch's attention maps, both branches' steer and the fused
 control. Agent spec: ``agents/tcp.toml`` / ``agents/dtcp.toml``; ``kwargs`` are ``mode``, ``device``,
-``warmup_steps`` and any :class:`~.controllers.ControllerConfig` field under ``[kwargs.controller]``.
+``warmup_steps``, ``blind`` and any :class:`~.controllers.ControllerConfig` field under
+``[kwargs.controller]``.
+
+``blind = true`` is the camera ablation: the same network and controllers, with every image replaced by the
+normalisation mean (an all-zero input tensor), so the drive shows what speed, command and target point alone
+are worth; the study reports it beside each method.
 """
 
 from __future__ import annotations
@@ -52,6 +57,7 @@ class TCPAgent:
         warmup_steps: int = 1,
         controller: dict[str, Any] | None = None,
         threads: int | None = 1,
+        blind: bool = False,
     ) -> None:
         if mode not in MODES:
             raise ConfigError(None, "kwargs.mode", f"one of {list(MODES)}", mode)
@@ -68,6 +74,10 @@ class TCPAgent:
         self.waypoint_controller = WaypointController(self.controller_config)
         self.fusion = SituationFusion(self.controller_config)
         self.normalise = Normalisation()
+        if not isinstance(blind, bool):
+            raise ConfigError(None, "kwargs.blind", "true or false", blind)
+        self.blind = blind
+        self.model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # as it trained
         self.debug: dict[str, Any] = {}
         self.reset()
 
@@ -87,8 +97,11 @@ class TCPAgent:
                 self.checkpoint, "image", f"camera images of {expected} (H, W) as trained", image.shape[:2]
             )
         speed = float(np.asarray(obs["speed"], dtype=np.float64).reshape(-1)[0])
+        pixels = self.normalise(image)[None]
+        if self.blind:  # the ablation: every pixel at the normalisation mean, i.e. zero input
+            pixels = torch.zeros_like(pixels)
         return self.model(
-            self.normalise(image)[None].to(self.device),
+            pixels.to(self.device).contiguous(memory_format=torch.channels_last),
             torch.tensor([speed], dtype=torch.float32, device=self.device),
             torch.as_tensor(np.asarray(obs["target_point"], dtype=np.float32)[None], device=self.device),
             command_one_hot(int(obs["command"]))[None].to(self.device),
