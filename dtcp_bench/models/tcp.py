@@ -113,7 +113,10 @@ class TCP(nn.Module):
         speed: torch.Tensor,  # (B,) [m/s]
         target_point: torch.Tensor,  # (B, 2) [m] ego frame
         command: torch.Tensor,  # (B, num_commands) one-hot
+        future: bool = True,
     ) -> TCPOutputs:
+        """All outputs; ``future=False`` skips the control branch's future steps (training signal only: the
+        agent acts on step 0), so ``future_*`` come back with 0 steps. Step-0 outputs are the same."""
         batch = image.shape[0]
         embedding, feature_map = self.perception(image)
         if tuple(feature_map.shape[2:]) != self.map_size:
@@ -142,38 +145,50 @@ class TCP(nn.Module):
         # control branch, future steps: attention from control + trajectory GRU hidden states
         x, step_alpha, step_beta = j_ctrl, alpha, beta
         h_ctrl = j_ctrl.new_zeros(batch, self.config.feature_dim)
-        future: dict[str, list[torch.Tensor]] = {
+        future_out: dict[str, list[torch.Tensor]] = {
             "feature": [],
             "alpha": [],
             "beta": [],
             "attention": [],
             "weighted": [],
         }
-        for t in range(self.config.pred_len):
+        for t in range(self.config.pred_len if future else 0):
             h_ctrl = self.decoder_ctrl(torch.cat([x, step_alpha, step_beta], dim=1), h_ctrl)
             att_t = self.wp_att(torch.cat([h_ctrl, traj_hidden[t]], dim=1)).view(batch, 1, *self.map_size)
             weighted_t = feature_map * att_t
             merged = self.merge(torch.cat([h_ctrl, weighted_t.sum(dim=(2, 3))], dim=1))
             x = x + self.output_ctrl(merged)
             step_alpha, step_beta = self._dist(x)
-            for key, value in zip(future, (x, step_alpha, step_beta, att_t[:, 0], weighted_t), strict=True):
-                future[key].append(value)
+            for key, value in zip(
+                future_out, (x, step_alpha, step_beta, att_t[:, 0], weighted_t), strict=True
+            ):
+                future_out[key].append(value)
 
+        if not future:
+            steps = j_ctrl.new_zeros(batch, 0)
+            empty = {
+                "feature": steps[:, :, None].expand(batch, 0, self.config.feature_dim),
+                "alpha": steps[:, :, None].expand(batch, 0, self.config.action_dim),
+                "beta": steps[:, :, None].expand(batch, 0, self.config.action_dim),
+                "attention": steps[:, :, None, None].expand(batch, 0, *self.map_size),
+                "weighted": steps[:, :, None, None, None].expand(batch, 0, *feature_map.shape[1:]),
+            }
+        stack = {k: torch.stack(v, dim=1) if v else empty[k] for k, v in future_out.items()}
         return TCPOutputs(
             waypoints=torch.stack(waypoints, dim=1),
             alpha=alpha,
             beta=beta,
-            future_alpha=torch.stack(future["alpha"], dim=1),
-            future_beta=torch.stack(future["beta"], dim=1),
+            future_alpha=stack["alpha"],
+            future_beta=stack["beta"],
             value_traj=self.value_branch_traj(j_traj).squeeze(1),
             value_ctrl=self.value_branch_ctrl(j_ctrl).squeeze(1),
             feature_traj=j_traj,
             feature_ctrl=j_ctrl,
-            future_feature=torch.stack(future["feature"], dim=1),
+            future_feature=stack["feature"],
             speed=self.speed_branch(embedding).squeeze(1),
             feature_map=feature_map,
             attention=attention[:, 0],
-            future_attention=torch.stack(future["attention"], dim=1),
+            future_attention=stack["attention"],
             weighted_map=weighted_map,
-            future_weighted_maps=torch.stack(future["weighted"], dim=1),
+            future_weighted_maps=stack["weighted"],
         )

@@ -87,7 +87,7 @@ class TCPAgent:
         self.fusion.reset()
         self.debug = {}
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def predict(self, obs: dict[str, Any]) -> Any:
         """The network's outputs (a :class:`~dtcp_bench.models.TCPOutputs` of batch 1) for one observation."""
         image = np.asarray(obs["image"], dtype=np.uint8)
@@ -105,6 +105,7 @@ class TCPAgent:
             torch.tensor([speed], dtype=torch.float32, device=self.device),
             torch.as_tensor(np.asarray(obs["target_point"], dtype=np.float32)[None], device=self.device),
             command_one_hot(int(obs["command"]))[None].to(self.device),
+            future=False,  # the future control steps only train; driving uses step 0
         )
 
     def act(self, obs: dict[str, Any]) -> np.ndarray:
@@ -127,7 +128,6 @@ class TCPAgent:
             "image": np.asarray(obs["image"]),
             "feature_map": out.feature_map[0].cpu().numpy(),
             "attention": out.attention[0].cpu().numpy(),
-            "future_attention": out.future_attention[0].cpu().numpy(),
             "waypoints": waypoints,
             "action_ctrl": action,
             "control_ctrl": ctrl,

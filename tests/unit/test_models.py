@@ -155,6 +155,18 @@ def test_tcp_output_shapes_default_config() -> None:
     torch.testing.assert_close(out.weighted_map, out.feature_map * out.attention[:, None])
 
 
+def test_forward_without_future_steps_keeps_step_zero() -> None:
+    """The agent's forward skips the future control steps; what it acts on is unchanged, bit for bit."""
+    torch.manual_seed(0)
+    model = TCP(TCPConfig(base_width=8)).eval()
+    args = (torch.randn(3, 3, 128, 128), torch.rand(3) * 8, torch.randn(3, 2) * 10, torch.eye(6)[:3])
+    with torch.no_grad():
+        full, short = model(*args), model(*args, future=False)
+    for name in ("waypoints", "alpha", "beta", "feature_map", "attention", "weighted_map", "speed"):
+        assert torch.equal(getattr(full, name), getattr(short, name)), name
+    assert short.future_alpha.shape == (3, 0, 2) and short.future_weighted_maps.shape == (3, 0, 64, 8, 8)
+
+
 def test_tcp_rejects_wrong_image_size() -> None:
     with pytest.raises(ValueError, match="image_size"):
         TCP(TINY)(*_inputs(1, TCPConfig(image_size=(128, 128))))

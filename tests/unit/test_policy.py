@@ -206,7 +206,7 @@ def test_agent_acts_within_bounds_and_exposes_debug(tmp_path: Path) -> None:
         assert -1 <= control[2] <= 1
     d = agent.debug
     assert d["feature_map"].ndim == 3 and d["attention"].shape == d["feature_map"].shape[1:]
-    assert d["future_attention"].shape[0] == 4 and d["waypoints"].shape == (4, 2)
+    assert d["waypoints"].shape == (4, 2)
 
 
 def test_agent_is_deterministic_and_modes_select_a_branch(tmp_path: Path) -> None:
