@@ -557,12 +557,13 @@ def evaluate(
 
     (out / TABLES_FILE).write_text(render_tables(summary) + "\n")
 
-    if record_worst > 0 and records:
+    results = [r for r in records if not simulation_crashed(r)]  # a crashed run is no result to film
+    if record_worst > 0 and results:
         from dtcp_bench.evaluate.video import record_worst_routes
 
         by_key = {(t.route_id, t.seed): t for t in grid}
         summary["videos"] = record_worst_routes(
-            records, by_key, spec, agent, env_resolved, out / VIDEOS_DIR, record_worst, criteria, agent_period
+            results, by_key, spec, agent, env_resolved, out / VIDEOS_DIR, record_worst, criteria, agent_period
         )
         write_json(out / SUMMARY_FILE, summary)
     return summary
