@@ -317,7 +317,7 @@ def test_out_under_a_file_is_refused_by_every_stage(tmp_path: Path, dataset: Pat
         (["render", "--town", "town01_grid", "--steps", "-3"], ["--steps"]),
         (["study", "--profile", "smoke", "--set", 'epochs="many"'], ["--set epochs", "an integer", "'many'"]),
         (["study", "--profile", "smoke", "--set", "epochs=many"], ["--set epochs", "'many'"]),
-        (["study", "--profile", "smoke", "--set", "lr=-1"], ["--set lr", "> 0"]),
+        (["study", "--profile", "smoke", "--set", "lr=-1"], ["lr': expected", "got -1"]),
         (["study", "--profile", "smoke", "--set", "methods=5"], ["--set methods", "a list of strings"]),
         (
             ["study", "--profile", "smoke", "--set", "train_seeds=3"],
