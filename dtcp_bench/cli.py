@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import math
 import os
@@ -14,7 +15,7 @@ from typing import Any, NoReturn
 
 import typer
 
-from dtcp_bench.errors import ConfigError, DtcpBenchError, check_out_dir
+from dtcp_bench.errors import ConfigError, DtcpBenchError, build_checked, check_out_dir
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
@@ -309,7 +310,9 @@ def evaluate_cmd(
 def collect_cmd(
     agent: Path = typer.Option(..., help="Agent spec (agents/NAME.toml) of the expert that drives."),
     suite: str = typer.Option(..., help="Route suite: routes/NAME.toml, or a suite name."),
-    episodes: int = typer.Option(..., help="Episodes to record; episode k drives route k mod len(suite)."),
+    episodes: int = typer.Option(
+        ..., help="Episodes to record; episode k drives route k mod len(suite), towns taken in turn."
+    ),
     seed: int = typer.Option(0, help="Collection seed: episode k is seeded seed * 1000003 + k."),
     out: Path = typer.Option(
         ..., help="Dataset root (data/NAME): re-running resumes and skips finished episodes."
@@ -317,14 +320,36 @@ def collect_cmd(
     workers: int = typer.Option(1, help="Parallel worker processes, each on its own episodes."),
     semantic: bool = typer.Option(False, "--semantic", help="Also record semantic and instance maps."),
     progress: bool = typer.Option(True, help="Show a progress bar."),
+    perturb: str | None = typer.Option(
+        None,
+        help="Recovery data: a JSON object of PerturbConfig fields, '{}' for its defaults (a steer offset of "
+        "0.1-0.3 for 0.5-1.5 s, 0.1 times per second; the expert's clean action is recorded).",
+    ),
 ) -> None:
     """Record expert demonstrations (camera, measurements, expert actions and outputs) into a dataset."""
-    from dtcp_bench.data.collect import collect
+    from dtcp_bench.data.collect import PerturbConfig, collect
 
     try:
         check_out_dir(out)
+        perturb_config = None
+        if perturb is not None:
+            try:
+                values = json.loads(perturb)
+            except json.JSONDecodeError as exc:
+                raise ConfigError(None, "--perturb", "a JSON object", f"{perturb!r} ({exc})") from None
+            if not isinstance(values, dict):
+                raise ConfigError(None, "--perturb", "a JSON object", perturb)
+            perturb_config = build_checked(PerturbConfig, values, "--perturb")
         summary = collect(
-            agent, suite, episodes, seed, out, workers=workers, semantic=semantic, progress=progress
+            agent,
+            suite,
+            episodes,
+            seed,
+            out,
+            workers=workers,
+            semantic=semantic,
+            progress=progress,
+            perturb=perturb_config,
         )
     except DtcpBenchError as exc:
         _fail(exc)
@@ -406,9 +431,15 @@ def train_cmd(
     diversity_weight: float | None = typer.Option(
         None, help="DTCP's λ_div (default 5e-5); only with --model dtcp."
     ),
+    set_: list[str] = typer.Option(
+        [],
+        "--set",
+        help="Any other TrainConfig field, KEY=VALUE (JSON values), e.g. --set schedule=cosine "
+        "--set lr=5e-4 --set restart_weight=3; network sizes as --set 'network={\"base_width\": 8}'.",
+    ),
 ) -> None:
-    """Train TCP or DTCP on a dataset; keeps the top-3 checkpoints by validation loss."""
-    from dtcp_bench.data.verify import check_for_training
+    """Train TCP or DTCP on a dataset; keeps the top-k checkpoints by the validation metric."""
+    from dtcp_bench.study import parse_overrides
     from dtcp_bench.train import TrainConfig, train
 
     try:
@@ -416,17 +447,31 @@ def train_cmd(
         check_device(device)
         _at_least(seed, 0, "--seed")
         _at_least(workers, 0, "--workers")
-        check_for_training(data)  # a damaged dataset is refused here, not minutes into an epoch
-        config = TrainConfig(
-            data=data,
-            model=model,  # type: ignore[arg-type]  # checked by TrainConfig
-            seed=seed,
-            epochs=epochs,
-            batch_size=batch_size,
-            num_workers=workers,
-            device=device,
-            amp=amp,
-            diversity_weight=diversity_weight,
+        extra = parse_overrides(set_)
+        if "network" in extra:
+            from dtcp_bench.models.config import TCPConfig
+
+            network = dict(extra["network"]) if isinstance(extra["network"], dict) else extra["network"]
+            if not isinstance(network, dict):
+                raise ConfigError(None, "--set network", "a JSON object of TCPConfig fields", network)
+            if isinstance(network.get("image_size"), list):
+                network["image_size"] = tuple(network["image_size"])
+            extra["network"] = build_checked(TCPConfig, network, "--set network")
+        config = build_checked(
+            TrainConfig,
+            {
+                "data": data,
+                "model": model,
+                "seed": seed,
+                "epochs": epochs,
+                "batch_size": batch_size,
+                "num_workers": workers,
+                "device": device,
+                "amp": amp,
+                "diversity_weight": diversity_weight,
+                **extra,
+            },
+            "--set",
         )
         best = train(config, out)
     except DtcpBenchError as exc:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import difflib
 from collections.abc import Iterable
 from pathlib import Path
+from typing import Any
 
 
 class DtcpBenchError(Exception):
@@ -90,3 +91,20 @@ def check_out_dir(out: str | Path, key: str = "--out") -> None:
         raise ConfigError(None, key, "a path under a folder", f"{out} ({parent} is a file, not a folder)")
     if not os.access(parent, os.W_OK | os.X_OK):
         raise ConfigError(None, key, "a path inside a writable folder", f"{out} ({parent} is not writable)")
+
+
+def build_checked(cls: Any, values: dict[str, Any], key: str) -> Any:
+    """``cls(**values)`` for a dataclass config, an unknown field or a wrong value reported under ``key``
+    (``key.field``, with the nearest field name suggested)."""
+    import dataclasses
+
+    names = [f.name for f in dataclasses.fields(cls)]
+    for name in values:
+        if name not in names:
+            raise ConfigError(
+                None, f"{key}.{name}", f"a {cls.__name__} field", name, did_you_mean(name, names)
+            )
+    try:
+        return cls(**values)
+    except TypeError as exc:
+        raise ConfigError(None, key, f"{cls.__name__} values", f"{values} ({exc})") from None

@@ -268,23 +268,29 @@ class PhotometricAugment:
         self.low, self.high = (0.0 - mean) / self.std, (1.0 - mean) / self.std
 
     def __call__(self, images: torch.Tensor) -> torch.Tensor:
+        """The augmented batch; only the frames some transform fires on are touched (in place)."""
         if self.prob <= 0:
             return images
         batch = images.shape[0]
+        draws = torch.rand(batch, 5)  # fires of brightness, contrast, noise; then the two amounts
+        fire = draws[:, :3] < self.prob
+        chosen = torch.nonzero(fire.any(dim=1)).flatten()
+        if len(chosen) == 0:
+            return images
         device = images.device
         std, low, high = (t.to(device) for t in (self.std, self.low, self.high))
-
-        def fires() -> torch.Tensor:
-            return (torch.rand(batch, 1, 1, 1) < self.prob).to(device, images.dtype)
-
-        shift = (torch.rand(batch, 1, 1, 1) * 2 - 1).to(device) * self.brightness
-        factor = 1.0 + (torch.rand(batch, 1, 1, 1) * 2 - 1).to(device) * self.contrast * fires()
-        out = images + fires() * shift / std
-        centre = out.mean(dim=(2, 3), keepdim=True)
-        out = (out - centre) * factor + centre
-        noise = torch.randn(images.shape, dtype=images.dtype).to(device) * self.noise
-        out = out + fires() * noise / std
-        return torch.maximum(torch.minimum(out, high), low).contiguous(memory_format=torch.channels_last)
+        fire, draws = fire[chosen].to(device), draws[chosen].to(device)
+        frames = images[chosen.to(device)]
+        n = len(chosen)
+        shift = ((draws[:, 3] * 2 - 1) * self.brightness).view(n, 1, 1, 1)
+        factor = (1.0 + (draws[:, 4] * 2 - 1) * self.contrast * fire[:, 1]).view(n, 1, 1, 1)
+        frames = frames + fire[:, 0].view(n, 1, 1, 1) * shift / std
+        centre = frames.mean(dim=(2, 3), keepdim=True)
+        frames = (frames - centre) * factor + centre
+        noise = torch.randn(frames.shape, dtype=frames.dtype).to(device) * self.noise
+        frames = frames + fire[:, 2].view(n, 1, 1, 1) * noise / std
+        images[chosen.to(device)] = torch.maximum(torch.minimum(frames, high), low)
+        return images
 
 
 class _Run:
@@ -640,7 +646,10 @@ def train(config: TrainConfig, out: str | Path) -> Path:
     Returns the best checkpoint by validation loss. Raises :class:`NonFiniteLossError` on a NaN/inf loss,
     leaving the last good checkpoint in place.
     """
+    from dtcp_bench.data.verify import check_for_training
+
     out = Path(out)
+    check_for_training(config.data)  # a damaged dataset is refused here, not minutes into an epoch
     run = _Run(config, out)
     deterministic = run.device.type == "cpu"
     with _deterministic(deterministic):

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from dtcp_bench.data import EpisodeMetadata, EpisodeWriter
+from dtcp_bench.data import DatasetRoot, EpisodeMetadata, EpisodeWriter
 from dtcp_bench.data.dataset import FrameItem
 from dtcp_bench.models import TCPConfig
 from dtcp_bench.train import (
@@ -71,6 +71,7 @@ def data_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
                 agent="roach",
             )
         )
+    DatasetRoot(root, {"kind": "test"}).update_manifest()
     return root
 
 
@@ -270,6 +271,7 @@ def test_standstill_frames_are_weighted_and_sampled(tmp_path: Path) -> None:
             frame["action"] = np.array([0.0, 1.0, 0.0] if i < 6 else [0.6, 0.0, 0.0], dtype=np.float32)
         writer.add(frame)
     writer.close(EpisodeMetadata(route_id="r", town="t", weather="ClearNoon", seeds={}, outcome="completed"))
+    DatasetRoot(root, {"kind": "test"}).update_manifest()
     config = _config(root, val_fraction=0.0, standstill_weight=0.25, restart_weight=3.0)
     run = loop._Run(config, Path("unused"))
     assert run.sample_weights.tolist() == [0.25] * 6 + [3.0] * 4  # only the first 10 have full futures
