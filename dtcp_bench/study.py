@@ -37,13 +37,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from dtcp_bench.errors import ConfigError, DtcpBenchError, UnknownNameError
+from dtcp_bench.errors import ConfigError, DtcpBenchError, UnknownNameError, build_checked
 
 log = logging.getLogger(__name__)
 
 STUDY_FILE = "study.json"
 STUDY_FORMAT = "dtcp-study-v1"
 STUDENT_ENTRY_POINT = "dtcp_bench.policy.agent:TCPAgent"
+REPORT_VERSION = 2  # bump when the report gains sections, so a finished study writes its report again
 
 
 class StudyError(DtcpBenchError):
@@ -67,6 +68,7 @@ class StudyProfile:
     collect_suite: str = "train"
     collect_episodes: int = 28
     collect_seed: int = 0
+    collect_perturb: dict[str, Any] | None = None  # recovery data: PerturbConfig fields ({} = its defaults)
     # --- students
     methods: tuple[str, ...] = ("tcp", "dtcp")
     train_seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
@@ -75,7 +77,14 @@ class StudyProfile:
     lr: float = 1e-4
     keep_top_k: int = 3
     network: dict[str, Any] = field(default_factory=dict)  # TCPConfig overrides
+    train: dict[str, Any] = field(
+        default_factory=dict
+    )  # any other TrainConfig field (schedule, weights, ...)
     diversity_weights: tuple[float, ...] = ()  # λ_div sweep: extra DTCP runs "dtcp_l{λ}" (paper supplement)
+    # --- diagnostics
+    blind_seeds: int = 0  # per method, the first this many training seeds are also evaluated blind
+    curve_every_epochs: int = 0  # > 0: the first method's first seed keeps a checkpoint this often, and
+    # each is driven on the eval suite: the learning curve (DS against optimiser steps and frames seen)
     # --- closed-loop checkpoint selection (the paper keeps the best of the top-3 on a validation suite)
     select_suite: str = "val"
     select_max_routes: int | None = None
@@ -121,6 +130,10 @@ PROFILES: dict[str, StudyProfile] = {
         batch_size=16,
         keep_top_k=2,
         network={"base_width": 8},
+        train={"schedule": "cosine", "warmup_steps": 2, "val_metric": "tcp", "restart_weight": 2.0},
+        collect_perturb={"rate": 0.2},
+        blind_seeds=1,
+        curve_every_epochs=1,
         select_suite="smoke",
         select_max_routes=1,
         eval_suite="smoke",
@@ -182,7 +195,46 @@ def get_profile(name: str, overrides: dict[str, Any] | None = None) -> StudyProf
             raise ConfigError(None, "methods", "tcp and/or dtcp", method)
     if not profile.train_seeds or len(set(profile.train_seeds)) != len(profile.train_seeds):
         raise ConfigError(None, "train_seeds", "distinct seeds", profile.train_seeds)
+    for run, model, seed, lam in profile.runs():  # every TrainConfig value checked before any step
+        train_config(profile, Path("."), run, model, seed, lam)
+    if profile.collect_perturb is not None:
+        from dtcp_bench.data.collect import PerturbConfig
+
+        build_checked(PerturbConfig, profile.collect_perturb, "collect_perturb")
     return profile
+
+
+def train_config(profile: StudyProfile, out: Path, run: str, model: str, seed: int, lam: float | None) -> Any:
+    """The TrainConfig of one of the study's training runs."""
+    from dtcp_bench.models.config import TCPConfig
+    from dtcp_bench.train import TrainConfig
+
+    network = dict(profile.network)
+    if isinstance(network.get("image_size"), list):
+        network["image_size"] = tuple(network["image_size"])
+    extra = dict(profile.train)
+    for name in ("data", "model", "seed", "epochs", "batch_size", "lr", "keep_top_k", "device", "network"):
+        if name in extra:
+            raise ConfigError(None, f"train.{name}", "a field the profile sets itself, not under train", name)
+    curve = profile.curve_every_epochs if run == profile.runs()[0][0] else 0
+    return build_checked(
+        TrainConfig,
+        {
+            "data": out / "data",
+            "model": model,
+            "seed": seed,
+            "epochs": profile.epochs,
+            "batch_size": profile.batch_size,
+            "lr": profile.lr,
+            "keep_top_k": profile.keep_top_k,
+            "device": "cpu",
+            "diversity_weight": lam,
+            "network": build_checked(TCPConfig, network, "network"),
+            **({"keep_every_epochs": curve} if curve else {}),
+            **extra,
+        },
+        "train",
+    )
 
 
 def _hash(obj: Any) -> str:
@@ -207,8 +259,13 @@ class Ledger:
         if self.path.exists():
             try:
                 data = json.loads(self.path.read_text())
-            except json.JSONDecodeError as exc:
+            except (json.JSONDecodeError, UnicodeDecodeError) as exc:
                 raise StudyError(f"{self.path}: not valid JSON ({exc}); delete it to start over") from None
+            if not isinstance(data, dict):
+                raise StudyError(
+                    f"{self.path}: expected a JSON object (a study ledger), got {type(data).__name__}; "
+                    "delete it to start over"
+                )
             if data.get("profile_hash") != _hash(profile.to_dict()):
                 old = data.get("profile", {}).get("name")
                 raise StudyError(
@@ -313,8 +370,9 @@ def qualify_expert(profile: StudyProfile, out: Path) -> dict[str, Any]:
 
 
 def collect_data(profile: StudyProfile, out: Path, progress: bool) -> dict[str, Any]:
-    from dtcp_bench.data.collect import collect
+    from dtcp_bench.data.collect import PerturbConfig, collect
 
+    perturb = None if profile.collect_perturb is None else PerturbConfig(**profile.collect_perturb)
     summary = collect(
         profile.expert,
         profile.collect_suite,
@@ -323,6 +381,7 @@ def collect_data(profile: StudyProfile, out: Path, progress: bool) -> dict[str, 
         out / "data",
         workers=profile.workers,
         progress=progress,
+        perturb=perturb,
     )
     keep = ("episodes", "frames", "mean_driving_score")
     return {"root": str(out / "data"), **{k: summary[k] for k in keep if k in summary}}
@@ -341,23 +400,9 @@ def _train_one(args: tuple[dict[str, Any], str]) -> str:
 
 
 def train_students(profile: StudyProfile, out: Path, progress: bool) -> dict[str, Any]:
-    from dtcp_bench.models.config import TCPConfig
-    from dtcp_bench.train import TrainConfig
-
     jobs = []
     for run, model, seed, lam in profile.runs():
-        config = TrainConfig(
-            data=out / "data",
-            model=model,  # type: ignore[arg-type]
-            seed=seed,
-            epochs=profile.epochs,
-            batch_size=profile.batch_size,
-            lr=profile.lr,
-            keep_top_k=profile.keep_top_k,
-            device="cpu",
-            diversity_weight=lam,
-            network=TCPConfig(**profile.network),
-        )
+        config = train_config(profile, out, run, model, seed, lam)
         jobs.append((config.to_dict(), str(out / "train" / run)))
     workers = max(1, min(profile.workers, len(jobs)))
     if workers == 1:
@@ -372,15 +417,18 @@ def train_students(profile: StudyProfile, out: Path, progress: bool) -> dict[str
     return {"runs": {run: path for (run, *_), path in zip(profile.runs(), best, strict=True)}}
 
 
-def write_student_spec(path: Path, name: str, checkpoint: Path, description: str) -> Path:
-    """An agent spec for a student checkpoint (relative path, so the folder can move)."""
+def write_student_spec(
+    path: Path, name: str, checkpoint: Path, description: str, blind: bool = False
+) -> Path:
+    """An agent spec for a student checkpoint (relative path, so the folder can move); ``blind``: the camera
+    ablation (``TCPAgent(blind=True)``)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     rel = os.path.relpath(checkpoint, path.parent)
     path.write_text(
         f'name = "{name}"\n'
         f'entry_point = "{STUDENT_ENTRY_POINT}"\n'
         f'checkpoint = "{rel}"\n'
-        f'description = "{description}"\n'
+        f'description = "{description}"\n' + ("\n[kwargs]\nblind = true\n" if blind else "")
     )
     return path
 
@@ -437,6 +485,14 @@ def select_checkpoints(profile: StudyProfile, out: Path, progress: bool) -> dict
         write_student_spec(
             out / "agents" / f"{run}.toml", run, run_dir / "selected.pt", f"{label}, training seed {seed}"
         )
+        if lam is None and seed in profile.train_seeds[: profile.blind_seeds]:
+            write_student_spec(
+                out / "agents" / f"{run}_blind.toml",
+                f"{run}_blind",
+                run_dir / "selected.pt",
+                f"{label}, training seed {seed}, blind (every image at the normalisation mean)",
+                blind=True,
+            )
         chosen[run] = {"selected": best["file"], "global_ds": best["global_ds"]}
     return chosen
 
@@ -456,6 +512,9 @@ def evaluate_all(profile: StudyProfile, out: Path, progress: bool) -> dict[str, 
         if lam is not None:
             tags["diversity_weight"] = lam
         entries.append((run, str(out / "agents" / f"{run}.toml"), tags))
+        if lam is None and seed in profile.train_seeds[: profile.blind_seeds]:
+            blind_tags = {"method": f"{model}_blind", "train_seed": seed, "role": "ablation", "of": model}
+            entries.append((f"{run}_blind", str(out / "agents" / f"{run}_blind.toml"), blind_tags))
     for name, spec_path, tags in entries:
         summary = evaluate(
             spec_path,
@@ -470,6 +529,39 @@ def evaluate_all(profile: StudyProfile, out: Path, progress: bool) -> dict[str, 
         )
         results[name] = {"results": str(out / "eval" / name), "global_ds": global_driving_score(summary)}
     return results
+
+
+def learning_curve(profile: StudyProfile, out: Path, progress: bool) -> dict[str, Any]:
+    """Drive every learning-curve checkpoint of the curve run (``checkpoints/every/``) on the eval suite; the
+    report plots their DS against optimiser steps and frames seen, beside the run's open-loop metrics."""
+    from dtcp_bench.evaluate import evaluate
+    from dtcp_bench.experts.roach.qualify import global_driving_score
+
+    run, model, seed, _ = profile.runs()[0]
+    run_dir = out / "train" / run
+    points: dict[str, Any] = {}
+    for ckpt in sorted((run_dir / "checkpoints" / "every").glob("epoch_*.pt")):
+        epoch = int(ckpt.stem.split("_")[1])
+        spec = write_student_spec(
+            out / "curve" / f"{ckpt.stem}.toml", f"{run}_{ckpt.stem}", ckpt, f"{run} after epoch {epoch}"
+        )
+        summary = evaluate(
+            spec,
+            profile.eval_suite,
+            list(profile.eval_seeds),
+            out / "curve" / ckpt.stem,
+            workers=profile.workers,
+            resume=True,
+            max_routes=profile.eval_max_routes,
+            progress=progress,
+            tags={"method": model, "train_seed": seed, "role": "curve", "epoch": epoch},
+        )
+        points[ckpt.stem] = {
+            "epoch": epoch,
+            "results": str(out / "curve" / ckpt.stem),
+            "global_ds": global_driving_score(summary),
+        }
+    return {"run": str(run_dir), "points": points}
 
 
 def run_interpret(profile: StudyProfile, out: Path) -> dict[str, Any]:
@@ -488,12 +580,84 @@ def run_interpret(profile: StudyProfile, out: Path) -> dict[str, Any]:
     return {"out": str(out / "interpret"), "n_frames": summary.get("n_frames")}
 
 
-def make_report(profile: StudyProfile, out: Path, eval_outputs: dict[str, Any]) -> dict[str, Any]:
+def paper_differences(profile: StudyProfile) -> list[str]:
+    """What this profile does differently from the paper (DTCP, ICCV 2025, on TCP's recipe): the report's
+    notes."""
+    from dtcp_bench.models.config import TCPConfig
+    from dtcp_bench.train import TrainConfig
+
+    config = train_config(profile, Path("."), *profile.runs()[0])
+    net, paper_net = config.network, TCPConfig(resnet_depth=34, base_width=64, layer4_stride=2)
+    notes = [
+        f"World: highway-env towns and a top-down camera of {net.image_size[0]}×{net.image_size[1]} px, not "
+        "CARLA's 900×256 front camera; the leaderboard's scoring with thresholds scaled to this world.",
+        f"Expert: {profile.expert} (the paper distils Roach, an RL expert"
+        + (
+            "; a rule-based expert has no latent or value, so the feature and value losses are off)."
+            if "rule_based" in profile.expert
+            else ")."
+        ),
+        f"Encoder: ResNet-{net.resnet_depth} of base width {net.base_width} from random weights, layer-4 "
+        f"map {'8×8' if net.layer4_stride == 1 else 'at stride 2'} (paper: ImageNet "
+        f"ResNet-{paper_net.resnet_depth}, width 64, 8×29 map).",
+        f"Data: {profile.collect_episodes} episodes of {profile.collect_suite} at 10 Hz"
+        + (f", every {config.frame_stride}th frame" if config.frame_stride > 1 else "")
+        + (
+            ", with recovery data (steer offsets, the expert's clean labels)"
+            if profile.collect_perturb
+            else ""
+        )
+        + " (paper: 189K frames at 2 Hz from 4 CARLA towns).",
+    ]
+    tcp = TrainConfig()
+    changed = {
+        name: getattr(config, name)
+        for name in (
+            "schedule",
+            "warmup_steps",
+            "val_metric",
+            "samples_per_epoch",
+            "standstill_weight",
+            "restart_weight",
+            "speed_input_noise",
+            "augment_prob",
+            "bf16",
+        )
+        if getattr(config, name) != getattr(tcp, name)
+    }
+    budget = f"{profile.epochs} epochs, batch {profile.batch_size}, lr {profile.lr:g}"
+    notes.append(
+        f"Training: {budget} (TCP: 60 epochs, batch 32 per GPU, lr 1e-4, StepLR); also "
+        + (", ".join(f"{k} = {v}" for k, v in changed.items()) if changed else "nothing else")
+        + ". Every such setting is the same for TCP and DTCP."
+    )
+    notes.append(
+        f"Selection: the best of the top-{profile.keep_top_k} by the {config.val_metric} validation metric, "
+        f"driven on {profile.select_suite} (paper: top-3 by val_loss on validation routes)."
+    )
+    return notes
+
+
+def make_report(
+    profile: StudyProfile, out: Path, eval_outputs: dict[str, Any], curve: dict[str, Any] | None = None
+) -> dict[str, Any]:
     from dtcp_bench.report.build import build_report
 
     folders = [Path(v["results"]) for v in eval_outputs.values()]
     interpret_dir = out / "interpret" if profile.interpret else None
-    path = build_report(folders, out / "report", n_boot=profile.n_boot, seed=0, interpret_dir=interpret_dir)
+    train_runs: dict[str, list[str]] = {}
+    for run, model, _seed, lam in profile.runs():
+        method = model if lam is None else f"dtcp_l{lam:g}"
+        train_runs.setdefault(method, []).append(str(out / "train" / run))
+    diagnostics_info = {"train_runs": train_runs, "curve": curve, "notes": paper_differences(profile)}
+    path = build_report(
+        folders,
+        out / "report",
+        n_boot=profile.n_boot,
+        seed=0,
+        interpret_dir=interpret_dir,
+        diagnostics_info=diagnostics_info,
+    )
     return {"report": str(path)}
 
 
@@ -515,12 +679,19 @@ def run_study(
           lambda: qualify_expert(profile, out), echo)  # fmt: skip
     collect_inputs = [expert_id, p["collect_suite"], p["collect_episodes"], p["collect_seed"]]
     _step(ledger, "collect", collect_inputs, lambda: collect_data(profile, out, progress), echo)
+    collect_inputs += [p["collect_perturb"]] if p["collect_perturb"] is not None else []
     train_inputs = [collect_inputs, profile.runs(), p["epochs"], p["batch_size"], p["lr"], p["network"]]
+    train_inputs += [p["train"], p["curve_every_epochs"]] if p["train"] or p["curve_every_epochs"] else []
     _step(ledger, "train", train_inputs, lambda: train_students(profile, out, progress), echo)
     select_inputs = [train_inputs, p["select_suite"], p["select_max_routes"], p["select_seeds"]]
     _step(ledger, "select", select_inputs, lambda: select_checkpoints(profile, out, progress), echo)
     eval_inputs = [select_inputs, p["eval_suite"], p["eval_max_routes"], p["eval_seeds"], p["expert_rows"]]
+    eval_inputs += [p["blind_seeds"]] if p["blind_seeds"] else []
     evaluated = _step(ledger, "evaluate", eval_inputs, lambda: evaluate_all(profile, out, progress), echo)
+    curve = None
+    if profile.curve_every_epochs:
+        curve_inputs = [train_inputs, p["eval_suite"], p["eval_max_routes"], p["eval_seeds"]]
+        curve = _step(ledger, "curve", curve_inputs, lambda: learning_curve(profile, out, progress), echo)
     if profile.interpret:
         interp_inputs = [
             select_inputs,
@@ -530,7 +701,10 @@ def run_study(
         ]
         _step(ledger, "interpret", interp_inputs, lambda: run_interpret(profile, out), echo)
     report_inputs = [eval_inputs, p["n_boot"], p["interpret"]]
-    _step(ledger, "report", report_inputs, lambda: make_report(profile, out, evaluated), echo)
+    report_inputs += (
+        [REPORT_VERSION, p["curve_every_epochs"]] if p["curve_every_epochs"] else [REPORT_VERSION]
+    )
+    _step(ledger, "report", report_inputs, lambda: make_report(profile, out, evaluated, curve), echo)
     ledger.data["wall_s_this_invocation"] = round(time.perf_counter() - start, 1)
     ledger.data["wall_s_total"] = round(sum(s["wall_s"] for s in ledger.data["steps"].values()), 1)
     ledger.save()

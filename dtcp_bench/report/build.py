@@ -16,7 +16,7 @@ from typing import Any
 import pandas as pd
 
 from dtcp_bench.errors import ConfigError
-from dtcp_bench.report import plots, stats, tables
+from dtcp_bench.report import diagnostics, plots, stats, tables
 from dtcp_bench.report.analysis import DEFAULT_BASELINE, DEFAULT_TREATMENT, Analysis, analyse, display_name
 from dtcp_bench.report.load import RunInfo, load_runs
 
@@ -208,6 +208,73 @@ def _interpret_section(folder: Path, out: Path) -> str:
     return _section("Interpretability (the paper's Tables 3 and 4)", body)
 
 
+def _diagnostics_sections(
+    frame: pd.DataFrame, diag: dict[str, Any], out: Path, n_boot: int, seed: int
+) -> tuple[str, dict[str, Any]]:
+    """Markdown of the camera ablation, open-loop metrics, learning curve and the study's notes (what
+    differs from the paper), with their tables and figure written under ``out``; and their numbers."""
+    parts, numbers = [], {}
+    ablation = diagnostics.camera_ablation(frame, n_boot=min(n_boot, 2000), seed=seed)
+    if ablation is not None:
+        shown = ablation.copy()
+        shown["camera worth [DS]"] = [
+            f"{m:+.1f} [{lo:+.1f}, {hi:+.1f}]"
+            for m, lo, hi in zip(
+                ablation["camera worth [DS]"], ablation["low"], ablation["high"], strict=True
+            )
+        ]
+        shown = shown.drop(columns=["low", "high"]).round(1)
+        _write_table(out, "camera_ablation", ablation, shown, "DS with and without the camera.")
+        parts.append(
+            _section(
+                "Camera ablation: what the image is worth",
+                tables.to_markdown(shown)
+                + "\nThe same students driven with every camera image at the normalisation mean (an all-zero "
+                "input tensor), on the same routes and evaluation seeds: the difference is what they take "
+                "from the camera; 95% bootstrap interval over routes and training seeds.\n",
+            )
+        )
+        numbers["camera_ablation"] = _records(ablation)
+    open_loop = diagnostics.open_loop_table(diag.get("train_runs", {}))
+    if open_loop is not None:
+        _write_table(out, "open_loop", open_loop, open_loop, "Open-loop metrics on held-out episodes.")
+        parts.append(
+            _section(
+                "Open-loop metrics (held-out training episodes)",
+                tables.to_markdown(open_loop)
+                + "\nPer run, the epoch of its selected checkpoint, on the episodes it held out; mean ± std "
+                "over runs. Control metrics are the decoded control branch's; brake recall counts the frames "
+                "where the expert brakes (brake > 0.1) and the student's control branch does too, per the "
+                "rule-based expert's binding reason; go recall: standstill frames where the expert moves "
+                "off and the student gives throttle.\n",
+            )
+        )
+        numbers["open_loop"] = _records(open_loop)
+    curve_info = diag.get("curve")
+    if curve_info:
+        curve = diagnostics.learning_curve(curve_info["run"], curve_info.get("points", {}))
+        if curve is not None:
+            _write_table(out, "learning_curve", curve, curve.round(3), "Learning curve of one run.")
+            name = Path(curve_info["run"]).name
+            fig = diagnostics.plot_learning_curve(
+                curve, out / FIGURES_DIR / "learning_curve.png", f"learning curve: {name}"
+            )
+            parts.append(
+                _section(
+                    f"Learning curve ({name})",
+                    tables.to_markdown(curve.round(3))
+                    + "\nDS: the checkpoint of that epoch driven on the evaluation suite (closed loop); the "
+                    "other columns are the run's validation figures of each epoch (open loop).\n\n"
+                    f"![learning curve]({fig.relative_to(out).as_posix()})\n",
+                )
+            )
+            numbers["learning_curve"] = _records(curve)
+    notes = diag.get("notes")
+    if notes:
+        parts.append(_section("What differs from the paper", "".join(f"- {n}\n" for n in notes)))
+    return "\n".join(parts), numbers
+
+
 def build_report(
     folders: Iterable[str | Path],
     out_dir: str | Path,
@@ -217,11 +284,15 @@ def build_report(
     b: str = DEFAULT_BASELINE,
     confidence: float = stats.DEFAULT_CONFIDENCE,
     interpret_dir: str | Path | None = None,
+    diagnostics_info: dict[str, Any] | None = None,
 ) -> Path:
     """Write report.md, tables/*.csv, tables/*.tex, figures/*.png and stats.json under ``out_dir``.
 
     Returns the path of report.md. ``interpret_dir`` (the output of ``dtcp-bench interpret``) adds its
     tables (Shared Interest, concept IoU, saliency–steering correlation) and EigenCam figure, read as is.
+    ``diagnostics_info`` (the study passes it): ``train_runs`` (method → training run folders, for the
+    open-loop table), ``curve`` (``{"run": folder, "points": {name: {"epoch", "global_ds"}}}``) and
+    ``notes`` (what differs from the paper); the camera ablation comes from blind rows in the results.
 
     ``a`` − ``b`` is the compared pair (methods as grouped by :func:`dtcp_bench.report.load.load_runs`:
     ``tags.method``, else the agent's name).
@@ -288,16 +359,20 @@ def build_report(
         )
     rel = {name: p.relative_to(out).as_posix() for name, p in figures.items()}
 
+    diag_text, diag_numbers = _diagnostics_sections(frame, diagnostics_info or {}, out, n_boot, seed)
     payload = {
         "format": REPORT_FORMAT,
         "inputs": [r.to_dict() for r in results.runs],
         "analysis": analysis.to_dict(),
         "tables": {name: _records(t) for name, t in numeric.items() if name not in ("statistics", "runs")},
+        "diagnostics": diag_numbers,
         "figures": rel,
     }
     (out / STATS_FILE).write_text(json.dumps(_clean(payload), indent=2, allow_nan=False) + "\n")
     report = out / REPORT_FILE
     text = _render(results.runs, analysis, shown, rel, len(folders))
+    if diag_text:
+        text += "\n" + diag_text
     if interpret_dir is not None:
         text += "\n" + _interpret_section(Path(interpret_dir), out)
     report.write_text(text)

@@ -58,7 +58,16 @@ def test_smoke_study_end_to_end_and_resume(tmp_path: Path) -> None:
     out = tmp_path / "study"
     ledger = run_study(get_profile("smoke"), out, progress=False, echo=lambda _: None)
     steps = ledger["steps"]
-    assert set(steps) == {"qualify", "collect", "train", "select", "evaluate", "interpret", "report"}
+    assert set(steps) == {
+        "qualify",
+        "collect",
+        "train",
+        "select",
+        "evaluate",
+        "curve",
+        "interpret",
+        "report",
+    }
     assert all(s["status"] == "done" for s in steps.values())
     # separate seeds, recorded
     assert ledger["seeds"] == {"collect": 0, "train": [0, 1], "select": [0], "eval": [0]}
@@ -70,9 +79,23 @@ def test_smoke_study_end_to_end_and_resume(tmp_path: Path) -> None:
         manifest = json.loads((out / "eval" / run / "manifest.json").read_text())
         assert manifest["tags"]["method"] == run.split("_")[0]
         assert manifest["tags"]["train_seed"] == int(run[-1])
+    # the blind ablation of seed 0 of each method, and the learning curve of tcp_s0 (one point per epoch)
+    for method in ("tcp", "dtcp"):
+        manifest = json.loads((out / "eval" / f"{method}_s0_blind" / "manifest.json").read_text())
+        assert manifest["tags"]["method"] == f"{method}_blind" and manifest["tags"]["train_seed"] == 0
+    assert sorted(steps["curve"]["outputs"]["points"]) == ["epoch_001", "epoch_002"]
+    assert json.loads((out / "data" / "manifest.json").read_text())["provenance"]["perturb"]["rate"] == 0.2
     report = out / "report" / "report.md"
     text = report.read_text()
     assert "TCP" in text and "DTCP" in text and "erdict" in text
+    for section in (
+        "Camera ablation",
+        "Open-loop metrics",
+        "Learning curve (tcp_s0)",
+        "differs from the paper",
+    ):
+        assert section in text, section
+    assert (out / "report" / "figures" / "learning_curve.png").exists()
     assert (out / "interpret" / "interpret.json").exists()
     # a second run finds everything done and redoes nothing
     again = run_study(get_profile("smoke"), out, progress=False, echo=lambda _: None)
