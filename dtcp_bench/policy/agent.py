@@ -35,6 +35,7 @@ from dtcp_bench.errors import ConfigError
 from dtcp_bench.models.checkpoint import load_checkpoint
 from dtcp_bench.policy.controllers import (
     ControllerConfig,
+    CreepRule,
     SituationFusion,
     WaypointController,
     action_to_control,
@@ -73,6 +74,7 @@ class TCPAgent:
         self.controller_config = ControllerConfig.from_dict(dict(controller or {}), "kwargs.controller")
         self.waypoint_controller = WaypointController(self.controller_config)
         self.fusion = SituationFusion(self.controller_config)
+        self.creep = CreepRule(self.controller_config)
         self.normalise = Normalisation()
         if not isinstance(blind, bool):
             raise ConfigError(None, "kwargs.blind", "true or false", blind)
@@ -85,6 +87,7 @@ class TCPAgent:
         self.steps = 0
         self.waypoint_controller.reset()
         self.fusion.reset()
+        self.creep.reset()
         self.debug = {}
 
     @torch.inference_mode()
@@ -121,6 +124,7 @@ class TCPAgent:
         else:
             control = ctrl if self.mode == "control" else traj
             self.fusion.fuse(ctrl, traj)  # keeps the turning detector's history comparable across modes
+        control, creeping = self.creep.apply(control, speed)
         if self.steps < self.warmup_steps:
             control = np.zeros(3)
         self.steps += 1
@@ -135,6 +139,7 @@ class TCPAgent:
             "steer_ctrl": float(ctrl[2]),
             "steer_traj": float(traj[2]),
             "turning": turning,
+            "creeping": creeping,
             "control": control,
             **{f"traj_{k}": v for k, v in traj_info.items()},
         }

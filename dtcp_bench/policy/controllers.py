@@ -54,6 +54,15 @@ class ControllerConfig:
     turn_history: int = 10  # [steps] of |fused steer| kept by the turning detector
     turn_steer: float = 0.1  # [-] |steer| counted as turning
     turn_count: int = 5  # [steps] turning when more than this many of the history exceed turn_steer
+    # creep rule (TransFuser's agent has one; not in TCP): after standing still this long the agent drives
+    # at creep_throttle for creep_duration whatever the network says (steering as fused), then listens again.
+    # It breaks the inertia deadlock (a student that has stopped and keeps predicting "stay stopped") at the
+    # price of creeping at red lights it waits at too long. 0 switches it off.
+    creep_after: float = 0.0  # [s] of standstill before a creep; 0: off
+    creep_duration: float = 1.0  # [s]
+    creep_throttle: float = 0.5  # [-]
+    creep_speed: float = 0.1  # [m/s] below this the ego counts as standing still
+    control_hz: float = 10.0  # [Hz] the rate act() is called at (RouteDrive's policy frequency)
 
     @classmethod
     def from_dict(cls, raw: dict[str, Any], where: str = "controller") -> ControllerConfig:
@@ -193,3 +202,33 @@ class SituationFusion:
         self.history.append(abs(steer))
         self.turning = sum(1 for s in self.history if s > c.turn_steer) > c.turn_count
         return np.array([throttle, brake, steer], dtype=np.float64)
+
+
+class CreepRule:
+    """The creep rule of :class:`ControllerConfig` (``creep_after`` > 0): counts standstill steps and, once
+    they reach ``creep_after``, overrides throttle and brake for ``creep_duration``."""
+
+    def __init__(self, config: ControllerConfig | None = None) -> None:
+        self.config = config or ControllerConfig()
+        self.reset()
+
+    def reset(self) -> None:
+        self.still_steps = 0
+        self.creep_steps = 0
+        self.creeps = 0  # how many creeps this episode (debug, reports)
+
+    def apply(self, control: np.ndarray, speed: float) -> tuple[np.ndarray, bool]:
+        """(control, creeping now) after the rule; ``control`` is (throttle, brake, steer)."""
+        c = self.config
+        if c.creep_after <= 0:
+            return control, False
+        if self.creep_steps == 0:
+            self.still_steps = self.still_steps + 1 if speed < c.creep_speed else 0
+            if self.still_steps >= round(c.creep_after * c.control_hz):
+                self.creep_steps = max(1, round(c.creep_duration * c.control_hz))
+                self.still_steps = 0
+                self.creeps += 1
+        if self.creep_steps == 0:
+            return control, False
+        self.creep_steps -= 1
+        return np.array([c.creep_throttle, 0.0, float(control[2])], dtype=np.float64), True

@@ -262,3 +262,21 @@ def test_wrapper_lets_the_agent_drive_and_reports_its_action(tmp_path: Path) -> 
         assert info["agent_action"].shape == (3,)
     _, _, _, _, info = env.step(np.array([0.0, 1.0, 0.0], dtype=np.float32))  # override, agent still acts
     assert info["agent_action"].shape == (3,)
+
+
+def test_creep_rule_drives_off_after_a_long_standstill_then_listens_again() -> None:
+    from dtcp_bench.policy.controllers import ControllerConfig, CreepRule
+
+    rule = CreepRule(ControllerConfig(creep_after=1.0, creep_duration=0.3, creep_throttle=0.4))
+    hold = np.array([0.0, 1.0, 0.05])
+    out = [rule.apply(hold, speed=0.0) for _ in range(14)]
+    creeping = [on for _, on in out]
+    # 10 steps (1 s at 10 Hz) of standstill, then 3 steps of creep, then the network's brake again
+    assert creeping == [False] * 9 + [True] * 3 + [False] * 2
+    np.testing.assert_array_equal(out[9][0], [0.4, 0.0, 0.05])  # throttle, no brake, the fused steer kept
+    np.testing.assert_array_equal(out[12][0], hold)
+    assert rule.creeps == 1
+    moving = CreepRule(ControllerConfig(creep_after=1.0))
+    assert not any(moving.apply(hold, speed=2.0)[1] for _ in range(50))  # only standstill counts
+    off = CreepRule(ControllerConfig())
+    assert not any(off.apply(hold, speed=0.0)[1] for _ in range(500))  # off by default (TCP has none)
