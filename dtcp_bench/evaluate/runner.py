@@ -23,7 +23,7 @@ import shutil
 import sys
 import time
 import traceback
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -120,8 +120,145 @@ def _now() -> str:
 StepHook = Callable[[Any], None]
 
 
+class _RouteDrive:
+    """One grid cell driven step by step from outside, so that one agent can drive several at once.
+
+    ``start`` resets the world (a failure there ends the run at once); then, while not ``done``: when
+    ``wants_action``, give the agent ``agent_obs()`` and pass its action to ``step`` (or ``fail`` with why the
+    agent could not act); ``finish`` scores the run. The action holds on the ticks between decisions.
+    """
+
+    def __init__(self, runner: RouteRunner, env: Any, task: RouteTask, on_step: StepHook | None) -> None:
+        self.runner, self.env, self.task, self.on_step = runner, env, task, on_step
+        self.failure: dict[str, Any] | None = None
+        self.crashed_at_reset: tuple[RouteScore, dict[str, Any]] | None = None
+        self.scorer: Any = None
+        self.obs: Any = None
+        self.action: Any = None
+        self.max_steps = 0
+
+    def start(self) -> None:
+        from dtcp_bench.evaluate.scorer import RouteScorer
+
+        task = self.task
+        try:
+            self.obs, _ = self.env.reset(seed=task.episode_seed, options={"route": task.request})
+            self.scorer = RouteScorer(self.env.unwrapped, self.runner.criteria)
+        except Exception as exc:  # the world could not build this route: nothing was driven
+            detail = {"reason": FAILURE_SIMULATION_CRASHED, "where": "reset", **_exception_detail(exc)}
+            log.warning("route %s seed %d: simulation crashed at reset: %s", task.route_id, task.seed, exc)
+            score = score_route(
+                route_id=task.route_id,
+                index=task.route_index,
+                rc=0.0,
+                completed=False,
+                infractions=[],
+                route_length=0.0,
+                failure=FAILURE_SIMULATION_CRASHED,
+                criteria=self.runner.criteria,
+            )
+            self.crashed_at_reset = (
+                score,
+                {"failure": detail, "infraction_events": [], "_meta": {"duration_game": 0.0}},
+            )
+            return
+        if self.on_step is not None:
+            self.on_step(self.env.unwrapped)
+        self.max_steps = self.scorer.max_steps(float(self.env.unwrapped.config["policy_frequency"]))
+
+    @property
+    def done(self) -> bool:
+        return (
+            self.crashed_at_reset is not None
+            or self.failure is not None
+            or self.scorer.done
+            or self.scorer.steps >= self.max_steps
+        )
+
+    @property
+    def wants_action(self) -> bool:
+        """Whether this tick is one of the agent's decisions (its own rate)."""
+        return bool(self.scorer.steps % self.runner.agent_period == 0)
+
+    def agent_obs(self) -> dict[str, Any]:
+        agent_obs = dict(self.obs)
+        if self.runner.spec.privileged:
+            agent_obs["privileged"] = self.env.unwrapped.privileged(bev=self.runner.spec.bev)
+        return agent_obs
+
+    def fail(self, where: str, exc: BaseException) -> None:
+        """The agent raised ("reset" or "act"): the run ends as "Agent crashed"."""
+        self.failure = {"reason": FAILURE_AGENT_CRASHED, "where": where, **_exception_detail(exc)}
+
+    def step(self, action: Any) -> None:
+        """Tick the world once with ``action`` (the new decision, or None to hold the last one)."""
+        if action is not None:
+            problem = check_action(action)
+            if problem is not None:
+                self.failure = {
+                    "reason": FAILURE_AGENT_CRASHED,
+                    "where": "action",
+                    "exception": "MalformedAction",
+                    "message": problem,
+                    "traceback": "",
+                }
+                return
+            self.action = action
+        try:
+            self.obs, _, _, _, info = self.env.step(np.asarray(self.action, dtype=np.float64))
+        except Exception as exc:
+            self.failure = {"reason": FAILURE_SIMULATION_CRASHED, "where": "step", **_exception_detail(exc)}
+            return
+        self.scorer.update(info.get("events", ()))
+        if self.on_step is not None:
+            self.on_step(self.env.unwrapped)
+
+    def finish(self) -> tuple[RouteScore, dict[str, Any]]:
+        if self.crashed_at_reset is not None:
+            return self.crashed_at_reset
+        task, scorer, failure = self.task, self.scorer, self.failure
+        if failure is not None:
+            failure = {**failure, "step": scorer.steps, "time": scorer.time}
+            log.warning(
+                "route %s seed %d: %s (%s: %s)",
+                task.route_id,
+                task.seed,
+                failure["reason"],
+                failure.get("exception"),
+                failure.get("message"),
+            )
+        score = scorer.finish(task.route_id, task.route_index, failure["reason"] if failure else "")
+        unwrapped = self.env.unwrapped
+        extra = {
+            "failure": failure,
+            "infraction_events": [inf.to_dict() for inf in scorer.infractions],
+            "route": {
+                "town": unwrapped.town.name if unwrapped.town is not None else None,
+                "weather": unwrapped.weather.value,
+                "dense_length": scorer.dense.length,
+                "keypoint_length": scorer.keypoint_length,
+            },
+            "_meta": {
+                "duration_game": scorer.time,
+                "total_steps": scorer.steps,
+                "dense_length": scorer.dense.length,
+                "timeout_limit": scorer.timeout.limit,
+            },
+        }
+        return score, extra
+
+    @property
+    def world_failed(self) -> bool:
+        """A world that failed is not reused: the next route builds a fresh one."""
+        if self.crashed_at_reset is not None:
+            return True
+        return self.failure is not None and self.failure["reason"] == FAILURE_SIMULATION_CRASHED
+
+
 class RouteRunner:
-    """Runs grid cells one after the other with one env and one agent (one per worker process)."""
+    """Runs grid cells with one agent (one per worker process): one after the other (:meth:`run`), or, for
+    an agent that drives several episodes at once (``act_batch``, ``batch_width`` > 1), that many in
+    lockstep with one env each (:meth:`run_many`): every tick, one batched call for all of them."""
 
     def __init__(
         self,
@@ -144,20 +281,33 @@ class RouteRunner:
         self.criteria = criteria
         self.render_mode = render_mode
         self.agent_period = int(agent_period)  # env ticks per agent decision
-        self._env: Any = None
+        self._envs: dict[int, Any] = {}
+
+    @property
+    def lanes(self) -> int:
+        """Episodes this runner drives at once: the agent's ``batch_width`` when it has ``act_batch``."""
+        width = int(getattr(self.agent, "batch_width", 1))
+        return width if width > 1 and hasattr(self.agent, "act_batch") else 1
+
+    def _env(self, lane: int = 0) -> Any:
+        if lane not in self._envs:
+            from dtcp_bench.world.env import RouteDriveEnv
+
+            self._envs[lane] = RouteDriveEnv(config=dict(self.env_config), render_mode=self.render_mode)
+        return self._envs[lane]
 
     @property
     def env(self) -> Any:
-        if self._env is None:
-            from dtcp_bench.world.env import RouteDriveEnv
+        return self._env(0)
 
-            self._env = RouteDriveEnv(config=dict(self.env_config), render_mode=self.render_mode)
-        return self._env
+    def _close_lane(self, lane: int) -> None:
+        env = self._envs.pop(lane, None)
+        if env is not None:
+            env.close()
 
     def close(self) -> None:
-        if self._env is not None:
-            self._env.close()
-            self._env = None
+        for lane in list(self._envs):
+            self._close_lane(lane)
 
     def _base(self, task: RouteTask) -> dict[str, Any]:
         return {
@@ -168,120 +318,99 @@ class RouteRunner:
             **self.header,
         }
 
-    def run(self, task: RouteTask, on_step: StepHook | None = None) -> dict[str, Any]:
-        """Run one cell; writes the "Started" line before and the full record after (when writing)."""
+    def _started(self, task: RouteTask) -> tuple[str, float]:
+        """Write the "Started" line of a cell (when writing); (its start time, its clock)."""
         started_at = _now()
         if self.records_path is not None:
             append_jsonl(
                 self.records_path,
                 {**self._base(task), "status": STATUS_STARTED, "wallclock": {"started_at": started_at}},
             )
-        t0 = time.perf_counter()
-        score, extra = self._drive(task, on_step)
+        return started_at, time.perf_counter()
+
+    def _record(self, task: RouteTask, drive: _RouteDrive, started: tuple[str, float]) -> dict[str, Any]:
+        """Score a finished drive and write its full record (when writing)."""
+        score, extra = drive.finish()
         meta_extra = extra.pop("_meta", {})
         record = {**self._base(task), **score.to_dict(), **extra}
         record["meta"] = {**record["meta"], **meta_extra}
         record["wallclock"] = {
-            "duration_system": time.perf_counter() - t0,
-            "started_at": started_at,
+            "duration_system": time.perf_counter() - started[1],
+            "started_at": started[0],
             "finished_at": _now(),
         }
         if self.records_path is not None:
             append_jsonl(self.records_path, record)
         return record
 
-    def _drive(self, task: RouteTask, on_step: StepHook | None) -> tuple[RouteScore, dict[str, Any]]:
-        from dtcp_bench.evaluate.scorer import RouteScorer
-
-        failure: dict[str, Any] | None = None
-        env = self.env
-        seed = task.episode_seed
-        try:
-            obs, _ = env.reset(seed=seed, options={"route": task.request})
-            scorer = RouteScorer(env.unwrapped, self.criteria)
-        except Exception as exc:  # the world could not build this route: nothing was driven
-            detail = {"reason": FAILURE_SIMULATION_CRASHED, "where": "reset", **_exception_detail(exc)}
-            log.warning("route %s seed %d: simulation crashed at reset: %s", task.route_id, task.seed, exc)
-            score = score_route(
-                route_id=task.route_id,
-                index=task.route_index,
-                rc=0.0,
-                completed=False,
-                infractions=[],
-                route_length=0.0,
-                failure=FAILURE_SIMULATION_CRASHED,
-                criteria=self.criteria,
-            )
-            self.close()  # a world that failed is not reused: the next route builds a fresh one
-            return score, {"failure": detail, "infraction_events": [], "_meta": {"duration_game": 0.0}}
-        unwrapped = env.unwrapped
-        try:
-            self.agent.reset(seed=seed)
-        except Exception as exc:
-            failure = {"reason": FAILURE_AGENT_CRASHED, "where": "reset", **_exception_detail(exc)}
-        if on_step is not None:
-            on_step(unwrapped)
-        policy_hz = float(unwrapped.config["policy_frequency"])
-        max_steps = scorer.max_steps(policy_hz)
-        action: Any = None
-        while failure is None and not scorer.done and scorer.steps < max_steps:
-            if scorer.steps % self.agent_period == 0:  # the agent's own rate; the action holds in between
-                agent_obs = dict(obs)
-                if self.spec.privileged:
-                    agent_obs["privileged"] = unwrapped.privileged(bev=self.spec.bev)
-                try:
-                    action = self.agent.act(agent_obs)
-                except Exception as exc:
-                    failure = {"reason": FAILURE_AGENT_CRASHED, "where": "act", **_exception_detail(exc)}
-                    break
-                problem = check_action(action)
-                if problem is not None:
-                    failure = {
-                        "reason": FAILURE_AGENT_CRASHED,
-                        "where": "action",
-                        "exception": "MalformedAction",
-                        "message": problem,
-                        "traceback": "",
-                    }
-                    break
+    def run(self, task: RouteTask, on_step: StepHook | None = None) -> dict[str, Any]:
+        """Run one cell; writes the "Started" line before and the full record after (when writing)."""
+        started = self._started(task)
+        drive = _RouteDrive(self, self.env, task, on_step)
+        drive.start()
+        if drive.crashed_at_reset is None:
             try:
-                obs, _, _, _, info = env.step(np.asarray(action, dtype=np.float64))
+                self.agent.reset(seed=task.episode_seed)
             except Exception as exc:
-                failure = {"reason": FAILURE_SIMULATION_CRASHED, "where": "step", **_exception_detail(exc)}
+                drive.fail("reset", exc)
+        while not drive.done:
+            action = None
+            if drive.wants_action:
+                try:
+                    action = self.agent.act(drive.agent_obs())
+                except Exception as exc:
+                    drive.fail("act", exc)
+                    break
+            drive.step(action)
+        record = self._record(task, drive, started)
+        if drive.world_failed:
+            self._close_lane(0)
+        return record
+
+    def run_many(self, tasks: Sequence[RouteTask]) -> Iterator[dict[str, Any]]:
+        """Run cells ``lanes`` at a time in lockstep, each in its own env; yields each record as it finishes.
+        An exception from the batched ``act_batch`` fails every cell that was in it ("Agent crashed")."""
+        agent: Any = self.agent
+        queue = list(tasks)
+        lanes: dict[int, tuple[RouteTask, _RouteDrive, tuple[str, float]]] = {}
+
+        def load(lane: int) -> None:
+            while queue:
+                task = queue.pop(0)
+                started = self._started(task)
+                drive = _RouteDrive(self, self._env(lane), task, None)
+                drive.start()
+                if drive.crashed_at_reset is None:
+                    try:
+                        agent.reset_slot(lane, seed=task.episode_seed)
+                    except Exception as exc:
+                        drive.fail("reset", exc)
+                lanes[lane] = (task, drive, started)
+                return
+
+        for lane in range(self.lanes):
+            load(lane)
+        while lanes:
+            for lane in [k for k, (_, drive, _) in lanes.items() if drive.done]:
+                task, drive, started = lanes.pop(lane)
+                yield self._record(task, drive, started)
+                if drive.world_failed:
+                    self._close_lane(lane)
+                load(lane)
+            if not lanes:
                 break
-            scorer.update(info.get("events", ()))
-            if on_step is not None:
-                on_step(unwrapped)
-        if failure is not None:
-            failure = {**failure, "step": scorer.steps, "time": scorer.time}
-            log.warning(
-                "route %s seed %d: %s (%s: %s)",
-                task.route_id,
-                task.seed,
-                failure["reason"],
-                failure.get("exception"),
-                failure.get("message"),
-            )
-        score = scorer.finish(task.route_id, task.route_index, failure["reason"] if failure else "")
-        extra = {
-            "failure": failure,
-            "infraction_events": [inf.to_dict() for inf in scorer.infractions],
-            "route": {
-                "town": unwrapped.town.name if unwrapped.town is not None else None,
-                "weather": unwrapped.weather.value,
-                "dense_length": scorer.dense.length,
-                "keypoint_length": scorer.keypoint_length,
-            },
-            "_meta": {
-                "duration_game": scorer.time,
-                "total_steps": scorer.steps,
-                "dense_length": scorer.dense.length,
-                "timeout_limit": scorer.timeout.limit,
-            },
-        }
-        if failure is not None and failure["reason"] == FAILURE_SIMULATION_CRASHED:
-            self.close()  # a world that failed is not reused: the next route builds a fresh one
-        return score, extra
+            deciding = sorted(k for k, (_, drive, _) in lanes.items() if drive.wants_action)
+            actions: dict[int, Any] = {}
+            if deciding:
+                try:
+                    chosen = agent.act_batch([lanes[k][1].agent_obs() for k in deciding], deciding)
+                    actions = dict(zip(deciding, chosen, strict=True))
+                except Exception as exc:
+                    for k in deciding:
+                        lanes[k][1].fail("act", exc)
+                    continue
+            for k, (_, drive, _) in lanes.items():
+                drive.step(actions.get(k))
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -321,11 +450,14 @@ def _init_worker(
     )
 
 
-def _run_in_worker(task: RouteTask) -> dict[str, Any]:
+def _run_in_worker(tasks: list[RouteTask]) -> list[dict[str, Any]]:
+    """A chunk of cells in this worker: in lockstep when its agent drives several at once, else in turn."""
     if _WORKER_ERROR is not None:
         raise _WORKER_ERROR
     assert _WORKER is not None, "worker not initialised"
-    return _WORKER.run(task)
+    if _WORKER.lanes > 1:
+        return list(_WORKER.run_many(tasks))
+    return [_WORKER.run(task) for task in tasks]
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -584,22 +716,25 @@ def _run_grid(
     from tqdm import tqdm
 
     bar = tqdm(total=len(todo), unit="route", desc=f"evaluate {spec.name}", disable=not progress)
+    runner = RouteRunner(spec, agent, env_config, header, records_path, criteria, agent_period=agent_period)
+    lanes = runner.lanes
     try:
         if workers == 1 or len(todo) <= 1:
-            runner = RouteRunner(
-                spec, agent, env_config, header, records_path, criteria, agent_period=agent_period
-            )
             try:
-                for task in todo:
-                    _report(runner.run(task), bar)
+                records = runner.run_many(todo) if lanes > 1 else (runner.run(task) for task in todo)
+                for record in records:
+                    _report(record, bar)
             finally:
                 runner.close()
             return
+        # a worker takes `lanes` cells at a time (one each when the agent drives one episode at once)
+        chunks = [todo[i : i + lanes] for i in range(0, len(todo), lanes)]
         initargs = (str(spec.path), env_config, header, str(records_path), criteria, agent_period)
-        pool = single_threaded_pool(min(workers, len(todo)), _init_worker, initargs)
+        pool = single_threaded_pool(min(workers, len(chunks)), _init_worker, initargs)
         with pool:
-            for record in pool.imap_unordered(_run_in_worker, todo, chunksize=1):
-                _report(record, bar)
+            for finished in pool.imap_unordered(_run_in_worker, chunks, chunksize=1):
+                for record in finished:
+                    _report(record, bar)
     finally:
         bar.close()
 

@@ -24,13 +24,14 @@ are worth; the study reports it beside each method.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 import torch
 
-from dtcp_bench.data.dataset import Normalisation, command_one_hot
+from dtcp_bench.data.dataset import Normalisation, command_one_hot_batch
 from dtcp_bench.errors import ConfigError
 from dtcp_bench.models.checkpoint import load_checkpoint
 from dtcp_bench.policy.controllers import (
@@ -45,8 +46,34 @@ from dtcp_bench.policy.controllers import (
 MODES = ("fusion", "control", "trajectory")
 
 
+class _Slot:
+    """The per-episode state of one of the agent's lanes (its controllers' histories, step count)."""
+
+    def __init__(self, config: ControllerConfig) -> None:
+        self.waypoint_controller = WaypointController(config)
+        self.fusion = SituationFusion(config)
+        self.creep = CreepRule(config)
+        self.reset()
+
+    def reset(self) -> None:
+        self.steps = 0
+        self.waypoint_controller.reset()
+        self.fusion.reset()
+        self.creep.reset()
+        self.debug: dict[str, Any] = {}
+
+
 class TCPAgent:
-    """A trained TCP or DTCP checkpoint driving from the camera (see the module docstring)."""
+    """A trained TCP or DTCP checkpoint driving from the camera (see the module docstring).
+
+    ``batch_width`` > 1 lets one agent drive that many episodes at once (:meth:`act_batch`, which the
+    evaluator's lockstep workers call: one batched forward pass per step for all of them). Every forward pass
+    then runs on exactly ``batch_width`` rows, the unused ones zero: on this CPU a row's outputs are bit for
+    bit the same whatever the other rows hold and wherever it sits, but not across batch sizes, so a fixed
+    width keeps a route's drive independent of which routes share the batch, of the number of workers and
+    of :meth:`act` (one episode, padded) versus :meth:`act_batch`. It is part of the agent spec, so results of
+    two widths are never mixed.
+    """
 
     privileged = False
 
@@ -59,9 +86,14 @@ class TCPAgent:
         controller: dict[str, Any] | None = None,
         threads: int | None = 1,
         blind: bool = False,
+        batch_width: int = 1,
     ) -> None:
         if mode not in MODES:
             raise ConfigError(None, "kwargs.mode", f"one of {list(MODES)}", mode)
+        if not isinstance(blind, bool):
+            raise ConfigError(None, "kwargs.blind", "true or false", blind)
+        if not isinstance(batch_width, int) or isinstance(batch_width, bool) or batch_width < 1:
+            raise ConfigError(None, "kwargs.batch_width", "an integer >= 1", batch_width)
         if threads is not None:
             torch.set_num_threads(int(threads))
         self.checkpoint = Path(checkpoint)
@@ -72,75 +104,121 @@ class TCPAgent:
         self.train_config: dict[str, Any] = dict(payload.get("train_config", {}))
         self.model_kind = str(self.train_config.get("model", "tcp"))
         self.controller_config = ControllerConfig.from_dict(dict(controller or {}), "kwargs.controller")
-        self.waypoint_controller = WaypointController(self.controller_config)
-        self.fusion = SituationFusion(self.controller_config)
-        self.creep = CreepRule(self.controller_config)
         self.normalise = Normalisation()
-        if not isinstance(blind, bool):
-            raise ConfigError(None, "kwargs.blind", "true or false", blind)
         self.blind = blind
+        self.batch_width = batch_width
+        self.slots = [_Slot(self.controller_config) for _ in range(batch_width)]
         self.model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # as it trained
-        self.debug: dict[str, Any] = {}
         self.reset()
 
+    # slot 0 is the one act() drives; these keep the single-episode attributes working
+    @property
+    def debug(self) -> dict[str, Any]:
+        return self.slots[0].debug
+
+    @property
+    def waypoint_controller(self) -> WaypointController:
+        return self.slots[0].waypoint_controller
+
+    @property
+    def fusion(self) -> SituationFusion:
+        return self.slots[0].fusion
+
     def reset(self, seed: int | None = None) -> None:
-        self.steps = 0
-        self.waypoint_controller.reset()
-        self.fusion.reset()
-        self.creep.reset()
-        self.debug = {}
+        self.reset_slot(0, seed)
+
+    def reset_slot(self, slot: int, seed: int | None = None) -> None:
+        """Start a new episode in lane ``slot`` (0 <= slot < batch_width)."""
+        self.slots[slot].reset()
 
     @torch.inference_mode()
     def predict(self, obs: dict[str, Any]) -> Any:
-        """The network's outputs (a :class:`~dtcp_bench.models.TCPOutputs` of batch 1) for one observation."""
-        image = np.asarray(obs["image"], dtype=np.uint8)
-        expected = tuple(self.model.config.image_size)
-        if image.shape[:2] != expected:
-            raise ConfigError(
-                self.checkpoint, "image", f"camera images of {expected} (H, W) as trained", image.shape[:2]
+        """The network's outputs for one observation (row 0 of a ``batch_width`` batch)."""
+        return self.predict_batch([obs])
+
+    @torch.inference_mode()
+    def predict_batch(self, observations: Sequence[dict[str, Any]]) -> Any:
+        """The network's outputs (a :class:`~dtcp_bench.models.TCPOutputs`) of ``batch_width`` rows: one per
+        observation, then zero rows up to the width."""
+        if not 1 <= len(observations) <= self.batch_width:
+            raise ValueError(
+                f"{len(observations)} observations for an agent of batch_width {self.batch_width}"
             )
-        speed = float(np.asarray(obs["speed"], dtype=np.float64).reshape(-1)[0])
-        pixels = self.normalise(image)[None]
+        expected = tuple(self.model.config.image_size)
+        width = self.batch_width
+        images = np.zeros((width, *expected, 3), dtype=np.uint8)
+        speeds = np.zeros(width, dtype=np.float32)
+        targets = np.zeros((width, 2), dtype=np.float32)
+        commands = np.full(width, 4, dtype=np.int64)  # LANEFOLLOW in the unused rows
+        for row, obs in enumerate(observations):
+            image = np.asarray(obs["image"], dtype=np.uint8)
+            if image.shape[:2] != expected:
+                raise ConfigError(
+                    self.checkpoint,
+                    "image",
+                    f"camera images of {expected} (H, W) as trained",
+                    image.shape[:2],
+                )
+            images[row] = image
+            speeds[row] = float(np.asarray(obs["speed"], dtype=np.float64).reshape(-1)[0])
+            targets[row] = np.asarray(obs["target_point"], dtype=np.float32).reshape(2)
+            commands[row] = int(obs["command"])
+        pixels = self.normalise.batch(images)
         if self.blind:  # the ablation: every pixel at the normalisation mean, i.e. zero input
             pixels = torch.zeros_like(pixels)
         return self.model(
-            pixels.to(self.device).contiguous(memory_format=torch.channels_last),
-            torch.tensor([speed], dtype=torch.float32, device=self.device),
-            torch.as_tensor(np.asarray(obs["target_point"], dtype=np.float32)[None], device=self.device),
-            command_one_hot(int(obs["command"]))[None].to(self.device),
+            pixels.to(self.device),
+            torch.from_numpy(speeds).to(self.device),
+            torch.from_numpy(targets).to(self.device),
+            command_one_hot_batch(commands).to(self.device),
             future=False,  # the future control steps only train; driving uses step 0
         )
 
     def act(self, obs: dict[str, Any]) -> np.ndarray:
-        out = self.predict(obs)
-        speed = float(np.asarray(obs["speed"], dtype=np.float64).reshape(-1)[0])
-        action = decode_beta(out.alpha[0].cpu().numpy(), out.beta[0].cpu().numpy())
-        ctrl = action_to_control(action)
-        waypoints = out.waypoints[0].cpu().numpy()
-        traj, traj_info = self.waypoint_controller.control(waypoints, obs["target_point"], speed)
-        turning = self.fusion.turning
-        if self.mode == "fusion":
-            control = self.fusion.fuse(ctrl, traj)
-        else:
-            control = ctrl if self.mode == "control" else traj
-            self.fusion.fuse(ctrl, traj)  # keeps the turning detector's history comparable across modes
-        control, creeping = self.creep.apply(control, speed)
-        if self.steps < self.warmup_steps:
-            control = np.zeros(3)
-        self.steps += 1
-        self.debug = {
-            "image": np.asarray(obs["image"]),
-            "feature_map": out.feature_map[0].cpu().numpy(),
-            "attention": out.attention[0].cpu().numpy(),
-            "waypoints": waypoints,
-            "action_ctrl": action,
-            "control_ctrl": ctrl,
-            "control_traj": traj,
-            "steer_ctrl": float(ctrl[2]),
-            "steer_traj": float(traj[2]),
-            "turning": turning,
-            "creeping": creeping,
-            "control": control,
-            **{f"traj_{k}": v for k, v in traj_info.items()},
-        }
-        return np.asarray(control, dtype=np.float32)
+        return self.act_batch([obs], [0])[0]
+
+    def act_batch(self, observations: Sequence[dict[str, Any]], slots: Sequence[int]) -> list[np.ndarray]:
+        """One control per observation, observation i being the next step of the episode in lane
+        ``slots[i]``; one forward pass for all of them."""
+        if len(observations) != len(slots) or len(set(slots)) != len(slots):
+            raise ValueError(
+                f"observations {len(observations)} and distinct slots {list(slots)} must pair up"
+            )
+        out = self.predict_batch(observations)
+        alpha, beta = out.alpha.cpu().numpy(), out.beta.cpu().numpy()
+        all_waypoints = out.waypoints.cpu().numpy()
+        controls = []
+        for row, (obs, slot_index) in enumerate(zip(observations, slots, strict=True)):
+            slot = self.slots[slot_index]
+            speed = float(np.asarray(obs["speed"], dtype=np.float64).reshape(-1)[0])
+            action = decode_beta(alpha[row], beta[row])
+            ctrl = action_to_control(action)
+            waypoints = all_waypoints[row]
+            traj, traj_info = slot.waypoint_controller.control(waypoints, obs["target_point"], speed)
+            turning = slot.fusion.turning
+            if self.mode == "fusion":
+                control = slot.fusion.fuse(ctrl, traj)
+            else:
+                control = ctrl if self.mode == "control" else traj
+                slot.fusion.fuse(ctrl, traj)  # keeps the turning detector's history comparable across modes
+            control, creeping = slot.creep.apply(control, speed)
+            if slot.steps < self.warmup_steps:
+                control = np.zeros(3)
+            slot.steps += 1
+            slot.debug = {
+                "image": np.asarray(obs["image"]),
+                "feature_map": out.feature_map[row].cpu().numpy(),
+                "attention": out.attention[row].cpu().numpy(),
+                "waypoints": waypoints,
+                "action_ctrl": action,
+                "control_ctrl": ctrl,
+                "control_traj": traj,
+                "steer_ctrl": float(ctrl[2]),
+                "steer_traj": float(traj[2]),
+                "turning": turning,
+                "creeping": creeping,
+                "control": control,
+                **{f"traj_{k}": v for k, v in traj_info.items()},
+            }
+            controls.append(np.asarray(control, dtype=np.float32))
+        return controls

@@ -649,3 +649,41 @@ def test_lb1_criteria_tick_the_world_at_20_hz_and_the_agent_still_acts_at_10_hz(
     (rec,) = summary["_checkpoint"]["records"]
     assert rec["meta"]["total_steps"] in (2 * len(times) - 1, 2 * len(times))
     assert rec["status"] == "Completed"
+
+
+def test_a_student_in_lockstep_drives_each_route_as_it_does_alone(tmp_path, busy_suite):
+    """A batch_width agent: one worker in lockstep, two workers, and each cell driven on its own (act,
+    padded) give the same records: a route's drive does not depend on the routes sharing its batch."""
+    from conftest import tiny_student_checkpoint
+
+    from dtcp_bench.evaluate.agent_spec import instantiate, load_agent_spec
+    from dtcp_bench.evaluate.runner import RouteRunner, RouteTask
+    from dtcp_bench.world.env import resolve_config
+    from dtcp_bench.world.suite import load_suite
+
+    ckpt = tiny_student_checkpoint(tmp_path / "student.pt", 64)
+    spec = write_spec(
+        tmp_path,
+        "student3",
+        "dtcp_bench.policy.agent:TCPAgent",
+        f'checkpoint = "{ckpt}"\n[kwargs]\nbatch_width = 3\n[kwargs.controller]\ncreep_after = 2.0\n',
+    )
+    env = {"preset": "lite"}  # 64x64 camera, as the tiny checkpoint
+    seeds = [0, 1, 2, 3]  # on the first (83 m) route: lanes of 3, then 1; two workers: 3 + 1 cells
+    one = evaluate(spec, busy_suite, seeds, tmp_path / "w1", env_config=env, progress=False, max_routes=1)
+    two = evaluate(
+        spec, busy_suite, seeds, tmp_path / "w2", env_config=env, progress=False, max_routes=1, workers=2
+    )
+    lockstep = {k: strip_nondeterministic(r) for k, r in records_by_key(one).items()}
+    assert lockstep == {k: strip_nondeterministic(r) for k, r in records_by_key(two).items()}
+    assert len(lockstep) == 4 and any(r["meta"]["km_driven"] > 0 for r in lockstep.values())
+
+    loaded = load_agent_spec(spec)
+    runner = RouteRunner(loaded, instantiate(loaded), resolve_config(env), {}, None)
+    route_id, request = load_suite(busy_suite).routes[0]
+    for seed in (1, 3):  # one that shared a batch of three, one that drove alone in the batch
+        alone = runner.run(RouteTask(0, route_id, request, seed))
+        same = lockstep[(route_id, seed)]
+        for key in ("scores", "counts", "infraction_events", "status"):
+            assert alone[key] == same[key], (seed, key)
+    runner.close()
