@@ -1,22 +1,34 @@
 """Student training speed on this machine: samples/s of the default TCP/DTCP network and the share of each
-step spent waiting for data, measured over the same batches in one run.
+step spent waiting for data, for the training step before issue 14 and today's, measured in the same run.
 
-Run: ``python benchmarks/bench_train.py [--data DIR] [--model dtcp] [--steps N] [--batch 32]``. Without
-``--data`` it writes a small synthetic dataset (128x128 frames with every expert field) to a temp folder.
+Run: ``python benchmarks/bench_train.py [--data DIR] [--model dtcp] [--steps N] [--threads 2]``.
+
+- *before*: frames read one at a time (``__getitem__``) and collated, the network in the default memory
+  layout, batch 32 (TCP's), float32;
+- *today*: the whole batch read at once (``FrameDataset.__getitems__``), channels-last, ``--batch``
+  (default 64, the study's), float32; and the same with bfloat16 autocast (``TrainConfig.bf16``; fast only
+  on a CPU with AVX512-BF16/AMX, like this one).
+
+``--processes 2`` runs that many independent copies at once, one torch thread each, as the study trains (two
+runs at a time on two cores), and sums their samples/s. Without ``--data`` it writes a small synthetic dataset
+(128x128 frames with every expert field) to a temp folder.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import multiprocessing as mp
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader
+from torch.utils.data import DataLoader, Dataset
 
-from dtcp_bench.data.dataset import EXPERT_TARGETS, FrameDataset, collate_frames
+from dtcp_bench.data.dataset import EXPERT_TARGETS, FrameDataset, FrameItem, collate_frames
 from dtcp_bench.data.schema import EpisodeMetadata, MissingFieldError
 from dtcp_bench.data.writer import DatasetRoot
 from dtcp_bench.models import TCP, LossWeights, TCPConfig, compute_losses
@@ -49,52 +61,109 @@ def synthetic(root: Path, episodes: int = 4, frames: int = 120) -> Path:
     return root
 
 
+class OneByOne(Dataset[FrameItem]):
+    """The dataset as the loader read it before: frame by frame (no ``__getitems__``)."""
+
+    def __init__(self, dataset: FrameDataset) -> None:
+        self.dataset = dataset
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, index: int) -> FrameItem:
+        return self.dataset[index]
+
+
+def measure(
+    root: str, model_kind: str, variant: str, batch: int, steps: int, threads: int
+) -> dict[str, float]:
+    """samples/s and the loader's share of the step for one variant ("before", "today", "today_bf16")."""
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    try:
+        dataset = FrameDataset(root, optional=EXPERT_TARGETS)
+    except MissingFieldError:  # e.g. a rule-based dataset: no Beta parameters, value or latent
+        dataset = FrameDataset(root)
+    before = variant == "before"
+    source: Any = OneByOne(dataset) if before else dataset
+    generator = torch.Generator().manual_seed(0)
+    loader = DataLoader(
+        source, batch_size=batch, shuffle=True, collate_fn=collate_frames, generator=generator
+    )
+    model = TCP(TCPConfig())
+    if not before:
+        model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+    weights = LossWeights.for_model(model_kind)
+    optimiser = torch.optim.Adam(model.parameters(), lr=1e-4)
+    bf16 = variant == "today_bf16"
+    wait = compute = 0.0
+    samples = 0
+    batches = iter(loader)
+    import warnings
+
+    warnings.filterwarnings("ignore", message="loss term")
+    for step in range(steps + 2):  # the first two steps warm up and are not timed
+        t0 = time.perf_counter()
+        try:
+            item = next(batches)
+        except StopIteration:
+            batches = iter(loader)
+            item = next(batches)
+        t1 = time.perf_counter()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            out = model(item.image, item.speed, item.target_point, item.command)
+        out = type(out)(*(v.float() for v in out))
+        loss = compute_losses(out, item, weights)["total"]
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+        t2 = time.perf_counter()
+        if step >= 2:
+            wait, compute, samples = wait + (t1 - t0), compute + (t2 - t1), samples + len(item.speed)
+    return {"samples_per_s": samples / (wait + compute), "loader_share": wait / (wait + compute)}
+
+
+def _measure(args: tuple[str, str, str, int, int, int]) -> dict[str, float]:
+    return measure(*args)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=None)
     parser.add_argument("--model", default="dtcp", choices=["tcp", "dtcp"])
     parser.add_argument("--steps", type=int, default=20)
-    parser.add_argument("--batch", type=int, default=32)
-    parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--batch", type=int, default=64, help="today's batch size (before: TCP's 32)")
+    parser.add_argument("--threads", type=int, default=2, help="torch threads per process")
+    parser.add_argument("--processes", type=int, default=1, help="independent copies at once, summed")
+    parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
-    torch.manual_seed(0)
+    figures: dict[str, dict[str, float]] = {}
     with tempfile.TemporaryDirectory() as tmp:
-        root = args.data or synthetic(Path(tmp))
-        try:
-            dataset = FrameDataset(root, optional=EXPERT_TARGETS)
-        except MissingFieldError:  # e.g. a rule-based dataset: no Beta parameters, value or latent
-            dataset = FrameDataset(root)
-        loader = DataLoader(
-            dataset, batch_size=args.batch, shuffle=True, num_workers=args.workers, collate_fn=collate_frames
-        )
-        model = TCP(TCPConfig())
-        weights = LossWeights.for_model(args.model)
-        optimiser = torch.optim.Adam(model.parameters(), lr=1e-4)
-        wait = compute = 0.0
-        samples = 0
-        batches = iter(loader)
-        for step in range(args.steps + 2):  # the first two steps warm up and are not timed
-            t0 = time.perf_counter()
-            try:
-                batch = next(batches)
-            except StopIteration:
-                batches = iter(loader)
-                batch = next(batches)
-            t1 = time.perf_counter()
-            out = model(batch.image, batch.speed, batch.target_point, batch.command)
-            loss = compute_losses(out, batch, weights)["total"]
-            optimiser.zero_grad()
-            loss.backward()
-            optimiser.step()
-            t2 = time.perf_counter()
-            if step >= 2:
-                wait, compute, samples = wait + (t1 - t0), compute + (t2 - t1), samples + len(batch.speed)
-    params = sum(p.numel() for p in model.parameters())
-    print(
-        f"{args.model} ({params / 1e6:.2f} M parameters, 128x128, batch {args.batch}, torch threads "
-        f"{torch.get_num_threads()}): {samples / (wait + compute):.1f} samples/s; data loading "
-        f"{100 * wait / (wait + compute):.1f}% of step time (target < 5%)"
-    )
+        root = str(args.data or synthetic(Path(tmp)))
+        for variant, batch in (("before", 32), ("today", args.batch), ("today_bf16", args.batch)):
+            job = (root, args.model, variant, batch, args.steps, args.threads)
+            if args.processes == 1:
+                results = [measure(*job)]
+            else:
+                with mp.get_context("spawn").Pool(args.processes) as pool:
+                    results = pool.map(_measure, [job] * args.processes)
+            figures[variant] = {
+                "samples_per_s": sum(r["samples_per_s"] for r in results),
+                "loader_share": float(np.mean([r["loader_share"] for r in results])),
+                "batch": batch,
+            }
+            f = figures[variant]
+            print(
+                f"{variant:>10} (batch {batch}, {args.processes} process(es) x {args.threads} thread(s)): "
+                f"{f['samples_per_s']:.0f} samples/s, data loading {100 * f['loader_share']:.1f}% of a step",
+                flush=True,
+            )
+    for variant in ("today", "today_bf16"):
+        ratio = figures[variant]["samples_per_s"] / figures["before"]["samples_per_s"]
+        print(f"{variant} / before: {ratio:.2f}x (target: >= 500 samples/s on 2 cores, loader < 5%)")
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(figures, indent=2) + "\n")
 
 
 if __name__ == "__main__":

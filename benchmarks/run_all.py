@@ -15,7 +15,10 @@ BENCHMARKS = [
     ("bench_camera.py", ["--town", "town06_ring"]),
     ("bench_fast_paths.py", []),
     ("bench_loader.py", []),
-    ("bench_train.py", []),
+    # the training step before issue 14 against today's (and with bfloat16), two runs at once on the two cores
+    ("bench_train.py", ["--processes", "2", "--threads", "1", "--json", str(OUT / "train.json")]),
+    # a student's closed-loop route steps/s: before issue 14, sequential today, 8 routes in lockstep
+    ("bench_student_eval.py", ["--json", str(OUT / "student_eval.json")]),
     # PPO env-steps/s of the Roach expert's training, two independent runs on the two cores
     ("bench_ppo.py", ["--processes", "2", "--json", str(OUT / "ppo.json")]),
     # the rule-based expert on val x 2 seeds: real route lengths, so worker start-up (imports, town rasters)
