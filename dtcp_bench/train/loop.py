@@ -590,7 +590,9 @@ def open_loop_metrics(frames: dict[str, np.ndarray], brake_threshold: float = 0.
       the control branch brakes too, and ``brake_precision`` the other way round; ``brake_recall_<reason>``
       per binding reason of the rule-based expert (red light, pedestrian, ...), where the dataset has them;
     - ``go_recall``: of standstill frames (speed ≤ 0.1 m/s) where the expert moves off, the share where the
-      control branch gives throttle (the inertia failure shows here first).
+      control branch gives throttle (the inertia failure shows here first);
+    - ``waypoint_l1_passing``, ``waypoint_l1_obstacle``: the waypoint L1 on frames where the expert passes
+      (or stops for) a static obstacle.
     """
     from dtcp_bench.data.schema import EXPERT_REASONS
 
@@ -619,6 +621,9 @@ def open_loop_metrics(frames: dict[str, np.ndarray], brake_threshold: float = 0.
             if mask.sum() >= 1:
                 out[f"brake_recall_{name}"] = share(mask, student_brakes)
                 out[f"brake_frames_{name}"] = int(mask.sum())
+            if name in ("passing", "obstacle") and (frames["reason"] == code).any():
+                # passing a static obstacle is a lateral manoeuvre: how well the waypoints follow it
+                out[f"waypoint_l1_{name}"] = float(frames["waypoint_l1"][frames["reason"] == code].mean())
     return out
 
 
