@@ -112,7 +112,7 @@ def measure(
         t1 = time.perf_counter()
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             out = model(item.image, item.speed, item.target_point, item.command)
-        out = type(out)(*(v.float() for v in out))
+        out = type(out)(*(None if v is None else v.float() for v in out))
         loss = compute_losses(out, item, weights)["total"]
         optimiser.zero_grad()
         loss.backward()

@@ -318,7 +318,10 @@ def collect_cmd(
         ..., help="Dataset root (data/NAME): re-running resumes and skips finished episodes."
     ),
     workers: int = typer.Option(1, help="Parallel worker processes, each on its own episodes."),
-    semantic: bool = typer.Option(False, "--semantic", help="Also record semantic and instance maps."),
+    semantic: bool = typer.Option(
+        False, "--semantic", help="Also record the camera's semantic class map (for an auxiliary loss)."
+    ),
+    instance: bool = typer.Option(False, "--instance", help="Also record semantic and instance maps."),
     progress: bool = typer.Option(True, help="Show a progress bar."),
     perturb: str | None = typer.Option(
         None,
@@ -347,7 +350,7 @@ def collect_cmd(
             seed,
             out,
             workers=workers,
-            semantic=semantic,
+            semantic="instance" if instance else semantic,
             progress=progress,
             perturb=perturb_config,
         )

@@ -148,7 +148,7 @@ class Collector:
         spec_path: str | Path,
         root: Path,
         seed: int,
-        semantic: bool,
+        semantic: bool | str,
         perturb: PerturbConfig | None = None,
     ) -> None:
         from dtcp_bench.evaluate.agent_spec import load_agent
@@ -226,7 +226,9 @@ _WORKER: Collector | None = None
 _WORKER_ERROR: Exception | None = None
 
 
-def _init_worker(spec_path: str, root: str, seed: int, semantic: bool, perturb: PerturbConfig | None) -> None:
+def _init_worker(
+    spec_path: str, root: str, seed: int, semantic: bool | str, perturb: PerturbConfig | None
+) -> None:
     global _WORKER, _WORKER_ERROR
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
     try:
@@ -248,7 +250,7 @@ def _run_in_worker(task: EpisodeTask) -> dict[str, Any]:
 
 
 def provenance(
-    spec: Any, suite: Any, seed: int, semantic: bool, perturb: PerturbConfig | None = None
+    spec: Any, suite: Any, seed: int, semantic: bool | str, perturb: PerturbConfig | None = None
 ) -> dict[str, Any]:
     """What the dataset is, for the manifest; a re-run must produce the same to write into the same root."""
     from dtcp_bench.evaluate.results import canonical_hash, package_versions
@@ -267,7 +269,7 @@ def provenance(
         "seed": int(seed),
         "episode_seed_rule": EPISODE_SEED_RULE,
         "env_config_hash": canonical_hash(resolve_config({})),
-        "semantic": bool(semantic),
+        "semantic": semantic if isinstance(semantic, str) else bool(semantic),
         **({} if perturb is None else {"perturb": dataclasses.asdict(perturb)}),
         "git_sha": git_sha(),
         "versions": versions,
@@ -309,7 +311,7 @@ def collect(
     seed: int,
     out: str | Path,
     workers: int = 1,
-    semantic: bool = False,
+    semantic: bool | str = False,
     progress: bool = True,
     perturb: PerturbConfig | None = None,
 ) -> dict[str, Any]:
@@ -318,6 +320,7 @@ def collect(
     Resumes: finished episodes of the same plan are skipped and half-written ones removed first. Returns a
     summary: counts (requested, written now, skipped), frames, mean DS and one row per planned episode.
     ``perturb``: record recovery data (:class:`PerturbConfig`); it is part of the dataset's provenance.
+    ``semantic``: also record the camera's semantic class map (True), and its instance ids ("instance").
     """
     from tqdm import tqdm
 
@@ -383,7 +386,7 @@ def _run(
     spec_path: Path,
     root: Path,
     seed: int,
-    semantic: bool,
+    semantic: bool | str,
     workers: int,
     perturb: PerturbConfig | None,
 ) -> Iterable[dict[str, Any]]:

@@ -37,10 +37,11 @@ _ITEM_FIELDS = {
     "future_beta": "future_beta",
     "future_latent": "future_latent",
     "reason": "expert_reason",
+    "semantic": "semantic",
 }
 EXPERT_TARGETS = ("alpha", "beta", "value", "latent", "future_alpha", "future_beta", "future_latent")
 # what a Roach-like expert provides and TCP distils; ``reason`` (the rule-based expert's) is for diagnostics
-OPTIONAL_ITEM_FIELDS = (*EXPERT_TARGETS, "reason")
+OPTIONAL_ITEM_FIELDS = (*EXPERT_TARGETS, "reason", "semantic")
 
 
 @dataclass(frozen=True)
@@ -95,6 +96,7 @@ class FrameItem(NamedTuple):
     future_beta: torch.Tensor | None = None  # (4, 2)
     future_latent: torch.Tensor | None = None  # (4, 256)
     reason: torch.Tensor | None = None  # () int8, index into schema.EXPERT_REASONS
+    semantic: torch.Tensor | None = None  # (h, w) int64 SemanticClass at the cell centres of semantic_size
 
 
 def command_one_hot(command: int) -> torch.Tensor:
@@ -158,8 +160,10 @@ class FrameDataset(Dataset[FrameItem]):
         normalisation: Normalisation | None = None,
         augment: Callable[[np.ndarray], np.ndarray] | None = None,
         full_future_only: bool = True,
+        semantic_size: tuple[int, int] = (32, 32),
     ) -> None:
         self.optional = tuple(optional)
+        self.semantic_size = tuple(semantic_size)
         for name in self.optional:
             if name not in OPTIONAL_ITEM_FIELDS:
                 raise UnknownNameError("optional dataset field", name, OPTIONAL_ITEM_FIELDS)
@@ -231,12 +235,20 @@ class FrameDataset(Dataset[FrameItem]):
             "image": self.normalisation.batch(images),
             "command": command_one_hot_batch(gathered.pop("command")),
         }
+        if "semantic" in gathered:
+            values["semantic"] = torch.from_numpy(self._cells(gathered.pop("semantic")))
         for name, field_name in _ITEM_FIELDS.items():
             if field_name in gathered:
                 values[name] = torch.from_numpy(
                     np.ascontiguousarray(gathered[field_name], dtype=FIELDS[field_name].dtype)
                 )
         return FrameItem(**values)
+
+    def _cells(self, semantic: np.ndarray) -> np.ndarray:
+        """(..., H, W) class map → (..., h, w) int64: the class at the centre pixel of each cell."""
+        height, width = semantic.shape[-2:]
+        sy, sx = height // self.semantic_size[0], width // self.semantic_size[1]
+        return np.ascontiguousarray(semantic[..., sy // 2 :: sy, sx // 2 :: sx], dtype=np.int64)
 
     def __getitem__(self, index: int) -> FrameItem:
         if not -len(self) <= index < len(self):
@@ -255,4 +267,6 @@ class FrameDataset(Dataset[FrameItem]):
                 values[name] = torch.from_numpy(
                     np.array(arrays[field_name][frame], dtype=FIELDS[field_name].dtype)
                 )
+        if "semantic" in arrays:
+            values["semantic"] = torch.from_numpy(self._cells(np.asarray(arrays["semantic"][frame])))
         return FrameItem(**values)

@@ -3,7 +3,8 @@
 :class:`RecordingWrapper` wraps a RouteDrive env; the agent never sees it (it gets the same observations).
 Each ``step(action)`` first records the frame the agent acted on: the observation returned by the previous
 ``reset``/``step`` (image, speed, command, target point), the ego pose at that moment, the camera's semantic
-and instance maps when ``semantic=True`` (``env.unwrapped.camera_frame()``, cached per step, so free), the
+map when ``semantic`` is true and its instance map too when ``semantic="instance"``
+(``env.unwrapped.camera_frame()``, cached per step, so free), the
 action, and the expert's ``alpha``/``beta``/``value``/``latent`` when the agent exposes them through
 ``last_outputs`` (Roach does; the rule-based expert has no such attribute and those fields are absent). Then
 it steps the env. :meth:`RecordingWrapper.end_episode` writes the episode with its metadata.
@@ -59,7 +60,7 @@ class RecordingWrapper(gymnasium.Wrapper):  # type: ignore[type-arg]
         env: gymnasium.Env,  # type: ignore[type-arg]
         root: str | Path,
         agent: Any = None,
-        semantic: bool = False,
+        semantic: bool | str = False,
         agent_name: str = "",
     ) -> None:
         super().__init__(env)
@@ -136,7 +137,8 @@ class RecordingWrapper(gymnasium.Wrapper):  # type: ignore[type-arg]
         if self.semantic:
             camera = env.camera_frame()  # type: ignore[attr-defined]
             frame["semantic"] = camera.semantic
-            frame["instance"] = camera.instance
+            if self.semantic == "instance":
+                frame["instance"] = camera.instance
         frame.update(expert_outputs(self.agent))
         reason = getattr(self.agent, "debug", {}).get("reason") if self.agent is not None else None
         if isinstance(reason, str):

@@ -65,8 +65,9 @@ def model_config_from_dict(data: dict[str, Any], path: str | Path) -> TCPConfig:
     if unknown:
         raise CheckpointError(path, f"model_config has unknown keys {unknown}")
     values = dict(data)
-    if "image_size" in values:
-        values["image_size"] = tuple(values["image_size"])
+    for key in ("image_size", "semantic_size"):
+        if key in values:
+            values[key] = tuple(values[key])
     try:
         return TCPConfig(**values)
     except DtcpBenchError as exc:

@@ -37,6 +37,10 @@ class TCPConfig:
     action_dim: int = 2  # Beta-distributed actions (acc, steer), each on [0, 1] → 2a − 1
     dropout: float = 0.5  # TCP's Dropout2d(0.5) on vectors, i.e. element-wise dropout
     speed_scale: float = SPEED_SCALE  # [m/s] state speed = speed / speed_scale; speed head predicts it
+    # auxiliary semantic head (not in TCP): a small decoder from the layer-4 map to the camera's semantic
+    # classes at semantic_size, trained with the camera's exact class map; 0 classes: no head
+    semantic_classes: int = 0  # [-] e.g. 14 = len(SemanticClass)
+    semantic_size: tuple[int, int] = (32, 32)  # (H, W) [cells] of the predicted map (image_size / 4)
 
     def __post_init__(self) -> None:
         if self.resnet_depth not in (18, 34):
@@ -48,6 +52,14 @@ class TCPConfig:
                 raise ConfigError(None, name, "a positive integer", getattr(self, name))
         if not 0.0 <= self.dropout < 1.0:
             raise ConfigError(None, "dropout", "a probability in [0, 1)", self.dropout)
+        if self.semantic_classes < 0:
+            raise ConfigError(None, "semantic_classes", "0 (no head) or more", self.semantic_classes)
+        if self.semantic_classes and any(
+            i % s for i, s in zip(self.image_size, self.semantic_size, strict=True)
+        ):
+            raise ConfigError(
+                None, "semantic_size", f"a divisor of image_size {self.image_size}", self.semantic_size
+            )
 
     @property
     def state_dim(self) -> int:
@@ -66,6 +78,7 @@ class LossWeights:
     future_feature: float = 0.05  # MSE of the future control features to the future expert latents
     value: float = 0.001  # MSE of both value heads to the expert value (TCP value_weight)
     speed: float = 0.05  # L1 of the speed head to speed / 12 (TCP speed_weight)
+    semantic: float = 0.0  # cross-entropy of the auxiliary semantic head (not in TCP; needs semantic_classes)
     diversity: float = 0.0  # λ_div on the attention-weighted maps: current + mean of future (DTCP 5e-5)
 
     @classmethod

@@ -132,6 +132,8 @@ def compute_losses(
         terms["value"] = weights.value * (
             F.mse_loss(outputs.value_traj, batch.value) + F.mse_loss(outputs.value_ctrl, batch.value)
         )
+    if weights.semantic > 0 and outputs.semantic is not None and batch.semantic is not None:
+        terms["semantic"] = weights.semantic * F.cross_entropy(outputs.semantic, batch.semantic)
     if weights.diversity > 0:
         terms["diversity"] = weights.diversity * feature_diversity_loss(outputs.weighted_map)
         future_maps = outputs.future_weighted_maps

@@ -35,6 +35,7 @@ class TCPOutputs(NamedTuple):
     future_attention: torch.Tensor  # (B, T, H', W') wp_att per future step
     weighted_map: torch.Tensor  # (B, C, H', W') feature_map ⊙ attention (DTCP's cnn_ctrl_weighted)
     future_weighted_maps: torch.Tensor  # (B, T, C, H', W') feature_map ⊙ future_attention
+    semantic: torch.Tensor | None = None  # (B, classes, *semantic_size) logits of the auxiliary head
 
 
 def _mlp(sizes: list[int], final_relu: bool = True) -> nn.Sequential:
@@ -56,6 +57,24 @@ def _head(in_dim: int, hidden: int, out_dim: int, dropout: float) -> nn.Sequenti
         nn.ReLU(inplace=True),
         nn.Linear(hidden, out_dim),
     )
+
+
+class SemanticHead(nn.Module):
+    """The auxiliary decoder: layer-4 map → per-cell class logits at ``size`` (conv, ReLU, bilinear ×2 steps
+    until the size, 1×1 conv). It only trains the encoder; driving never reads it."""
+
+    def __init__(self, channels: int, classes: int, size: tuple[int, int]) -> None:
+        super().__init__()
+        self.size = size
+        hidden = max(channels // 2, classes)
+        self.reduce = nn.Sequential(nn.Conv2d(channels, hidden, 3, padding=1), nn.ReLU(inplace=True))
+        self.refine = nn.Sequential(nn.Conv2d(hidden, hidden, 3, padding=1), nn.ReLU(inplace=True))
+        self.classify = nn.Conv2d(hidden, classes, 1)
+
+    def forward(self, feature_map: torch.Tensor) -> torch.Tensor:
+        x = self.reduce(feature_map)
+        x = nn.functional.interpolate(x, size=self.size, mode="bilinear", align_corners=False)
+        return self.classify(self.refine(x))
 
 
 class TCP(nn.Module):
@@ -98,6 +117,9 @@ class TCP(nn.Module):
             *_mlp([2 * feat, cfg.attention_hidden_dim, positions], final_relu=False), nn.Softmax(dim=1)
         )
         self.merge = _mlp([feat + channels, joint, feat], final_relu=False)
+        self.semantic_head: nn.Module | None = None
+        if cfg.semantic_classes:
+            self.semantic_head = SemanticHead(channels, cfg.semantic_classes, cfg.semantic_size)
 
     def state(self, speed: torch.Tensor, target_point: torch.Tensor, command: torch.Tensor) -> torch.Tensor:
         """The 9-d measurement vector: [speed / speed_scale, target x, target y, command one-hot]."""
@@ -191,4 +213,5 @@ class TCP(nn.Module):
             future_attention=stack["attention"],
             weighted_map=weighted_map,
             future_weighted_maps=stack["weighted"],
+            semantic=None if self.semantic_head is None or not future else self.semantic_head(feature_map),
         )

@@ -91,6 +91,11 @@ class TrainConfig:
     keep_every_epochs: int = 0  # also keep checkpoints/every/epoch_NNN.pt every this many epochs (0: none),
     # whatever their validation loss: the points of a learning curve
     diversity_weight: float | None = None  # λ_div of DTCP; None: the preset's 5e-5 (the λ_div sweep sets it)
+    semantic_weight: float = 0.0  # auxiliary semantic loss (not in TCP): cross-entropy of the network's
+    # semantic head against the camera's class map (the dataset needs --semantic; network.semantic_classes)
+    reason_weights: dict[str, float] = field(default_factory=dict)  # sampling weight of frames by what the
+    # rule-based expert reacts to within the next 2 s (schema.EXPERT_REASONS, e.g. {"passing": 4}): rare
+    # events (an obstacle to pass, a walker) seen more often; frames with no listed reason keep weight 1
     # --- which frames are trained on, and how often (none of these is in TCP; defaults change nothing)
     frame_stride: int = 1  # [frames] train on every n-th frame of each episode (consecutive 10 Hz frames
     # are near duplicates; TCP's data is 2 Hz)
@@ -127,8 +132,16 @@ class TrainConfig:
             not isinstance(self.samples_per_epoch, int) or self.samples_per_epoch < 1
         ):
             raise ConfigError(None, "samples_per_epoch", "a positive integer or None", self.samples_per_epoch)
+        from dtcp_bench.data.schema import EXPERT_REASONS
+
+        for reason, weight in self.reason_weights.items():
+            if reason not in EXPERT_REASONS:
+                raise UnknownNameError("expert reason", reason, EXPERT_REASONS, where="reason_weights")
+            if not isinstance(weight, (int, float)) or isinstance(weight, bool) or not weight >= 0:
+                raise ConfigError(None, f"reason_weights.{reason}", "a non-negative number", weight)
         for name in (
             "lr",
+            "semantic_weight",
             "min_lr_factor",
             "standstill_speed",
             "standstill_weight",
@@ -240,14 +253,42 @@ def _last_good(path: Path) -> str:
 
 def frame_weights(dataset: FrameDataset, rows: np.ndarray, config: TrainConfig) -> np.ndarray:
     """Sampling weight of each frame (rows into ``dataset``): 1, except standstill frames, which get
-    ``standstill_weight`` when the expert holds the brake and ``restart_weight`` when it moves off."""
+    ``standstill_weight`` when the expert holds the brake and ``restart_weight`` when it moves off; times the
+    largest ``reason_weights`` entry among the expert's reasons in this frame and the next 2 s (so a
+    manoeuvre is weighted from where its future waypoints start to show it)."""
     speed = dataset.field_values("speed", rows)
     action = dataset.field_values("action", rows)  # (throttle, brake, steer)
     still = speed <= config.standstill_speed
     weights = np.ones(len(rows), dtype=np.float64)
     weights[still & (action[:, 0] <= 0.0)] = config.standstill_weight
     weights[still & (action[:, 0] > 0.0)] = config.restart_weight
+    if config.reason_weights:
+        weights *= _reason_weights(dataset, rows, config.reason_weights)
     return weights
+
+
+def _reason_weights(dataset: FrameDataset, rows: np.ndarray, table: dict[str, float]) -> np.ndarray:
+    from dtcp_bench.data.schema import EXPERT_REASONS, FUTURE_STEPS, future_stride
+
+    by_code = np.ones(len(EXPERT_REASONS), dtype=np.float64)
+    for reason, weight in table.items():
+        by_code[EXPERT_REASONS.index(reason)] = weight
+    picked = dataset.frame_index[rows]
+    out = np.ones(len(rows), dtype=np.float64)
+    for position in np.unique(picked[:, 0]):
+        episode = dataset.episodes[int(position)]
+        if "expert_reason" not in episode.fields:
+            raise TrainingError(
+                f"{episode.path}: reason_weights need the expert's reasons (expert_reason), which this "
+                "episode lacks (its expert does not expose them)"
+            )
+        per_frame = by_code[np.asarray(episode.array("expert_reason"), dtype=np.int64)]
+        horizon = FUTURE_STEPS * future_stride(float(episode.metadata.frame_rate_hz))
+        padded = np.concatenate([per_frame, np.ones(horizon)])
+        ahead = np.lib.stride_tricks.sliding_window_view(padded, horizon + 1).max(axis=1)
+        where = np.flatnonzero(picked[:, 0] == position)
+        out[where] = ahead[picked[where, 1]]
+    return out
 
 
 class PhotometricAugment:
@@ -306,7 +347,14 @@ class _Run:
         if config.diversity_weight is not None:
             self.weights = replace(self.weights, diversity=config.diversity_weight)
 
-        self.dataset = dataset = self._dataset(config.data)
+        if config.semantic_weight > 0 and not config.network.semantic_classes:
+            raise ConfigError(
+                None, "semantic_weight", "0 unless network.semantic_classes > 0", config.semantic_weight
+            )
+        if config.semantic_weight > 0:
+            self.weights = replace(self.weights, semantic=config.semantic_weight)
+        semantic_size = tuple(config.network.semantic_size) if self.weights.semantic > 0 else None
+        self.dataset = dataset = self._dataset(config.data, semantic_size)  # type: ignore[arg-type]
         ids = [ep.episode_id for ep in dataset.episodes]
         train_ids, val_ids = split_episodes(ids, config.val_fraction, config.seed)
         self.split = {"train": train_ids, "val": val_ids}
@@ -356,7 +404,7 @@ class _Run:
         return warmup
 
     @staticmethod
-    def _dataset(root: Path) -> FrameDataset:
+    def _dataset(root: Path, semantic_size: tuple[int, int] | None = None) -> FrameDataset:
         episodes: list[Episode] = finished_episodes(root)
         if not episodes:
             raise TrainingError(f"{root}: no finished episodes to train on")
@@ -366,7 +414,14 @@ class _Run:
             log.warning("%s: not every episode has %s; those loss terms are off", root, ", ".join(missing))
         if all("expert_reason" in ep.fields for ep in episodes):
             optional.append("reason")
-        return FrameDataset(root, optional=optional)
+        if semantic_size is not None:
+            if not all("semantic" in ep.fields for ep in episodes):
+                raise TrainingError(
+                    f"{root}: the semantic loss needs the camera's class map in every episode "
+                    "(collect with --semantic), or set the loss weight semantic_weight = 0"
+                )
+            optional.append("semantic")
+        return FrameDataset(root, optional=optional, semantic_size=semantic_size or (32, 32))
 
     @staticmethod
     def _rows(dataset: FrameDataset, episode_ids: set[str], stride: int) -> np.ndarray:
@@ -486,10 +541,14 @@ class _Run:
             torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.config.bf16),
         ):
             outputs = self.model(image, speed, batch.target_point, batch.command)
-        return type(outputs)(*(v.float() for v in outputs))
+        return type(outputs)(*(None if v is None else v.float() for v in outputs))
 
     def _losses(self, outputs: TCPOutputs, batch: FrameItem, where: str) -> dict[str, torch.Tensor]:
-        bad = [name for name, v in outputs._asdict().items() if not bool(torch.isfinite(v).all())]
+        bad = [
+            name
+            for name, v in outputs._asdict().items()
+            if v is not None and not bool(torch.isfinite(v).all())
+        ]
         if bad:  # Beta(NaN) would raise a bare ValueError inside compute_losses
             raise NonFiniteLossError(
                 f"non-finite loss at {where}: the network outputs {', '.join(bad)} are NaN/inf; training "

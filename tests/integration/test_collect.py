@@ -121,10 +121,13 @@ def test_collect_records_exposed_expert_outputs_and_semantic(tmp_path: Path) -> 
     spec = tmp_path / "exposing.toml"
     spec.write_text('name = "exposing"\nentry_point = "exposing.py:Exposing"\nprivileged = true\n')
     out = tmp_path / "data"
-    summary = collect(spec, SMOKE, 1, 0, out, semantic=True, progress=False)
+    summary = collect(spec, SMOKE, 1, 0, out, semantic="instance", progress=False)
     assert summary["written"] == 1
     (episode,) = finished_episodes(out)
     assert {"alpha", "beta", "value", "latent", "future_alpha", "semantic", "instance"} <= episode.fields
+    classes_only = collect(spec, SMOKE, 1, 0, tmp_path / "classes", semantic=True, progress=False)
+    (plain,) = finished_episodes(classes_only["root"])
+    assert "semantic" in plain.fields and "instance" not in plain.fields  # 4 bytes a pixel spared
     speed = np.asarray(episode.array("speed"))
     np.testing.assert_allclose(np.asarray(episode.array("value")), 0.5 * speed, rtol=1e-6)
     np.testing.assert_allclose(np.asarray(episode.array("latent"))[:, 0], speed, rtol=1e-6)
@@ -139,7 +142,16 @@ def test_cli_collect_help_run_and_errors(tmp_path: Path) -> None:
     runner = CliRunner()
     result = runner.invoke(app, ["collect", "--help"])
     assert result.exit_code == 0
-    for option in ("--agent", "--suite", "--episodes", "--seed", "--out", "--workers", "--semantic"):
+    for option in (
+        "--agent",
+        "--suite",
+        "--episodes",
+        "--seed",
+        "--out",
+        "--workers",
+        "--semantic",
+        "--instance",
+    ):
         assert option in result.output
 
     spec = tmp_path / "follower.toml"

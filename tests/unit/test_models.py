@@ -149,7 +149,8 @@ def test_tcp_output_shapes_default_config() -> None:
         "weighted_map": (2, c, 8, 8),
         "future_weighted_maps": (2, t, c, 8, 8),
     }
-    assert {k: tuple(v.shape) for k, v in out._asdict().items()} == expected
+    assert out.semantic is None  # no auxiliary head unless semantic_classes is set
+    assert {k: tuple(v.shape) for k, v in out._asdict().items() if v is not None} == expected
     assert bool((out.alpha > 0).all()) and bool((out.future_beta > 0).all())
     torch.testing.assert_close(out.attention.sum(dim=(1, 2)), torch.ones(2))
     torch.testing.assert_close(out.weighted_map, out.feature_map * out.attention[:, None])
@@ -275,4 +276,4 @@ def test_forward_is_deterministic_with_a_seed() -> None:
         with torch.no_grad():
             outputs.append(model(*_inputs(2, TINY, seed=5)))
     for a, b in zip(outputs[0], outputs[1], strict=True):
-        assert torch.equal(a, b)
+        assert (a is None and b is None) or torch.equal(a, b)

@@ -14,6 +14,7 @@ import torch
 
 from dtcp_bench.data import DatasetRoot, EpisodeMetadata, EpisodeWriter
 from dtcp_bench.data.dataset import FrameItem
+from dtcp_bench.errors import ConfigError, UnknownNameError
 from dtcp_bench.models import TCPConfig
 from dtcp_bench.train import (
     CheckpointError,
@@ -334,3 +335,35 @@ def test_metrics_file_and_learning_curve_checkpoints(data_root: Path, tmp_path: 
     # a resume from epoch 2 rewrites epoch 3's line instead of appending a second one
     loop._append_metrics(out, {**rows[1], "epoch": 2})
     assert [r["epoch"] for r in loop.read_metrics(out)] == [1, 2]
+
+
+def test_semantic_head_loss_and_reason_weights(tmp_path: Path) -> None:
+    from dtcp_bench.data.schema import EXPERT_REASONS
+
+    root = tmp_path / "sem"
+    writer = EpisodeWriter(root, "ep")
+    passing = EXPERT_REASONS.index("passing")
+    for i, frame in enumerate(_frames(0)):
+        frame["semantic"] = np.full((SIZE, SIZE), i % 14, dtype=np.uint8)
+        frame["expert_reason"] = np.int8(passing if i == 25 else 0)
+        writer.add(frame)
+    writer.close(EpisodeMetadata(route_id="r", town="t", weather="ClearNoon", seeds={}, outcome="completed"))
+    DatasetRoot(root, {"kind": "test"}).update_manifest()
+    network = TCPConfig(image_size=(SIZE, SIZE), base_width=8, semantic_classes=14, semantic_size=(16, 16))
+    config = _config(
+        root, val_fraction=0.0, network=network, semantic_weight=0.5, reason_weights={"passing": 4}
+    )
+    run = loop._Run(config, Path("unused"))
+    # frame 25 passes an obstacle: frames 5..25 (whose next 2 s reach it) weigh 4, the rest 1
+    assert run.sample_weights.tolist() == [1.0] * 5 + [4.0] * 5  # only frames 0-9 have full futures
+    batch = run.dataset.__getitems__([0, 3])
+    assert batch.semantic is not None and batch.semantic.shape == (2, 16, 16)
+    assert batch.semantic[1].unique().tolist() == [3]  # frame 3's map is all class 3
+    outputs = run._outputs(batch, training=True)
+    assert outputs.semantic is not None and outputs.semantic.shape == (2, 14, 16, 16)
+    terms = run._losses(outputs, batch, "test")
+    assert 0.5 * math.log(14) * 0.5 < float(terms["semantic"].detach()) < 0.5 * math.log(14) * 2  # ~uniform
+    with pytest.raises(ConfigError, match="semantic_weight"):
+        loop._Run(replace(config, network=replace(network, semantic_classes=0)), Path("unused"))
+    with pytest.raises(UnknownNameError, match="passin"):
+        replace(config, reason_weights={"passin": 2.0})
