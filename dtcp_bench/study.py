@@ -100,7 +100,10 @@ class StudyProfile:
     interpret_max_steps: int = 600
     interpret_stride: int = 10
     # --- machine
-    workers: int = 2  # processes: evaluation routes in parallel, training runs in parallel
+    workers: int = 2  # processes: evaluations in parallel (one agent each), training runs in parallel
+    eval_batch_width: int = 4  # routes a student drives at once per evaluation (its batch_width, lockstep)
+    controller: dict[str, Any] = field(default_factory=dict)  # the students' ControllerConfig fields (e.g.
+    # the creep rule, creep_after), the same for every student of the study
     n_boot: int = 10_000
 
     def to_dict(self) -> dict[str, Any]:
@@ -134,6 +137,7 @@ PROFILES: dict[str, StudyProfile] = {
         collect_perturb={"rate": 0.2},
         blind_seeds=1,
         curve_every_epochs=1,
+        controller={"creep_after": 8.0},
         select_suite="smoke",
         select_max_routes=1,
         eval_suite="smoke",
@@ -201,6 +205,11 @@ def get_profile(name: str, overrides: dict[str, Any] | None = None) -> StudyProf
         from dtcp_bench.data.collect import PerturbConfig
 
         build_checked(PerturbConfig, profile.collect_perturb, "collect_perturb")
+    from dtcp_bench.policy.controllers import ControllerConfig
+
+    build_checked(ControllerConfig, profile.controller, "controller")
+    if not isinstance(profile.eval_batch_width, int) or profile.eval_batch_width < 1:
+        raise ConfigError(None, "eval_batch_width", "an integer >= 1", profile.eval_batch_width)
     return profile
 
 
@@ -418,57 +427,120 @@ def train_students(profile: StudyProfile, out: Path, progress: bool) -> dict[str
 
 
 def write_student_spec(
-    path: Path, name: str, checkpoint: Path, description: str, blind: bool = False
+    path: Path,
+    name: str,
+    checkpoint: Path,
+    description: str,
+    blind: bool = False,
+    batch_width: int = 1,
+    controller: dict[str, Any] | None = None,
 ) -> Path:
     """An agent spec for a student checkpoint (relative path, so the folder can move); ``blind``: the camera
-    ablation (``TCPAgent(blind=True)``)."""
+    ablation (``TCPAgent(blind=True)``); ``batch_width``: routes it drives at once in an evaluation;
+    ``controller``: ControllerConfig fields (e.g. the creep rule)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     rel = os.path.relpath(checkpoint, path.parent)
-    path.write_text(
+    kwargs = [f"blind = {'true' if blind else 'false'}", f"batch_width = {int(batch_width)}"]
+    text = (
         f'name = "{name}"\n'
         f'entry_point = "{STUDENT_ENTRY_POINT}"\n'
         f'checkpoint = "{rel}"\n'
-        f'description = "{description}"\n' + ("\n[kwargs]\nblind = true\n" if blind else "")
+        f'description = "{description}"\n'
+        "\n[kwargs]\n" + "".join(f"{line}\n" for line in kwargs)
     )
+    if controller:
+        text += "\n[kwargs.controller]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in controller.items())
+    path.write_text(text)
     return path
+
+
+def _student_spec(
+    profile: StudyProfile, path: Path, name: str, checkpoint: Path, description: str, blind: bool = False
+) -> Path:
+    return write_student_spec(
+        path,
+        name,
+        checkpoint,
+        description,
+        blind=blind,
+        batch_width=profile.eval_batch_width,
+        controller=profile.controller,
+    )
+
+
+def _evaluate_one(job: dict[str, Any]) -> dict[str, Any]:
+    """One evaluation in a worker process (one core: its routes in lockstep when the agent allows)."""
+    from dtcp_bench.evaluate import evaluate
+    from dtcp_bench.experts.roach.qualify import global_driving_score
+
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+    summary = evaluate(**job, workers=1, resume=True, progress=False)
+    return {"results": str(job["out_dir"]), "global_ds": global_driving_score(summary)}
+
+
+def evaluate_many(
+    jobs: dict[str, dict[str, Any]], workers: int, progress: bool, desc: str
+) -> dict[str, dict[str, Any]]:
+    """Run several evaluations (name → ``evaluate`` keyword arguments), ``workers`` at a time, each on one
+    core; returns name → {"results", "global_ds"}. Each evaluation resumes by itself, so an interrupted batch
+    loses only the route runs in flight."""
+    from tqdm import tqdm
+
+    results: dict[str, dict[str, Any]] = {}
+    bar = tqdm(total=len(jobs), unit="evaluation", desc=desc, disable=not progress)
+    try:
+        if workers <= 1 or len(jobs) <= 1:
+            for name, job in jobs.items():
+                results[name] = _evaluate_one(job)
+                bar.update(1)
+            return results
+        from dtcp_bench.evaluate.runner import single_threaded_pool
+
+        names = list(jobs)
+        pool = single_threaded_pool(min(workers, len(jobs)), None, ())
+        with pool:
+            for name, result in zip(names, pool.imap(_evaluate_one, [jobs[n] for n in names]), strict=True):
+                results[name] = result
+                bar.update(1)
+    finally:
+        bar.close()
+    return results
 
 
 def select_checkpoints(profile: StudyProfile, out: Path, progress: bool) -> dict[str, Any]:
     """Closed-loop selection: each run's top-k checkpoints (by validation loss) are driven on the select
     suite; the best global DS wins (ties: the lower validation loss). Writes ``selected.pt`` and
     ``selection.json`` in the run folder and ``OUT/agents/{run}.toml``."""
-    from dtcp_bench.evaluate import evaluate
-    from dtcp_bench.experts.roach.qualify import global_driving_score
+    jobs: dict[str, dict[str, Any]] = {}
+    entries: dict[str, list[tuple[str, dict[str, Any]]]] = {}
+    for run, model, seed, _ in profile.runs():
+        run_dir = out / "train" / run
+        index = json.loads((run_dir / "checkpoints" / "index.json").read_text())
+        for entry in index["top"]:
+            ckpt = run_dir / "checkpoints" / entry["file"]
+            stem = Path(entry["file"]).stem
+            spec = _student_spec(
+                profile,
+                out / "select" / run / f"{stem}.toml",
+                f"{run}_{stem}",
+                ckpt,
+                f"{run} candidate {stem}",
+            )
+            jobs[f"{run}/{stem}"] = {
+                "agent_spec_path": spec,
+                "suite_path": profile.select_suite,
+                "seeds": list(profile.select_seeds),
+                "out_dir": out / "select" / run / stem,
+                "max_routes": profile.select_max_routes,
+                "tags": {"method": model, "train_seed": seed, "role": "candidate"},
+            }
+            entries.setdefault(run, []).append((f"{run}/{stem}", entry))
+    driven = evaluate_many(jobs, profile.workers, progress, "select: candidates")
 
     chosen: dict[str, Any] = {}
     for run, model, seed, lam in profile.runs():
         run_dir = out / "train" / run
-        index = json.loads((run_dir / "checkpoints" / "index.json").read_text())
-        candidates = []
-        for entry in index["top"]:
-            ckpt = run_dir / "checkpoints" / entry["file"]
-            stem = Path(entry["file"]).stem
-            spec = write_student_spec(
-                out / "select" / run / f"{stem}.toml", f"{run}_{stem}", ckpt, f"{run} candidate {stem}"
-            )
-            summary = evaluate(
-                spec,
-                profile.select_suite,
-                list(profile.select_seeds),
-                out / "select" / run / stem,
-                workers=profile.workers,
-                resume=True,
-                max_routes=profile.select_max_routes,
-                progress=progress,
-                tags={"method": model, "train_seed": seed, "role": "candidate"},
-            )
-            candidates.append(
-                {
-                    **entry,
-                    "global_ds": global_driving_score(summary),
-                    "results": str(out / "select" / run / stem),
-                }
-            )
+        candidates = [{**entry, **driven[key]} for key, entry in entries[run]]
         best = sorted(candidates, key=lambda c: (-c["global_ds"], c["val_loss"], c["epoch"]))[0]
         shutil.copyfile(run_dir / "checkpoints" / best["file"], run_dir / "selected.pt")
         selection = {
@@ -482,11 +554,16 @@ def select_checkpoints(profile: StudyProfile, out: Path, progress: bool) -> dict
         }
         (run_dir / "selection.json").write_text(json.dumps(selection, indent=2) + "\n")
         label = model if lam is None else f"dtcp λ={lam:g}"
-        write_student_spec(
-            out / "agents" / f"{run}.toml", run, run_dir / "selected.pt", f"{label}, training seed {seed}"
+        _student_spec(
+            profile,
+            out / "agents" / f"{run}.toml",
+            run,
+            run_dir / "selected.pt",
+            f"{label}, training seed {seed}",
         )
         if lam is None and seed in profile.train_seeds[: profile.blind_seeds]:
-            write_student_spec(
+            _student_spec(
+                profile,
                 out / "agents" / f"{run}_blind.toml",
                 f"{run}_blind",
                 run_dir / "selected.pt",
@@ -498,9 +575,6 @@ def select_checkpoints(profile: StudyProfile, out: Path, progress: bool) -> dict
 
 
 def evaluate_all(profile: StudyProfile, out: Path, progress: bool) -> dict[str, Any]:
-    from dtcp_bench.evaluate import evaluate
-    from dtcp_bench.experts.roach.qualify import global_driving_score
-
     results: dict[str, Any] = {}
     entries: list[tuple[str, str, dict[str, Any]]] = []
     for spec_path in profile.expert_rows:
@@ -515,52 +589,46 @@ def evaluate_all(profile: StudyProfile, out: Path, progress: bool) -> dict[str, 
         if lam is None and seed in profile.train_seeds[: profile.blind_seeds]:
             blind_tags = {"method": f"{model}_blind", "train_seed": seed, "role": "ablation", "of": model}
             entries.append((f"{run}_blind", str(out / "agents" / f"{run}_blind.toml"), blind_tags))
-    for name, spec_path, tags in entries:
-        summary = evaluate(
-            spec_path,
-            profile.eval_suite,
-            list(profile.eval_seeds),
-            out / "eval" / name,
-            workers=profile.workers,
-            resume=True,
-            max_routes=profile.eval_max_routes,
-            progress=progress,
-            tags=tags,
-        )
-        results[name] = {"results": str(out / "eval" / name), "global_ds": global_driving_score(summary)}
+    jobs = {
+        name: {
+            "agent_spec_path": spec_path,
+            "suite_path": profile.eval_suite,
+            "seeds": list(profile.eval_seeds),
+            "out_dir": out / "eval" / name,
+            "max_routes": profile.eval_max_routes,
+            "tags": tags,
+        }
+        for name, spec_path, tags in entries
+    }
+    results.update(evaluate_many(jobs, profile.workers, progress, "evaluate"))
     return results
 
 
 def learning_curve(profile: StudyProfile, out: Path, progress: bool) -> dict[str, Any]:
     """Drive every learning-curve checkpoint of the curve run (``checkpoints/every/``) on the eval suite; the
     report plots their DS against optimiser steps and frames seen, beside the run's open-loop metrics."""
-    from dtcp_bench.evaluate import evaluate
-    from dtcp_bench.experts.roach.qualify import global_driving_score
-
     run, model, seed, _ = profile.runs()[0]
     run_dir = out / "train" / run
-    points: dict[str, Any] = {}
+    jobs, epochs = {}, {}
     for ckpt in sorted((run_dir / "checkpoints" / "every").glob("epoch_*.pt")):
-        epoch = int(ckpt.stem.split("_")[1])
-        spec = write_student_spec(
-            out / "curve" / f"{ckpt.stem}.toml", f"{run}_{ckpt.stem}", ckpt, f"{run} after epoch {epoch}"
+        epoch = epochs[ckpt.stem] = int(ckpt.stem.split("_")[1])
+        spec = _student_spec(
+            profile,
+            out / "curve" / f"{ckpt.stem}.toml",
+            f"{run}_{ckpt.stem}",
+            ckpt,
+            f"{run} after epoch {epoch}",
         )
-        summary = evaluate(
-            spec,
-            profile.eval_suite,
-            list(profile.eval_seeds),
-            out / "curve" / ckpt.stem,
-            workers=profile.workers,
-            resume=True,
-            max_routes=profile.eval_max_routes,
-            progress=progress,
-            tags={"method": model, "train_seed": seed, "role": "curve", "epoch": epoch},
-        )
-        points[ckpt.stem] = {
-            "epoch": epoch,
-            "results": str(out / "curve" / ckpt.stem),
-            "global_ds": global_driving_score(summary),
+        jobs[ckpt.stem] = {
+            "agent_spec_path": spec,
+            "suite_path": profile.eval_suite,
+            "seeds": list(profile.eval_seeds),
+            "out_dir": out / "curve" / ckpt.stem,
+            "max_routes": profile.eval_max_routes,
+            "tags": {"method": model, "train_seed": seed, "role": "curve", "epoch": epoch},
         }
+    driven = evaluate_many(jobs, profile.workers, progress, "learning curve")
+    points = {name: {"epoch": epochs[name], **driven[name]} for name in jobs}
     return {"run": str(run_dir), "points": points}
 
 
