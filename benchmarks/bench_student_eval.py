@@ -7,7 +7,8 @@ Run: ``python benchmarks/bench_student_eval.py [--steps 600] [--width 8] [--suit
   the control branch's four future steps (training signal only), image normalised per frame;
 - *sequential*: one route at a time with today's agent (step 0 only, ``batch_width`` 1);
 - *lockstep*: ``--width`` routes in lockstep on one core, one batched forward per tick
-  (``TCPAgent(batch_width=K)``, what ``evaluate`` does for such a spec).
+  (``TCPAgent(batch_width=K)``, what ``evaluate`` does for such a spec); and the same with the forward pass in
+  bfloat16 (``bf16 = true``, fast on CPUs with AMX).
 
 The network is the default TCP at random initialisation (its cost does not depend on its weights); routes are
 the suite's first ones, with their traffic and scenarios, driven for ``--steps`` ticks each by the agent (a
@@ -139,6 +140,7 @@ def main() -> None:
             ("before", BeforeAgent(ckpt), requests[:2], False),
             ("sequential", TCPAgent(ckpt), requests[:2], False),
             ("lockstep", TCPAgent(ckpt, batch_width=args.width), requests, True),
+            ("lockstep_bf16", TCPAgent(ckpt, batch_width=args.width, bf16=True), requests, True),
         ]
         for name, agent, reqs, lockstep in runs:
             ticks, seconds = drive(agent, reqs, args.steps, lockstep)
@@ -147,7 +149,7 @@ def main() -> None:
                 f"{name:>10}: {ticks} route steps in {seconds:.1f} s = {figures[name]:.0f} steps/s",
                 flush=True,
             )
-    for name in ("sequential", "lockstep"):
+    for name in ("sequential", "lockstep", "lockstep_bf16"):
         print(f"{name} / before: {figures[name] / figures['before']:.2f}x (target for lockstep: >= 3x)")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)

@@ -23,7 +23,7 @@ class TCPConfig:
     """Sizes of the TCP network. The MLP sizes are TCP's; the image encoder defaults are CPU-sized."""
 
     image_size: tuple[int, int] = (128, 128)  # (H, W) [pixels] of the input image
-    resnet_depth: int = 18  # 18 or 34 (TCP uses 34): BasicBlock ResNet, torchvision layout
+    resnet_depth: int = 18  # 10, 18 or 34 (TCP uses 34): BasicBlock ResNet, torchvision layout
     base_width: int = 16  # channels of conv1/layer1 (torchvision: 64); layer4 has 8× this
     layer4_stride: int = 1  # 2 is torchvision; 1 keeps 128×128 → 8×8 (instead of 4×4) map positions
     image_embedding_dim: int = 1000  # output of the encoder's fc head (torchvision's ImageNet classes)
@@ -43,8 +43,8 @@ class TCPConfig:
     semantic_size: tuple[int, int] = (32, 32)  # (H, W) [cells] of the predicted map (image_size / 4)
 
     def __post_init__(self) -> None:
-        if self.resnet_depth not in (18, 34):
-            raise ConfigError(None, "resnet_depth", "18 or 34", self.resnet_depth)
+        if self.resnet_depth not in (10, 18, 34):
+            raise ConfigError(None, "resnet_depth", "10, 18 or 34", self.resnet_depth)
         if self.layer4_stride not in (1, 2):
             raise ConfigError(None, "layer4_stride", "1 or 2", self.layer4_stride)
         for name in ("base_width", "measurement_dim", "feature_dim", "pred_len", "image_embedding_dim"):

@@ -14,7 +14,8 @@ import math
 import torch
 from torch import nn
 
-RESNET_LAYERS = {18: (2, 2, 2, 2), 34: (3, 4, 6, 3)}  # BasicBlocks per stage
+# BasicBlocks per stage: torchvision's 18 and 34, and a 10 (one block per stage, same key names)
+RESNET_LAYERS = {10: (1, 1, 1, 1), 18: (2, 2, 2, 2), 34: (3, 4, 6, 3)}
 
 
 def feature_map_size(image_size: tuple[int, int], layer4_stride: int = 2) -> tuple[int, int]:

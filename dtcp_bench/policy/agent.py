@@ -87,11 +87,13 @@ class TCPAgent:
         threads: int | None = 1,
         blind: bool = False,
         batch_width: int = 1,
+        bf16: bool = False,
     ) -> None:
         if mode not in MODES:
             raise ConfigError(None, "kwargs.mode", f"one of {list(MODES)}", mode)
-        if not isinstance(blind, bool):
-            raise ConfigError(None, "kwargs.blind", "true or false", blind)
+        for key, flag in (("blind", blind), ("bf16", bf16)):
+            if not isinstance(flag, bool):
+                raise ConfigError(None, f"kwargs.{key}", "true or false", flag)
         if not isinstance(batch_width, int) or isinstance(batch_width, bool) or batch_width < 1:
             raise ConfigError(None, "kwargs.batch_width", "an integer >= 1", batch_width)
         if threads is not None:
@@ -106,6 +108,7 @@ class TCPAgent:
         self.controller_config = ControllerConfig.from_dict(dict(controller or {}), "kwargs.controller")
         self.normalise = Normalisation()
         self.blind = blind
+        self.bf16 = bf16  # bfloat16 autocast of the forward pass (fast on CPUs with AMX; numbers differ)
         self.batch_width = batch_width
         self.slots = [_Slot(self.controller_config) for _ in range(batch_width)]
         self.model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # as it trained
@@ -166,13 +169,15 @@ class TCPAgent:
         pixels = self.normalise.batch(images)
         if self.blind:  # the ablation: every pixel at the normalisation mean, i.e. zero input
             pixels = torch.zeros_like(pixels)
-        return self.model(
-            pixels.to(self.device),
-            torch.from_numpy(speeds).to(self.device),
-            torch.from_numpy(targets).to(self.device),
-            command_one_hot_batch(commands).to(self.device),
-            future=False,  # the future control steps only train; driving uses step 0
-        )
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16):
+            out = self.model(
+                pixels.to(self.device),
+                torch.from_numpy(speeds).to(self.device),
+                torch.from_numpy(targets).to(self.device),
+                command_one_hot_batch(commands).to(self.device),
+                future=False,  # the future control steps only train; driving uses step 0
+            )
+        return type(out)(*(None if v is None else v.float() for v in out)) if self.bf16 else out
 
     def act(self, obs: dict[str, Any]) -> np.ndarray:
         return self.act_batch([obs], [0])[0]
