@@ -119,6 +119,24 @@ class StudyProfile:
         return out
 
 
+# The training recipe the quick profile uses (each a TrainConfig value, the same for TCP and DTCP; README,
+# "The training recipe", says what each does and what it was measured to be worth)
+STUDENT_RECIPE: dict[str, Any] = {
+    "schedule": "cosine",
+    "warmup_steps": 300,
+    "min_lr_factor": 0.05,
+    "val_metric": "tcp",
+    "val_fraction": 0.1,
+    "frame_stride": 2,
+    "standstill_weight": 0.15,
+    "restart_weight": 4.0,
+    "speed_input_noise": 0.5,
+    "augment_prob": 0.2,
+    "semantic_weight": 0.5,
+    "reason_weights": {"passing": 3, "obstacle": 3, "pedestrian": 3, "cyclist": 2, "red": 2, "stop_sign": 2},
+    "bf16": True,
+}
+
 PROFILES: dict[str, StudyProfile] = {
     "smoke": StudyProfile(
         name="smoke",
@@ -150,17 +168,25 @@ PROFILES: dict[str, StudyProfile] = {
         name="quick",
         description=(
             "The README's main command: the whole design (5 training seeds per method, closed-loop "
-            "selection, held-out towns) at a budget that fits 2 CPU cores in about 45 minutes. Students "
-            "trained on this little data drive poorly; the report says what this budget can and cannot "
-            "resolve."
+            "selection on 4 val routes, held-out towns, a blind ablation and a learning curve) at a budget "
+            "that fits 2 CPU cores in about 45 minutes, with the recipe that makes the students use their "
+            "camera (recovery data, an auxiliary semantic loss, rare-event and standstill weights, bf16)."
         ),
         qualify_max_routes=None,
-        collect_episodes=8,
-        epochs=3,
+        collect_episodes=56,
+        collect_perturb={},
+        epochs=5,
+        batch_size=64,
+        lr=1e-3,
         keep_top_k=2,
-        select_max_routes=1,
+        network={"semantic_classes": 14},
+        train=dict(STUDENT_RECIPE, samples_per_epoch=15_000, warmup_steps=200),
+        blind_seeds=2,
+        curve_every_epochs=2,
+        select_max_routes=4,
         eval_suite="lav-quick",
         eval_seeds=(0,),
+        controller={"creep_after": 8.0},
         interpret_max_routes=1,
         interpret_max_steps=400,
     ),
@@ -391,9 +417,15 @@ def collect_data(profile: StudyProfile, out: Path, progress: bool) -> dict[str, 
         workers=profile.workers,
         progress=progress,
         perturb=perturb,
+        semantic=_needs_semantic(profile),
     )
     keep = ("episodes", "frames", "mean_driving_score")
     return {"root": str(out / "data"), **{k: summary[k] for k in keep if k in summary}}
+
+
+def _needs_semantic(profile: StudyProfile) -> bool:
+    """Whether the students' recipe reads the camera's class map (the auxiliary semantic loss)."""
+    return float(profile.train.get("semantic_weight", 0.0)) > 0
 
 
 def _train_one(args: tuple[dict[str, Any], str]) -> str:
@@ -669,10 +701,10 @@ def paper_differences(profile: StudyProfile) -> list[str]:
         f"map {'8×8' if net.layer4_stride == 1 else 'at stride 2'} (paper: ImageNet "
         f"ResNet-{paper_net.resnet_depth}, width 64, 8×29 map).",
         f"Data: {profile.collect_episodes} episodes of {profile.collect_suite} at 10 Hz"
-        + (f", every {config.frame_stride}th frame" if config.frame_stride > 1 else "")
+        + (f", 1 frame in {config.frame_stride}" if config.frame_stride > 1 else "")
         + (
             ", with recovery data (steer offsets, the expert's clean labels)"
-            if profile.collect_perturb
+            if profile.collect_perturb is not None
             else ""
         )
         + " (paper: 189K frames at 2 Hz from 4 CARLA towns).",
@@ -689,6 +721,8 @@ def paper_differences(profile: StudyProfile) -> list[str]:
             "restart_weight",
             "speed_input_noise",
             "augment_prob",
+            "semantic_weight",
+            "reason_weights",
             "bf16",
         )
         if getattr(config, name) != getattr(tcp, name)
@@ -699,6 +733,15 @@ def paper_differences(profile: StudyProfile) -> list[str]:
         + (", ".join(f"{k} = {v}" for k, v in changed.items()) if changed else "nothing else")
         + ". Every such setting is the same for TCP and DTCP."
     )
+    if config.semantic_weight > 0:
+        notes.append(
+            "Auxiliary loss (not in TCP or DTCP): a semantic head on the layer-4 map trained on the "
+            f"camera's exact class map (weight {config.semantic_weight:g}); it stands in for TCP's feature "
+            "loss, which needs an RL expert's latent, and only trains the encoder (driving never reads it)."
+        )
+    if profile.controller:
+        settings = ", ".join(f"{k} = {v}" for k, v in profile.controller.items())
+        notes.append(f"Student controller: {settings} (TCP's agent has no creep rule; TransFuser's has one).")
     notes.append(
         f"Selection: the best of the top-{profile.keep_top_k} by the {config.val_metric} validation metric, "
         f"driven on {profile.select_suite} (paper: top-3 by val_loss on validation routes)."
@@ -746,8 +789,9 @@ def run_study(
     _step(ledger, "qualify", [p["expert"], expert_id, p["qualify_suite"], p["qualify_threshold"]],
           lambda: qualify_expert(profile, out), echo)  # fmt: skip
     collect_inputs = [expert_id, p["collect_suite"], p["collect_episodes"], p["collect_seed"]]
-    _step(ledger, "collect", collect_inputs, lambda: collect_data(profile, out, progress), echo)
     collect_inputs += [p["collect_perturb"]] if p["collect_perturb"] is not None else []
+    collect_inputs += ["semantic"] if _needs_semantic(profile) else []
+    _step(ledger, "collect", collect_inputs, lambda: collect_data(profile, out, progress), echo)
     train_inputs = [collect_inputs, profile.runs(), p["epochs"], p["batch_size"], p["lr"], p["network"]]
     train_inputs += [p["train"], p["curve_every_epochs"]] if p["train"] or p["curve_every_epochs"] else []
     _step(ledger, "train", train_inputs, lambda: train_students(profile, out, progress), echo)
