@@ -28,17 +28,24 @@ STUDY_OUT ?= runs/study/$(PROFILE)
 EXPERT_OUT ?= runs/roach
 EXPERT_STEPS ?= 200000
 EXPERT_SEED ?= 2021
-# `make collect`: expert spec, route suite, episodes, collection seed, dataset root (re-running resumes)
+# `make collect`: expert spec, route suite, episodes, collection seed, dataset root (re-running resumes);
+# COLLECT_FLAGS: recovery data (steer offsets, the expert's clean labels) and the camera's class map, which
+# the study recipe trains on (empty them for plain demonstrations)
 COLLECT_AGENT ?= agents/rule_based_beta.toml
 COLLECT_SUITE ?= routes/train.toml
-EPISODES ?= 28
+EPISODES ?= 56
 COLLECT_SEED ?= 0
+COLLECT_FLAGS ?= --perturb '{}' --semantic
 DATA ?= data/rule_based_beta_train
-# `make train`: student (tcp or dtcp), seed, dataset root, run folder (re-running resumes from its last.pt)
+# `make train`: student (tcp or dtcp), seed, dataset root, run folder (re-running resumes from its last.pt),
+# recipe (study: what the study trains with; tcp: TCP's own), epochs and frames per epoch
 MODEL ?= dtcp
 TRAIN_SEED ?= 0
 TRAIN_DATA ?= data/rule_based_beta_train
 TRAIN_OUT ?= runs/train/$(MODEL)_seed$(TRAIN_SEED)
+RECIPE ?= study
+TRAIN_EPOCHS ?= 18
+TRAIN_FLAGS ?= --set samples_per_epoch=40000 --set keep_every_epochs=3
 
 install:  ## create .venv, install torch (CPU build) first, then the project and its dev extras at the locked versions
 	$(PYTHON) -m venv $(VENV)
@@ -93,12 +100,13 @@ expert:  ## train the Roach-style PPO expert (resumes from EXPERT_OUT/checkpoint
 
 collect:  ## record COLLECT_AGENT's demonstrations on COLLECT_SUITE into DATA (skips finished episodes)
 	SDL_VIDEODRIVER=dummy $(BIN)/dtcp-bench collect --agent $(COLLECT_AGENT) --suite $(COLLECT_SUITE) \
-		--episodes $(EPISODES) --seed $(COLLECT_SEED) --out $(DATA) --workers $(WORKERS)
+		--episodes $(EPISODES) --seed $(COLLECT_SEED) --out $(DATA) --workers $(WORKERS) $(COLLECT_FLAGS)
 
 train:  ## train MODEL (tcp or dtcp) on TRAIN_DATA with TRAIN_SEED into TRAIN_OUT (resumes from its last.pt)
-	$(BIN)/dtcp-bench train --model $(MODEL) --data $(TRAIN_DATA) --seed $(TRAIN_SEED) --out $(TRAIN_OUT)
+	$(BIN)/dtcp-bench train --model $(MODEL) --data $(TRAIN_DATA) --seed $(TRAIN_SEED) --out $(TRAIN_OUT) \
+		--recipe $(RECIPE) --epochs $(TRAIN_EPOCHS) $(TRAIN_FLAGS)
 
-compare:  ## the TCP vs DTCP study, quick profile (~half an hour on 2 cores): expert -> data -> 5 seeds x 2 -> report
+compare:  ## the TCP vs DTCP study, quick profile (about 45 min on 2 cores): expert -> data -> 5 seeds x 2 -> report
 	SDL_VIDEODRIVER=dummy $(BIN)/dtcp-bench study --profile quick --out runs/study/quick --workers $(WORKERS)
 
 study:  ## the study of PROFILE (smoke, quick or paper) into STUDY_OUT

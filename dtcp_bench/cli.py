@@ -427,12 +427,19 @@ def train_cmd(
     seed: int = typer.Option(0, help="Seed of the model init, episode split, shuffling and dropout."),
     out: Path = typer.Option(..., help="Run folder (runs/train/NAME): re-running resumes from its last.pt."),
     epochs: int = typer.Option(60, help="Epochs in all (TCP: 60); a resumed run trains up to this many."),
-    batch_size: int = typer.Option(32, help="Frames per optimiser step (TCP: 32 per GPU)."),
+    batch_size: int | None = typer.Option(
+        None, help="Frames per optimiser step (default: the recipe's; TCP: 32 per GPU)."
+    ),
     workers: int = typer.Option(0, help="DataLoader worker processes."),
     device: str = typer.Option("auto", help="auto (CUDA when present), cpu, cuda or cuda:N."),
     amp: bool = typer.Option(False, "--amp", help="float16 mixed precision (CUDA only)."),
     diversity_weight: float | None = typer.Option(
         None, help="DTCP's λ_div (default 5e-5); only with --model dtcp."
+    ),
+    recipe: str = typer.Option(
+        "tcp",
+        help="Named recipe: tcp (TCP's own: lr 1e-4, StepLR, batch 32) or study (what the study trains with; "
+        "needs data collected with --perturb '{}' --semantic). --epochs and --set apply on top.",
     ),
     set_: list[str] = typer.Option(
         [],
@@ -444,38 +451,42 @@ def train_cmd(
     """Train TCP or DTCP on a dataset; keeps the top-k checkpoints by the validation metric."""
     from dtcp_bench.study import parse_overrides
     from dtcp_bench.train import TrainConfig, train
+    from dtcp_bench.train.recipes import recipe as named_recipe
 
     try:
         check_out_dir(out)
         check_device(device)
         _at_least(seed, 0, "--seed")
         _at_least(workers, 0, "--workers")
+        from dtcp_bench.models.config import TCPConfig
+
+        base, network = named_recipe(recipe)
         extra = parse_overrides(set_)
         if "network" in extra:
-            from dtcp_bench.models.config import TCPConfig
-
-            network = dict(extra["network"]) if isinstance(extra["network"], dict) else extra["network"]
-            if not isinstance(network, dict):
-                raise ConfigError(None, "--set network", "a JSON object of TCPConfig fields", network)
-            if isinstance(network.get("image_size"), list):
-                network["image_size"] = tuple(network["image_size"])
-            extra["network"] = build_checked(TCPConfig, network, "--set network")
-        config = build_checked(
-            TrainConfig,
-            {
-                "data": data,
-                "model": model,
-                "seed": seed,
-                "epochs": epochs,
-                "batch_size": batch_size,
-                "num_workers": workers,
-                "device": device,
-                "amp": amp,
-                "diversity_weight": diversity_weight,
-                **extra,
-            },
-            "--set",
-        )
+            if not isinstance(extra["network"], dict):
+                raise ConfigError(
+                    None, "--set network", "a JSON object of TCPConfig fields", extra["network"]
+                )
+            network.update(extra.pop("network"))
+        for key in ("image_size", "semantic_size"):
+            if isinstance(network.get(key), list):
+                network[key] = tuple(network[key])
+        values = {
+            "data": data,
+            "model": model,
+            "seed": seed,
+            "epochs": epochs,
+            "num_workers": workers,
+            "device": device,
+            "amp": amp,
+            "diversity_weight": diversity_weight,
+            **base,
+            **extra,
+            "network": build_checked(TCPConfig, network, "--set network"),
+        }
+        if batch_size is not None:
+            values["batch_size"] = batch_size
+        config = build_checked(TrainConfig, values, "--set")
         best = train(config, out)
     except DtcpBenchError as exc:
         _fail(exc)

@@ -119,23 +119,13 @@ class StudyProfile:
         return out
 
 
-# The training recipe the quick profile uses (each a TrainConfig value, the same for TCP and DTCP; README,
-# "The training recipe", says what each does and what it was measured to be worth)
-STUDENT_RECIPE: dict[str, Any] = {
-    "schedule": "cosine",
-    "warmup_steps": 300,
-    "min_lr_factor": 0.05,
-    "val_metric": "tcp",
-    "val_fraction": 0.1,
-    "frame_stride": 2,
-    "standstill_weight": 0.15,
-    "restart_weight": 4.0,
-    "speed_input_noise": 0.5,
-    "augment_prob": 0.2,
-    "semantic_weight": 0.5,
-    "reason_weights": {"passing": 3, "obstacle": 3, "pedestrian": 3, "cyclist": 2, "red": 2, "stop_sign": 2},
-    "bf16": True,
-}
+def _study_recipe(**changes: Any) -> dict[str, Any]:
+    """The ``study`` recipe's TrainConfig fields other than those the profile sets itself (lr, batch)."""
+    from dtcp_bench.train.recipes import STUDY_RECIPE
+
+    fields = {k: v for k, v in STUDY_RECIPE.items() if k not in ("lr", "batch_size")}
+    return {**fields, **changes}
+
 
 PROFILES: dict[str, StudyProfile] = {
     "smoke": StudyProfile(
@@ -180,7 +170,7 @@ PROFILES: dict[str, StudyProfile] = {
         lr=1e-3,
         keep_top_k=2,
         network={"semantic_classes": 14},
-        train=dict(STUDENT_RECIPE, samples_per_epoch=15_000, warmup_steps=200),
+        train=_study_recipe(samples_per_epoch=15_000, warmup_steps=200),
         blind_seeds=2,
         curve_every_epochs=2,
         select_max_routes=4,

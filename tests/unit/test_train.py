@@ -229,6 +229,20 @@ def test_cli_builds_the_config(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) 
     assert result.exit_code == 0, result.output
     assert seen["config"].model == "tcp" and seen["config"].seed == 7 and seen["config"].epochs == 2
     assert seen["out"] == tmp_path
+    assert seen["config"].batch_size == 32 and seen["config"].schedule == "step"  # TCP's recipe by default
+    result = CliRunner().invoke(
+        app, [*args, "--recipe", "study", "--set", "restart_weight=6", "--set", 'network={"base_width": 8}']
+    )
+    assert result.exit_code == 0, result.output
+    config = seen["config"]
+    assert config.batch_size == 64 and config.schedule == "cosine" and config.semantic_weight == 0.5
+    assert (
+        config.restart_weight == 6
+        and config.network.semantic_classes == 14
+        and config.network.base_width == 8
+    )
+    result = CliRunner().invoke(app, [*args, "--set", "restart_wieght=6"])
+    assert result.exit_code == 2 and "restart_weight" in result.output  # the nearest field is suggested
     result = CliRunner().invoke(app, ["train", "--model", "dtpc", "--data", "d", "--out", str(tmp_path)])
     assert result.exit_code == 2 and "Did you mean" in result.output
 
