@@ -44,7 +44,7 @@ TRAIN_SEED ?= 0
 TRAIN_DATA ?= data/rule_based_beta_train
 TRAIN_OUT ?= runs/train/$(MODEL)_seed$(TRAIN_SEED)
 RECIPE ?= study
-TRAIN_EPOCHS ?= 18
+TRAIN_EPOCHS ?= 13
 TRAIN_FLAGS ?= --set samples_per_epoch=40000 --set keep_every_epochs=3
 
 install:  ## create .venv, install torch (CPU build) first, then the project and its dev extras at the locked versions
