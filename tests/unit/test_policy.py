@@ -280,3 +280,26 @@ def test_creep_rule_drives_off_after_a_long_standstill_then_listens_again() -> N
     assert not any(moving.apply(hold, speed=2.0)[1] for _ in range(50))  # only standstill counts
     off = CreepRule(ControllerConfig())
     assert not any(off.apply(hold, speed=0.0)[1] for _ in range(500))  # off by default (TCP has none)
+
+
+def test_batched_agent_lanes_are_independent_and_bf16_is_close(tmp_path: Path) -> None:
+    from dtcp_bench.policy.agent import TCPAgent
+
+    path = _checkpoint(tmp_path)
+    rng = np.random.default_rng(1)
+    observations = [_obs(rng) for _ in range(3)]
+    lanes = TCPAgent(path, batch_width=3)
+    for lane in range(3):
+        lanes.reset_slot(lane, seed=lane)
+    together = [lanes.act_batch(observations, [0, 1, 2]) for _ in range(3)][-1]
+    for lane in range(3):  # each lane's third step, driven alone in its lane, is the same control
+        alone = TCPAgent(path, batch_width=3)
+        for _ in range(3):
+            (control,) = alone.act_batch([observations[lane]], [lane])
+        np.testing.assert_array_equal(control, together[lane])
+    half = TCPAgent(path, batch_width=3, bf16=True)
+    out_fp32, out_bf16 = lanes.predict_batch(observations), half.predict_batch(observations)
+    assert out_bf16.waypoints.dtype == out_fp32.waypoints.dtype
+    np.testing.assert_allclose(out_bf16.waypoints.numpy(), out_fp32.waypoints.numpy(), atol=0.5)
+    with pytest.raises(ValueError, match="batch_width 3"):
+        lanes.predict_batch(observations * 2)
