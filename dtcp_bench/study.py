@@ -187,6 +187,8 @@ PROFILES: dict[str, StudyProfile] = {
             "whole val suite, lav × 3 evaluation seeds."
         ),
         collect_episodes=112,
+        blind_seeds=2,
+        curve_every_epochs=10,
         interpret_max_routes=None,
         interpret_max_steps=2000,
     ),
