@@ -28,6 +28,7 @@ import dataclasses
 import hashlib
 import json
 import logging
+import math
 import os
 import shutil
 import time
@@ -89,6 +90,9 @@ class StudyProfile:
     select_suite: str = "val"
     select_max_routes: int | None = None
     select_seeds: tuple[int, ...] = (0,)
+    select_every_epochs: int = 0  # > 0: every run also keeps a checkpoint this often, and those join the
+    # top-k as selection candidates (the validation metric keeps falling after the closed-loop DS peaks:
+    # README, "What each experiment showed")
     # --- evaluation
     eval_suite: str = "lav"
     eval_max_routes: int | None = None
@@ -183,12 +187,13 @@ PROFILES: dict[str, StudyProfile] = {
     "paper": StudyProfile(
         name="paper",
         description=(
-            "Full scale (a GPU or a cluster): every training route, TCP's 60 epochs, top-3 selection on the "
-            "whole val suite, lav × 3 evaluation seeds."
+            "Full scale (a GPU or a cluster): every training route, TCP's 60 epochs, selection among "
+            "the top-3 and every 10th epoch on the whole val suite, lav × 3 evaluation seeds."
         ),
         collect_episodes=112,
         blind_seeds=2,
         curve_every_epochs=10,
+        select_every_epochs=10,
         interpret_max_routes=None,
         interpret_max_steps=2000,
     ),
@@ -226,6 +231,10 @@ def get_profile(name: str, overrides: dict[str, Any] | None = None) -> StudyProf
     from dtcp_bench.policy.controllers import ControllerConfig
 
     build_checked(ControllerConfig, profile.controller, "controller")
+    for name in ("select_every_epochs", "curve_every_epochs"):
+        value = getattr(profile, name)
+        if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+            raise ConfigError(None, name, "an integer >= 0 (epochs; 0: off)", value)
     if not isinstance(profile.eval_batch_width, int) or profile.eval_batch_width < 1:
         raise ConfigError(None, "eval_batch_width", "an integer >= 1", profile.eval_batch_width)
     return profile
@@ -244,6 +253,7 @@ def train_config(profile: StudyProfile, out: Path, run: str, model: str, seed: i
         if name in extra:
             raise ConfigError(None, f"train.{name}", "a field the profile sets itself, not under train", name)
     curve = profile.curve_every_epochs if run == profile.runs()[0][0] else 0
+    keep_every = math.gcd(curve, profile.select_every_epochs)  # gcd(n, 0) = n; 0 when both are off
     return build_checked(
         TrainConfig,
         {
@@ -257,7 +267,7 @@ def train_config(profile: StudyProfile, out: Path, run: str, model: str, seed: i
             "device": "cpu",
             "diversity_weight": lam,
             "network": build_checked(TCPConfig, network, "network"),
-            **({"keep_every_epochs": curve} if curve else {}),
+            **({"keep_every_epochs": keep_every} if keep_every else {}),
             **extra,
         },
         "train",
@@ -531,6 +541,32 @@ def evaluate_many(
     return results
 
 
+def selection_candidates(run_dir: Path, every_epochs: int = 0) -> list[dict[str, Any]]:
+    """A training run's checkpoints to drive for selection: its top-k by the validation metric
+    (``checkpoints/index.json``) and, with ``every_epochs`` > 0, the kept ``checkpoints/every/`` ones at
+    multiples of it that are not already in the top-k, with their epoch's validation metric from
+    ``metrics.jsonl``. Each entry: ``epoch``, ``val_loss``, ``file`` (relative to ``checkpoints/``)."""
+    index_path = run_dir / "checkpoints" / "index.json"
+    index = json.loads(index_path.read_text())
+    candidates = [dict(entry) for entry in index["top"]]
+    if every_epochs <= 0:
+        return candidates
+    metric: dict[int, float] = {}
+    for line in (run_dir / "metrics.jsonl").read_text().splitlines():
+        if line.strip():
+            record = json.loads(line)
+            metric[int(record["epoch"])] = float(record["val_metric"])
+    taken = {int(c["epoch"]) for c in candidates}
+    for name in index.get("every", []):
+        epoch = int(Path(name).stem.removeprefix("epoch_"))
+        if epoch % every_epochs or epoch in taken:
+            continue
+        if epoch not in metric:
+            raise ConfigError(run_dir / "metrics.jsonl", f"epoch {epoch}", "its validation metric", "no line")
+        candidates.append({"epoch": epoch, "val_loss": metric[epoch], "file": f"every/{name}"})
+    return candidates
+
+
 def select_checkpoints(profile: StudyProfile, out: Path, progress: bool) -> dict[str, Any]:
     """Closed-loop selection: each run's top-k checkpoints (by validation loss) are driven on the select
     suite; the best global DS wins (ties: the lower validation loss). Writes ``selected.pt`` and
@@ -539,10 +575,9 @@ def select_checkpoints(profile: StudyProfile, out: Path, progress: bool) -> dict
     entries: dict[str, list[tuple[str, dict[str, Any]]]] = {}
     for run, model, seed, _ in profile.runs():
         run_dir = out / "train" / run
-        index = json.loads((run_dir / "checkpoints" / "index.json").read_text())
-        for entry in index["top"]:
+        for entry in selection_candidates(run_dir, profile.select_every_epochs):
             ckpt = run_dir / "checkpoints" / entry["file"]
-            stem = Path(entry["file"]).stem
+            stem = Path(entry["file"]).stem + ("_every" if entry["file"].startswith("every/") else "")
             spec = _student_spec(
                 profile,
                 out / "select" / run / f"{stem}.toml",
@@ -635,7 +670,10 @@ def learning_curve(profile: StudyProfile, out: Path, progress: bool) -> dict[str
     run_dir = out / "train" / run
     jobs, epochs = {}, {}
     for ckpt in sorted((run_dir / "checkpoints" / "every").glob("epoch_*.pt")):
-        epoch = epochs[ckpt.stem] = int(ckpt.stem.split("_")[1])
+        epoch = int(ckpt.stem.split("_")[1])
+        if epoch % profile.curve_every_epochs:  # kept for selection only (select_every_epochs)
+            continue
+        epochs[ckpt.stem] = epoch
         spec = _student_spec(
             profile,
             out / "curve" / f"{ckpt.stem}.toml",
@@ -734,9 +772,14 @@ def paper_differences(profile: StudyProfile) -> list[str]:
     if profile.controller:
         settings = ", ".join(f"{k} = {v}" for k, v in profile.controller.items())
         notes.append(f"Student controller: {settings} (TCP's agent has no creep rule; TransFuser's has one).")
+    periodic = (
+        f" and of the checkpoints every {profile.select_every_epochs} epochs"
+        if profile.select_every_epochs
+        else ""
+    )
     notes.append(
-        f"Selection: the best of the top-{profile.keep_top_k} by the {config.val_metric} validation metric, "
-        f"driven on {profile.select_suite} (paper: top-3 by val_loss on validation routes)."
+        f"Selection: the best of the top-{profile.keep_top_k} by the {config.val_metric} validation metric"
+        f"{periodic}, driven on {profile.select_suite} (paper: top-3 by val_loss on validation routes)."
     )
     return notes
 
@@ -786,6 +829,7 @@ def run_study(
     _step(ledger, "collect", collect_inputs, lambda: collect_data(profile, out, progress), echo)
     train_inputs = [collect_inputs, profile.runs(), p["epochs"], p["batch_size"], p["lr"], p["network"]]
     train_inputs += [p["train"], p["curve_every_epochs"]] if p["train"] or p["curve_every_epochs"] else []
+    train_inputs += [p["select_every_epochs"]] if p["select_every_epochs"] else []
     _step(ledger, "train", train_inputs, lambda: train_students(profile, out, progress), echo)
     select_inputs = [train_inputs, p["select_suite"], p["select_max_routes"], p["select_seeds"]]
     _step(ledger, "select", select_inputs, lambda: select_checkpoints(profile, out, progress), echo)
