@@ -163,8 +163,9 @@ PROFILES: dict[str, StudyProfile] = {
         description=(
             "The README's main command: the whole design (5 training seeds per method, closed-loop "
             "selection on 4 val routes, held-out towns, a blind ablation and a learning curve) at a budget "
-            "that fits 2 CPU cores in about 45 minutes, with the recipe that makes the students use their "
-            "camera (recovery data, an auxiliary semantic loss, rare-event and standstill weights, bf16)."
+            "that runs on 2 CPU cores in about 75 minutes (measured), with the recipe that makes the "
+            "students use their camera (recovery data, an auxiliary semantic loss, rare-event and standstill "
+            "weights, bf16)."
         ),
         qualify_max_routes=None,
         collect_episodes=56,
