@@ -547,25 +547,27 @@ def selection_candidates(run_dir: Path, every_epochs: int = 0) -> list[dict[str,
     (``checkpoints/index.json``) and, with ``every_epochs`` > 0, the kept ``checkpoints/every/`` ones at
     multiples of it that are not already in the top-k, with their epoch's validation metric from
     ``metrics.jsonl``. Each entry: ``epoch``, ``val_loss``, ``file`` (relative to ``checkpoints/``)."""
-    index_path = run_dir / "checkpoints" / "index.json"
-    index = json.loads(index_path.read_text())
+    from dtcp_bench.report.diagnostics import METRICS_FILE, read_metrics
+
+    index = json.loads((run_dir / "checkpoints" / "index.json").read_text())
     candidates = [dict(entry) for entry in index["top"]]
     if every_epochs <= 0:
         return candidates
-    metric: dict[int, float] = {}
-    for line in (run_dir / "metrics.jsonl").read_text().splitlines():
-        if line.strip():
-            record = json.loads(line)
-            metric[int(record["epoch"])] = float(record["val_metric"])
+    metric = {int(row["epoch"]): float(row["val_metric"]) for row in read_metrics(run_dir)}
     taken = {int(c["epoch"]) for c in candidates}
     for name in index.get("every", []):
-        epoch = int(Path(name).stem.removeprefix("epoch_"))
+        epoch = _checkpoint_epoch(name)
         if epoch % every_epochs or epoch in taken:
             continue
         if epoch not in metric:
-            raise ConfigError(run_dir / "metrics.jsonl", f"epoch {epoch}", "its validation metric", "no line")
+            raise ConfigError(run_dir / METRICS_FILE, f"epoch {epoch}", "its validation metric", "no line")
         candidates.append({"epoch": epoch, "val_loss": metric[epoch], "file": f"every/{name}"})
     return candidates
+
+
+def _checkpoint_epoch(name: str) -> int:
+    """The epoch of a kept checkpoint file, ``epoch_NNN.pt`` → NNN."""
+    return int(Path(name).stem.removeprefix("epoch_"))
 
 
 def select_checkpoints(profile: StudyProfile, out: Path, progress: bool) -> dict[str, Any]:
@@ -671,7 +673,7 @@ def learning_curve(profile: StudyProfile, out: Path, progress: bool) -> dict[str
     run_dir = out / "train" / run
     jobs, epochs = {}, {}
     for ckpt in sorted((run_dir / "checkpoints" / "every").glob("epoch_*.pt")):
-        epoch = int(ckpt.stem.split("_")[1])
+        epoch = _checkpoint_epoch(ckpt.name)
         if epoch % profile.curve_every_epochs:  # kept for selection only (select_every_epochs)
             continue
         epochs[ckpt.stem] = epoch
