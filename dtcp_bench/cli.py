@@ -493,6 +493,73 @@ def train_cmd(
     typer.echo(f"best checkpoint: {best}")
 
 
+@app.command("select")
+def select_cmd(
+    runs: list[Path] = typer.Argument(
+        ..., help="Training run folders (runs/train/NAME), each with checkpoints/."
+    ),
+    suite: str = typer.Option(
+        "val",
+        help="Select suite: routes/NAME.toml, or a suite name (val: training towns, paths not in train).",
+    ),
+    seeds: str = typer.Option("0", help="Evaluation seeds of the select suite: '0-2', '0,2' or '0'."),
+    max_routes: int | None = typer.Option(None, help="Only the first N routes of the suite."),
+    every_epochs: int = typer.Option(
+        0,
+        help="Periodic checkpoints (checkpoints/every/) at multiples of this join the top-k; 0: top-k only.",
+    ),
+    creep_after: float | None = typer.Option(
+        None,
+        help="The students' creep rule (ControllerConfig.creep_after, seconds); the study's profiles use 8.",
+    ),
+    batch_width: int = typer.Option(
+        4, help="Routes a candidate drives at once (lockstep, one batched forward)."
+    ),
+    workers: int = typer.Option(2, help="Candidate evaluations in parallel, one core each."),
+    progress: bool = typer.Option(True, help="Show a progress bar."),
+) -> None:
+    """Closed-loop checkpoint selection: drive each run's candidates on the select suite and keep the best
+    global DS as RUN/selected.pt, with RUN/selection.json (every candidate's DS) and RUN/selected.toml.
+
+    Candidate results go to RUN/select/CANDIDATE and resume when re-run."""
+    from dtcp_bench.evaluate import parse_seeds
+    from dtcp_bench.study import SelectionSetup, select_runs, write_student_spec
+
+    try:
+        _at_least(workers, 1, "--workers")
+        _at_least(batch_width, 1, "--batch-width")
+        _at_least(every_epochs, 0, "--every-epochs")
+        _at_least(max_routes, 1, "--max-routes")
+        for run in runs:
+            if not (run / "checkpoints" / "index.json").is_file():
+                raise ConfigError(
+                    run, "checkpoints/index.json", "a training run folder", "no checkpoint index"
+                )
+        controller = {} if creep_after is None else {"creep_after": creep_after}
+        setup = SelectionSetup(
+            suite, tuple(parse_seeds(seeds)), max_routes, every_epochs, batch_width, controller
+        )
+        if len({run.resolve() for run in runs}) != len(runs):
+            raise ConfigError(None, "RUNS", "distinct run folders", [str(r) for r in runs])
+        names = {str(run): run for run in runs}
+        drive = {name: run / "select" for name, run in names.items()}
+        selections = select_runs(names, drive, setup, workers, progress)
+        for run in runs:
+            write_student_spec(
+                run / "selected.toml",
+                run.name,
+                run / "selected.pt",
+                f"{run.name}, selected on {suite}",
+                batch_width=batch_width,
+                controller=controller,
+            )
+    except DtcpBenchError as exc:
+        _fail(exc)
+    for name, sel in selections.items():
+        rows = ", ".join(f"epoch {c['epoch']} {c['global_ds']:.1f}" for c in sel["candidates"])
+        typer.echo(f"{name}: selected {sel['selected']} (DS {sel['global_ds']:.1f} on {suite}); {rows}")
+
+
 @app.command("study")
 def study_cmd(
     profile: str = typer.Option(
@@ -567,14 +634,29 @@ def interpret_cmd(
     max_routes: int | None = typer.Option(None, help="Only the first N routes of the suite."),
     max_steps: int = typer.Option(300, help="Policy steps per route at most (10 Hz)."),
     stride: int = typer.Option(10, help="Score every K-th frame."),
-    threshold: float = typer.Option(0.5, help="Saliency mask: pixels >= this fraction of the map's max."),
+    eigencam: str = typer.Option(
+        "grad_cam", help="grad_cam (pytorch-grad-cam's EigenCAM: centred, min-max) or uncentred (sign-fixed)."
+    ),
+    binarise: str = typer.Option(
+        "mean_std", help="Saliency mask: mean_std (Shared Interest: >= mean + N std) or max_fraction."
+    ),
+    num_std: float = typer.Option(1.0, help="N of binarise=mean_std."),
+    threshold: float = typer.Option(0.5, help="binarise=max_fraction: pixels >= this fraction of the max."),
+    light_truth: str = typer.Option(
+        "signal", help="Traffic-light ground truth: signal (heads) or signal_and_line (heads + stop lines)."
+    ),
+    statistic: str = typer.Option(
+        "mass", help="Table 4's first statistic: mass, lateral_centroid or left_right_balance."
+    ),
     driver: str = typer.Option(
-        "rule_based", help="Who drives: rule_based (the expert), first (the first agent) or a spec path."
+        "own",
+        help="Who drives: own (each agent its own runs, scored on them), rule_based (the expert; all scored "
+        "on its frames), first (the first agent) or a spec path.",
     ),
     progress: bool = typer.Option(True, help="Show a progress bar."),
 ) -> None:
-    """EigenCam of every agent on the same frames: Shared Interest (Table 3), concept IoU, saliency-steering
-    correlation with Fisher's z (Table 4) and a figure."""
+    """EigenCam of every agent on its own runs (or a shared driver's frames): Shared Interest (Table 3),
+    concept IoU, saliency-steering correlation with Fisher's z (Table 4) and a figure."""
     from dtcp_bench.evaluate import parse_seeds
     from dtcp_bench.evaluate.interpret_run import TABLES_MD, interpret
     from dtcp_bench.report.interpret import InterpretConfig
@@ -589,7 +671,14 @@ def interpret_cmd(
             max_routes=max_routes,
             max_steps=max_steps,
             stride=stride,
-            config=InterpretConfig(threshold=threshold),
+            config=InterpretConfig(
+                eigencam=eigencam,  # type: ignore[arg-type]  # checked by InterpretConfig
+                binarise=binarise,  # type: ignore[arg-type]
+                num_std=num_std,
+                threshold=threshold,
+                light_truth=light_truth,  # type: ignore[arg-type]
+                statistic=statistic,  # type: ignore[arg-type]
+            ),
             driver=driver,
             progress=progress,
         )

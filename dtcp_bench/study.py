@@ -570,51 +570,131 @@ def _checkpoint_epoch(name: str) -> int:
     return int(Path(name).stem.removeprefix("epoch_"))
 
 
+SELECTION_RULE = "highest global DS on the select suite; ties: lower validation loss, then earlier epoch"
+
+
+@dataclass(frozen=True)
+class SelectionSetup:
+    """How a run's candidates are driven: the select suite, its seeds and route cap, which periodic
+    checkpoints join the top-k, and the students' evaluation settings (lockstep width, controller)."""
+
+    suite: str = "val"
+    seeds: tuple[int, ...] = (0,)
+    max_routes: int | None = None
+    every_epochs: int = 0
+    batch_width: int = 4
+    controller: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def of(cls, profile: StudyProfile) -> SelectionSetup:
+        return cls(
+            suite=profile.select_suite,
+            seeds=tuple(profile.select_seeds),
+            max_routes=profile.select_max_routes,
+            every_epochs=profile.select_every_epochs,
+            batch_width=profile.eval_batch_width,
+            controller=dict(profile.controller),
+        )
+
+
+def candidate_jobs(
+    run_dir: Path, run: str, drive_dir: Path, setup: SelectionSetup, tags: dict[str, Any] | None = None
+) -> list[tuple[str, dict[str, Any], dict[str, Any]]]:
+    """One ``evaluate`` job per selection candidate of a training run: (job name, candidate entry, job
+    keyword arguments). Agent specs and results go under ``drive_dir/{candidate}``."""
+    jobs = []
+    for entry in selection_candidates(run_dir, setup.every_epochs):
+        ckpt = run_dir / "checkpoints" / entry["file"]
+        stem = Path(entry["file"]).stem + ("_every" if entry["file"].startswith("every/") else "")
+        spec = write_student_spec(
+            drive_dir / f"{stem}.toml",
+            f"{run}_{stem}",
+            ckpt,
+            f"{run} candidate {stem}",
+            batch_width=setup.batch_width,
+            controller=setup.controller,
+        )
+        job = {
+            "agent_spec_path": spec,
+            "suite_path": setup.suite,
+            "seeds": list(setup.seeds),
+            "out_dir": drive_dir / stem,
+            "max_routes": setup.max_routes,
+            "tags": {**(tags or {}), "role": "candidate"},
+        }
+        jobs.append((f"{run}/{stem}", entry, job))
+    return jobs
+
+
+def choose_checkpoint(
+    run_dir: Path, candidates: list[dict[str, Any]], setup: SelectionSetup
+) -> dict[str, Any]:
+    """Keep the best driven candidate (``SELECTION_RULE``) as ``run_dir/selected.pt`` and write
+    ``run_dir/selection.json``; returns the selection record."""
+    if not candidates:
+        raise ConfigError(run_dir / "checkpoints" / "index.json", "top", "at least one checkpoint", "none")
+    best = sorted(candidates, key=lambda c: (-c["global_ds"], c["val_loss"], c["epoch"]))[0]
+    tmp = run_dir / "selected.pt.tmp"
+    shutil.copyfile(run_dir / "checkpoints" / best["file"], tmp)
+    os.replace(tmp, run_dir / "selected.pt")
+    selection = {
+        "selected": best["file"],
+        "epoch": best["epoch"],
+        "global_ds": best["global_ds"],
+        "rule": SELECTION_RULE,
+        "select_suite": setup.suite,
+        "select_max_routes": setup.max_routes,
+        "select_seeds": list(setup.seeds),
+        "select_every_epochs": setup.every_epochs,
+        "controller": setup.controller,
+        "candidates": sorted(candidates, key=lambda c: c["epoch"]),
+        "sha256": _file_hash(run_dir / "selected.pt"),
+    }
+    (run_dir / "selection.json").write_text(json.dumps(selection, indent=2) + "\n")
+    return selection
+
+
+def select_runs(
+    run_dirs: dict[str, Path],
+    drive_dirs: dict[str, Path],
+    setup: SelectionSetup,
+    workers: int,
+    progress: bool,
+    tags: dict[str, dict[str, Any]] | None = None,
+) -> dict[str, dict[str, Any]]:
+    """Closed-loop selection of several training runs (name → run folder): every candidate of every run is
+    driven (``workers`` evaluations at a time, each resumable), then each run keeps its best. A run's
+    candidate results go to ``drive_dirs[run]/{candidate}``. Returns run → selection record."""
+    jobs: dict[str, dict[str, Any]] = {}
+    entries: dict[str, list[tuple[str, dict[str, Any]]]] = {}
+    for run, run_dir in run_dirs.items():
+        for key, entry, job in candidate_jobs(run_dir, run, drive_dirs[run], setup, (tags or {}).get(run)):
+            jobs[key] = job
+            entries.setdefault(run, []).append((key, entry))
+    driven = evaluate_many(jobs, workers, progress, "select: candidates")
+    return {
+        run: choose_checkpoint(run_dir, [{**e, **driven[k]} for k, e in entries.get(run, [])], setup)
+        for run, run_dir in run_dirs.items()
+    }
+
+
 def select_checkpoints(profile: StudyProfile, out: Path, progress: bool) -> dict[str, Any]:
     """Closed-loop selection: each run's top-k checkpoints (by validation loss) are driven on the select
     suite; the best global DS wins (ties: the lower validation loss). Writes ``selected.pt`` and
     ``selection.json`` in the run folder and ``OUT/agents/{run}.toml``."""
-    jobs: dict[str, dict[str, Any]] = {}
-    entries: dict[str, list[tuple[str, dict[str, Any]]]] = {}
-    for run, model, seed, _ in profile.runs():
-        run_dir = out / "train" / run
-        for entry in selection_candidates(run_dir, profile.select_every_epochs):
-            ckpt = run_dir / "checkpoints" / entry["file"]
-            stem = Path(entry["file"]).stem + ("_every" if entry["file"].startswith("every/") else "")
-            spec = _student_spec(
-                profile,
-                out / "select" / run / f"{stem}.toml",
-                f"{run}_{stem}",
-                ckpt,
-                f"{run} candidate {stem}",
-            )
-            jobs[f"{run}/{stem}"] = {
-                "agent_spec_path": spec,
-                "suite_path": profile.select_suite,
-                "seeds": list(profile.select_seeds),
-                "out_dir": out / "select" / run / stem,
-                "max_routes": profile.select_max_routes,
-                "tags": {"method": model, "train_seed": seed, "role": "candidate"},
-            }
-            entries.setdefault(run, []).append((f"{run}/{stem}", entry))
-    driven = evaluate_many(jobs, profile.workers, progress, "select: candidates")
-
+    runs = profile.runs()
+    tags = {run: {"method": model, "train_seed": seed} for run, model, seed, _ in runs}
+    selections = select_runs(
+        {run: out / "train" / run for run, *_ in runs},
+        {run: out / "select" / run for run, *_ in runs},
+        SelectionSetup.of(profile),
+        profile.workers,
+        progress,
+        tags,
+    )
     chosen: dict[str, Any] = {}
-    for run, model, seed, lam in profile.runs():
+    for run, model, seed, lam in runs:
         run_dir = out / "train" / run
-        candidates = [{**entry, **driven[key]} for key, entry in entries[run]]
-        best = sorted(candidates, key=lambda c: (-c["global_ds"], c["val_loss"], c["epoch"]))[0]
-        shutil.copyfile(run_dir / "checkpoints" / best["file"], run_dir / "selected.pt")
-        selection = {
-            "selected": best["file"],
-            "rule": "highest global DS on the select suite; ties: lower validation loss, then earlier epoch",
-            "select_suite": profile.select_suite,
-            "select_max_routes": profile.select_max_routes,
-            "select_seeds": list(profile.select_seeds),
-            "candidates": candidates,
-            "sha256": _file_hash(run_dir / "selected.pt"),
-        }
-        (run_dir / "selection.json").write_text(json.dumps(selection, indent=2) + "\n")
         label = model if lam is None else f"dtcp λ={lam:g}"
         _student_spec(
             profile,
@@ -632,7 +712,7 @@ def select_checkpoints(profile: StudyProfile, out: Path, progress: bool) -> dict
                 f"{label}, training seed {seed}, blind (every image at the normalisation mean)",
                 blind=True,
             )
-        chosen[run] = {"selected": best["file"], "global_ds": best["global_ds"]}
+        chosen[run] = {"selected": selections[run]["selected"], "global_ds": selections[run]["global_ds"]}
     return chosen
 
 
