@@ -63,6 +63,12 @@ class Weather(str, enum.Enum):
     HARD_RAIN_NIGHT = "HardRainNight"
 
 
+# Instance ids of the camera's traffic lights: approach k's signal head is LIGHT_INSTANCE_BASE + k and
+# the stop line painted in its colour LIGHT_LINE_INSTANCE_BASE + k (actor ids stay below both)
+LIGHT_INSTANCE_BASE = 100000
+LIGHT_LINE_INSTANCE_BASE = 200000
+
+
 class SemanticClass(enum.IntEnum):
     """Per-pixel classes of the camera's semantic map (uint8)."""
 

@@ -1,11 +1,12 @@
-"""The interpretability study (paper Tables 3 and 4, the EigenCam figure): drive routes, score every agent's
-EigenCam on the same frames against the renderer's exact masks, write JSON, tables and a figure.
+"""The interpretability study (paper Tables 3 and 4, the EigenCam figure): drive routes, score each agent's
+EigenCam against the renderer's exact masks, write JSON, tables and a figure.
 
-One driver moves the ego; every agent ``act``s on every observation (their PID and fusion states evolve as
-when they drive) and its ``debug`` feature map is scored on every ``stride``-th frame. By default the driver
-is the privileged rule-based expert (``agents/rule_based.toml``): neither student's mistakes shape the frames
-both are scored on, and the frames follow the expert's state distribution both students were trained on.
-``driver="first"`` lets the first agent drive instead (its own closed loop; the others ride along).
+By default (``driver="own"``) each agent drives its own runs of every route x seed and is scored on every
+``stride``-th frame of them, as the paper scores each agent on its own driving: the agents' samples are
+independent, as Fisher's z assumes. With a shared driver, one agent moves the ego and every agent ``act``s
+on every observation (their PID and fusion states evolve as when they drive) and is scored on the same
+frames: ``driver="rule_based"`` (the privileged expert, ``agents/rule_based.toml``: neither student's
+mistakes shape the frames), ``"first"`` (the first agent drives, the others ride along) or a spec path.
 
 Agents are loaded only through their spec's entry point; the metrics are :mod:`dtcp_bench.report.interpret`.
 """
@@ -41,7 +42,7 @@ TABLE_FILES = {
     "correlation": "table4_correlation.csv",
 }
 FIGURE_FILE = "eigencam.png"
-DRIVERS = ("rule_based", "first")
+DRIVERS = ("own", "rule_based", "first")
 RULE_BASED_SPEC = Path("agents") / "rule_based.toml"
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DEBUG_KEYS = ("feature_map", "steer_ctrl", "steer_traj")
@@ -69,8 +70,8 @@ class _FigureFrame:
 
 
 def resolve_driver(driver: str) -> Path | None:
-    """None for "first"; the rule-based spec (./agents, else the repository's) or any spec path."""
-    if driver == "first":
+    """None for "own" and "first"; the rule-based spec (./agents, else the repository's) or any spec path."""
+    if driver in ("own", "first"):
         return None
     if driver == "rule_based":
         for base in (Path.cwd(), REPO_ROOT):
@@ -114,14 +115,15 @@ def interpret(
     stride: int = 10,
     config: InterpretConfig | None = None,
     *,
-    driver: str = "rule_based",
+    driver: str = "own",
     env_config: dict[str, Any] | None = None,
     figure_frames: int = 6,
     progress: bool = True,
 ) -> dict[str, Any]:
-    """Score every agent's EigenCam on the same frames; returns what ``out_dir/interpret.json`` holds.
+    """Score every agent's EigenCam; returns what ``out_dir/interpret.json`` holds.
 
-    ``driver``: "rule_based" (default), "first" (the first agent drives) or an agent spec path.
+    ``driver``: "own" (default: each agent on its own runs), "rule_based", "first" (the first agent drives,
+    all are scored on its frames) or an agent spec path.
     ``env_config`` overrides the RouteDrive config (e.g. ``{"camera": {"width": 64, "height": 64}}`` for
     students trained on 64 x 64 images). Files: interpret.json (every number, per-frame rows included),
     interpret_frames.csv, interpret_tables.md, the table CSVs and eigencam.png.
@@ -156,6 +158,8 @@ def interpret(
     if len(set(names)) != len(names):
         raise ConfigError(None, "agents", "agent specs with distinct names", names)
     driving = students[0] if driver_path is None else _Loaded(*load_agent(driver_path))
+    # (who drives, who is scored) per run of each route x seed
+    drives = [(s, [s]) for s in students] if driver == "own" else [(driving, students)]
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -165,17 +169,21 @@ def interpret(
 
     env = RouteDriveEnv(config=dict(env_resolved))
     bar = tqdm(
-        total=len(routes) * len(seeds) * max_steps, unit="step", desc="interpret", disable=not progress
+        total=len(drives) * len(routes) * len(seeds) * max_steps,
+        unit="step",
+        desc="interpret",
+        disable=not progress,
     )
     try:
         for index, (route_id, request) in enumerate(routes):
             for seed in seeds:
-                frames = _drive_route(
-                    env, index, route_id, request, seed, students, driving, max_steps, stride, config, bar
-                )
-                for frame_rows, fig in frames:
-                    rows.extend(frame_rows)
-                    figure.append(fig)
+                for who, scored in drives:
+                    frames = _drive_route(
+                        env, index, route_id, request, seed, scored, who, max_steps, stride, config, bar
+                    )
+                    for frame_rows, fig in frames:
+                        rows.extend(frame_rows)
+                        figure.append(fig)
     finally:
         bar.close()
         env.close()
@@ -192,7 +200,11 @@ def interpret(
         "config": config.to_dict(),
         "definitions": metrics.DEFINITIONS,
         "agents": [s.spec.identity() for s in students],
-        "driver": {"mode": "first" if driver_path is None else driver, **driving.spec.identity()},
+        "driver": (
+            {"mode": "own"}
+            if driver == "own"
+            else {"mode": "first" if driver_path is None else driver, **driving.spec.identity()}
+        ),
         "suite": {
             "name": loaded_suite.name,
             "hash": suite_hash(loaded_suite),
@@ -205,7 +217,8 @@ def interpret(
         "env_config": env_resolved,
         "env_config_hash": canonical_hash(env_resolved),
         "versions": package_versions(),
-        "n_frames": len(table) // max(len(names), 1),
+        "n_frames": len(table) // max(len(names), 1),  # per agent (its own runs' frames under driver=own)
+        "n_frames_by_agent": {n: int((table["agent"] == n).sum()) if len(table) else 0 for n in names},
         **summary,
         "frames": rows,
     }
@@ -278,7 +291,7 @@ def _score_frame(
     if not np.array_equal(frame.rgb, obs["image"]):
         raise InterpretError(f"route {route_id} step {step}: the camera frame is not the observed image")
     size = frame.semantic.shape
-    truth = metrics.category_masks(frame.semantic, frame.instance, config.gt_mask)
+    truth = metrics.category_masks(frame.semantic, frame.instance, config.gt_mask, config.light_truth)
     base = {"route_id": route_id, "seed": seed, "step": step, "town": town, "weather": weather}
     rows: list[dict[str, Any]] = []
     cams: dict[str, np.ndarray] = {}
@@ -286,8 +299,8 @@ def _score_frame(
     for loaded in students:
         debug = _debug(loaded)
         name = loaded.spec.name
-        cam = metrics.eigencam(np.asarray(debug["feature_map"]), centre=config.centre)
-        cam_up = metrics.upsample(cam, size)
+        cam = metrics.eigencam(np.asarray(debug["feature_map"]), config.eigencam)
+        cam_up = metrics.saliency_map(cam, size, config.eigencam)
         steer = (float(debug["steer_ctrl"]), float(debug["steer_traj"]))
         row = {**base, "agent": name, "steer_ctrl": steer[0], "steer_traj": steer[1]}
         row.update(metrics.frame_metrics(cam_up, frame.semantic, frame.instance, config, truth))
@@ -311,8 +324,9 @@ def _pick(frames: list[_FigureFrame], k: int) -> list[_FigureFrame]:
 def render_tables(tables: dict[str, pd.DataFrame], config: InterpretConfig) -> str:
     """The markdown of Table 3, the concept table and Table 4."""
     parts = [
-        f"## Table 3: Shared Interest (mean over frames; saliency >= {config.threshold} x max, "
-        f"ground truth: {config.gt_mask})",
+        f"Definitions: {config.describe()}.",
+        "",
+        "## Table 3: Shared Interest (mean over frames)",
         "",
         metrics.to_markdown(tables["shared_interest"]),
         "",
@@ -351,10 +365,13 @@ def _write_figure(path: Path, frames: list[_FigureFrame], agents: list[str], con
         ax.set_title(f.label, fontsize=6)
         for c, name in enumerate(agents, start=1):
             ax = axes[r, c]
-            cam_up = metrics.upsample(f.cams[name], f.image.shape[:2])
+            if name not in f.cams:  # driver=own: the frame is another agent's run
+                ax.text(0.5, 0.5, "another agent's run", ha="center", va="center", fontsize=6)
+                continue
+            cam_up = metrics.saliency_map(f.cams[name], f.image.shape[:2], config.eigencam)
             ax.imshow(f.image)
             ax.imshow(cam_up, cmap="jet", alpha=OVERLAY_ALPHA, vmin=0.0, vmax=1.0)
-            mask = metrics.saliency_mask(cam_up, config.threshold)
+            mask = metrics.saliency_mask(cam_up, config)
             if mask.any() and not mask.all():
                 ax.contour(mask.astype(float), levels=[0.5], colors="white", linewidths=0.6)
             ctrl, traj = f.steers[name]

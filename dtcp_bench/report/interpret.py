@@ -19,7 +19,7 @@ import pandas as pd
 from scipy import stats as sps
 
 from dtcp_bench.errors import ConfigError
-from dtcp_bench.types import SemanticClass
+from dtcp_bench.types import LIGHT_INSTANCE_BASE, LIGHT_LINE_INSTANCE_BASE, SemanticClass
 
 # ------------------------------------------------------------------------------------------------------------
 # Configuration and definitions
@@ -48,42 +48,83 @@ MIN_PAIRS = 4  # Fisher's z needs n - 3 > 0; fewer pairs give no correlation at 
 
 MaskMode = Literal["box", "pixels"]
 Statistic = Literal["lateral_centroid", "left_right_balance", "mass"]
+EigenCamVariant = Literal["grad_cam", "uncentred"]
+Binarise = Literal["mean_std", "max_fraction"]
+LightTruth = Literal["signal", "signal_and_line"]
+EIGENCAM_VARIANTS: tuple[str, ...] = ("grad_cam", "uncentred")
+BINARISE_MODES: tuple[str, ...] = ("mean_std", "max_fraction")
+LIGHT_TRUTHS: tuple[str, ...] = ("signal", "signal_and_line")
+GRAD_CAM_EPS = 1e-7  # pytorch-grad-cam's scale_cam_image: (x - min) / (1e-7 + max(x - min))
 
 
 @dataclass(frozen=True)
 class InterpretConfig:
-    """How saliency maps become masks and statistics (every field is written into ``interpret.json``)."""
+    """How saliency maps become masks and statistics (every field is written into ``interpret.json``).
 
-    # [-] a pixel is salient when its upsampled EigenCam value is >= threshold x the map's own maximum (and
-    # > 0): 0.5 keeps the half-maximum region. 0 keeps every positive pixel; 1 only the peak.
-    threshold: float = 0.5
-    # EigenCam on the raw activations (False: the EigenCAM paper), or after subtracting each channel's
-    # spatial mean (True: pytorch-grad-cam's get_2d_projection)
-    centre: bool = False
+    The defaults follow the reference tools: EigenCAM as pytorch-grad-cam 1.5.7 computes it, Shared
+    Interest's binarisation (mean + 1 std after min-max normalisation), signal heads without their stop
+    line, and the saliency mass for Table 4. The earlier choices stay selectable by name."""
+
+    # "grad_cam": pytorch-grad-cam's EigenCAM (channels centred, first principal component, no sign rule,
+    # ReLU, min-max); "uncentred": raw activations, sign fixed by the loadings' sum, divided by the max
+    eigencam: EigenCamVariant = "grad_cam"
+    # "mean_std": Shared Interest's binarize_std (salient when >= mean + num_std x std of the min-max
+    # normalised map); "max_fraction": >= threshold x the map's own maximum (and > 0)
+    binarise: Binarise = "mean_std"
+    num_std: float = 1.0  # [std] for binarise="mean_std"
+    threshold: float = 0.5  # [-] fraction of the maximum, for binarise="max_fraction"
     # ground truth of the object categories: "box" = each instance's axis-aligned bounding box in the image
     # (the paper's masks), "pixels" = the renderer's exact pixels
     gt_mask: MaskMode = "box"
+    # traffic_lights: "signal" = the signal heads (the paper boxes the signal), "signal_and_line" = head and
+    # the stop line painted in its colour, boxed together
+    light_truth: LightTruth = "signal"
     # the per-frame saliency scalar of Table 4 shown first (all of STATISTICS are computed and stored)
-    statistic: Statistic = "lateral_centroid"
+    statistic: Statistic = "mass"
 
     def __post_init__(self) -> None:
+        if self.eigencam not in EIGENCAM_VARIANTS:
+            raise ConfigError(None, "eigencam", f"one of {list(EIGENCAM_VARIANTS)}", self.eigencam)
+        if self.binarise not in BINARISE_MODES:
+            raise ConfigError(None, "binarise", f"one of {list(BINARISE_MODES)}", self.binarise)
+        if not (isinstance(self.num_std, (int, float)) and 0.0 <= float(self.num_std) <= 3.0):
+            raise ConfigError(None, "num_std", "standard deviations in [0, 3]", self.num_std)
         if not (isinstance(self.threshold, (int, float)) and 0.0 <= float(self.threshold) <= 1.0):
             raise ConfigError(None, "threshold", "a fraction of the map's maximum in [0, 1]", self.threshold)
         if self.gt_mask not in ("box", "pixels"):
             raise ConfigError(None, "gt_mask", "'box' or 'pixels'", self.gt_mask)
+        if self.light_truth not in LIGHT_TRUTHS:
+            raise ConfigError(None, "light_truth", f"one of {list(LIGHT_TRUTHS)}", self.light_truth)
         if self.statistic not in STATISTICS:
             raise ConfigError(None, "statistic", f"one of {list(STATISTICS)}", self.statistic)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
+    def describe(self) -> str:
+        """One line naming the definitions behind the tables (the report prints it beside them)."""
+        cam = {"grad_cam": "EigenCAM as pytorch-grad-cam 1.5.7", "uncentred": "uncentred EigenCam"}
+        if self.binarise == "mean_std":
+            mask = f"salient >= mean + {self.num_std:g} std of the min-max map (Shared Interest)"
+        else:
+            mask = f"salient >= {self.threshold:g} x max"
+        lights = "signal heads" if self.light_truth == "signal" else "signal heads and their stop lines"
+        return (
+            f"{cam[self.eigencam]}; {mask}; ground truth: {self.gt_mask}, traffic lights = {lights}; "
+            f"Table 4 statistic first: {self.statistic}"
+        )
+
 
 DEFINITIONS: dict[str, str] = {
     "eigencam": (
-        "Layer-4 feature map (C, h, w) as an (h*w, C) matrix X, by default NOT mean-centred (the EigenCAM "
-        "paper, Muhammad & Yeasin 2020: the class-relevant direction is the first principal component of the "
-        "raw activations; pytorch-grad-cam centres each channel, selectable with centre=true). Projection "
-        "p = X v1 on the first right singular vector v1. Sign: v1 is oriented so that p has a positive inner "
+        "Layer-4 feature map (C, h, w) as an (h*w, C) matrix X. eigencam=grad_cam (default) is "
+        "pytorch-grad-cam 1.5.7's EigenCAM (utils/svd_on_activations.py get_2d_projection, then "
+        "BaseCAM.compute_cam_per_layer and aggregate_multi_layers): X in float32 with each channel's "
+        "spatial mean subtracted, p = X v1 on the first right singular vector of numpy's SVD (its sign as "
+        "LAPACK returns it: no sign rule), ReLU, then (p - min) / (1e-7 + max(p - min)); after the bilinear "
+        "upsampling, ReLU and the same min-max again. eigencam=uncentred: X NOT mean-centred (the EigenCAM "
+        "paper, Muhammad & Yeasin 2020: the class-relevant direction is the first principal component of "
+        "the raw activations), projection p = X v1. Sign: v1 is oriented so that p has a positive inner "
         "product with the channel-mean map X 1/C (equivalently sum(v1) > 0, since <Xv1, X1> = s1^2 <v1, 1>); "
         "ties go to the largest-magnitude loading being positive. Then ReLU and division by the maximum (an "
         "all-zero map stays zero). For non-negative (post-ReLU) maps v1 >= 0, so p >= 0 and the ReLU is "
@@ -94,13 +135,16 @@ DEFINITIONS: dict[str, str] = {
         "torch interpolate align_corners=False, as pytorch-grad-cam resizes its maps)."
     ),
     "saliency_mask": (
-        "S = {pixels: cam_up > 0 and cam_up >= threshold * max(cam_up)}; threshold is a fraction of the "
-        "map's own maximum."
+        "binarise=mean_std (default, Shared Interest's util.binarize_std): m = (cam_up - min) / (max - min), "
+        "S = {m >= mean(m) + num_std * std(m)} (population std; a constant map has an empty S). "
+        "binarise=max_fraction: S = {pixels: cam_up > 0 and cam_up >= threshold * max(cam_up)}."
     ),
     "ground_truth": (
         "From the renderer's exact semantic and instance maps. pedestrians = PEDESTRIAN, cyclists = CYCLIST, "
         "vehicles = VEHICLE (not the ego, not static obstacles), traffic_lights = LIGHT_RED|YELLOW|GREEN "
-        "(signal head and the stop line painted in its colour). gt_mask=box: each (instance, class) pixel "
+        "pixels of the signal heads (light_truth=signal, default: the paper boxes the signal), or of the "
+        "heads and the stop lines painted in their colour, each light's head and line boxed together "
+        "(light_truth=signal_and_line). gt_mask=box: each (instance, class) pixel "
         "set is replaced by its filled axis-aligned bounding box in the image, as the paper's masks are "
         "made from bounding boxes; gt_mask=pixels: the exact pixels. overall = the union of the four "
         "categories' masks. Concepts road, roadline, sidewalk are the exact semantic pixels of ROAD, "
@@ -114,7 +158,7 @@ DEFINITIONS: dict[str, str] = {
     ),
     "concept_iou": "IoU of S with each concept's pixels; frames without the concept skipped; mean of frames.",
     "lateral_centroid": (
-        "Table 4's 'saliency mass' as a signed scalar: the horizontal centre of mass of the upsampled "
+        "A signed alternative to Table 4's 'saliency mass': the horizontal centre of mass of the upsampled "
         "EigenCam, sum(cam * x) / sum(cam), with x the pixel column's offset from the image centre divided "
         "by half the width (-1 = left edge, +1 = right edge). The camera is ego-centred and heading-up, so "
         "x > 0 is to the ego's right, the direction of positive steer. Undefined for an all-zero map. The "
@@ -125,7 +169,10 @@ DEFINITIONS: dict[str, str] = {
         "(R - L) / (R + L), R and L the EigenCam mass right and left of the centre column (the centre column "
         "of an odd width counts for neither). Undefined for an all-zero map."
     ),
-    "mass": "Mean of the upsampled EigenCam over the image (unsigned 'saliency magnitude').",
+    "mass": (
+        "Table 4's default statistic, the paper's 'saliency mass'/'saliency magnitude': the mean of the "
+        "upsampled EigenCam over the image (unsigned)."
+    ),
     "correlation": (
         "Pearson r (scipy.stats.pearsonr) between a saliency statistic and the agent's own steer over the "
         "sampled frames with both finite: steer_ctrl = the control branch's decoded steer, steer_traj = the "
@@ -136,8 +183,10 @@ DEFINITIONS: dict[str, str] = {
         "Each agent against the first (the baseline): z = (atanh r_agent - atanh r_baseline) / "
         "sqrt(1/(n_agent-3) + 1/(n_baseline-3)), two-sided p = 2 * (1 - Phi(|z|)); R2 = r_agent^2 / "
         "r_baseline^2 (the paper's relative explained variance). The test assumes independent samples: "
-        "here both agents are scored on the same frames and consecutive frames of a route are correlated, "
-        "so p is optimistic; it is the paper's statistic, reported as such."
+        "with interpret's default driver=own each agent is scored on the frames of its own runs (as the "
+        "paper scores each agent on its own driving); with a shared driver both are scored on the same "
+        "frames, which breaks that. Consecutive frames of a route are correlated either way, so p is "
+        "optimistic; it is the paper's statistic, reported as such."
     ),
 }
 
@@ -149,17 +198,19 @@ DEFINITIONS: dict[str, str] = {
 SIGN_TIE_TOLERANCE = 1e-12  # |sum(v1)| below this x sum(|v1|) is a tie of the sign rule
 
 
-def eigencam(feature_map: np.ndarray, centre: bool = False) -> np.ndarray:
+def eigencam(feature_map: np.ndarray, variant: EigenCamVariant = "grad_cam") -> np.ndarray:
     """EigenCam of a (C, h, w) feature map as an (h, w) map in [0, 1] (see ``DEFINITIONS["eigencam"]``)."""
-    f = np.asarray(feature_map, dtype=np.float64)
+    f = np.asarray(feature_map)
     if f.ndim != 3:
         raise ValueError(f"feature map must be (C, h, w); got shape {f.shape}")
     if not np.all(np.isfinite(f)):
         raise ValueError("feature map has non-finite values")
+    if variant not in EIGENCAM_VARIANTS:
+        raise ValueError(f"eigencam variant must be one of {list(EIGENCAM_VARIANTS)}; got {variant!r}")
     c, h, w = f.shape
-    x = f.reshape(c, h * w).T  # (positions, channels)
-    if centre:
-        x = x - x.mean(axis=0, keepdims=True)
+    if variant == "grad_cam":
+        return _grad_cam_projection(f.astype(np.float32).reshape(c, h * w).T).reshape(h, w)
+    x = f.astype(np.float64).reshape(c, h * w).T  # (positions, channels)
     if not np.any(x):
         return np.zeros((h, w))
     _, _, vt = np.linalg.svd(x, full_matrices=False)
@@ -174,6 +225,27 @@ def eigencam(feature_map: np.ndarray, centre: bool = False) -> np.ndarray:
     cam = np.maximum(x @ v, 0.0).reshape(h, w)
     peak = float(cam.max())
     return cam / peak if peak > 0 else cam
+
+
+def _grad_cam_projection(x: np.ndarray) -> np.ndarray:
+    """pytorch-grad-cam's projection of a float32 (positions, channels) matrix, then ReLU and min-max."""
+    x = x - x.mean(axis=0)
+    _, _, vt = np.linalg.svd(x, full_matrices=True)
+    return _min_max(np.maximum((x @ vt[0]).astype(np.float32), 0.0))
+
+
+def _min_max(a: np.ndarray) -> np.ndarray:
+    """(a - min) / (1e-7 + max(a - min)), as pytorch-grad-cam's ``scale_cam_image``."""
+    a = np.asarray(a, dtype=np.float64)
+    a = a - a.min()
+    return a / (GRAD_CAM_EPS + a.max())
+
+
+def saliency_map(cam: np.ndarray, size: tuple[int, int], variant: EigenCamVariant = "grad_cam") -> np.ndarray:
+    """An (h, w) EigenCam upsampled to the image ``size`` (H, W); for ``grad_cam``, ReLU and min-max
+    again after the resize (pytorch-grad-cam's ``aggregate_multi_layers`` of one layer)."""
+    up = upsample(cam, size)
+    return _min_max(np.maximum(up, 0.0)) if variant == "grad_cam" else up
 
 
 def _linear_weights(n_in: int, n_out: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -202,13 +274,33 @@ def upsample(cam: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return rows[:, c0] + tc[None, :] * (rows[:, c1] - rows[:, c0])
 
 
-def saliency_mask(cam_up: np.ndarray, threshold: float) -> np.ndarray:
+def binarise_max_fraction(cam_up: np.ndarray, threshold: float) -> np.ndarray:
     """Binary saliency set S: pixels > 0 and >= ``threshold`` x the map's maximum (empty for a zero map)."""
     m = np.asarray(cam_up, dtype=np.float64)
     peak = float(m.max()) if m.size else 0.0
     if peak <= 0:
         return np.zeros(m.shape, dtype=bool)
     return (m > 0) & (m >= float(threshold) * peak)
+
+
+def binarise_std(cam_up: np.ndarray, num_std: float = 1.0) -> np.ndarray:
+    """Shared Interest's ``binarize_std``: min-max normalise, salient where >= mean + num_std x std
+    (population std). A constant map (max = min) has no salient pixel."""
+    m = np.asarray(cam_up, dtype=np.float64)
+    if not m.size:
+        return np.zeros(m.shape, dtype=bool)
+    lo, hi = float(m.min()), float(m.max())
+    if hi <= lo:
+        return np.zeros(m.shape, dtype=bool)
+    n = (m - lo) / (hi - lo)
+    return n >= float(n.mean()) + float(num_std) * float(n.std())
+
+
+def saliency_mask(cam_up: np.ndarray, config: InterpretConfig) -> np.ndarray:
+    """The saliency set S of an upsampled map under ``config.binarise`` (``DEFINITIONS["saliency_mask"]``)."""
+    if config.binarise == "mean_std":
+        return binarise_std(cam_up, config.num_std)
+    return binarise_max_fraction(cam_up, config.threshold)
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -227,18 +319,26 @@ def boxes_of(pixels: np.ndarray, instance: np.ndarray) -> np.ndarray:
 
 
 def category_masks(
-    semantic: np.ndarray, instance: np.ndarray, mode: MaskMode = "box"
+    semantic: np.ndarray, instance: np.ndarray, mode: MaskMode = "box", lights: LightTruth = "signal"
 ) -> dict[str, np.ndarray]:
-    """Ground-truth masks of the Table 3 categories and their union ``overall``."""
+    """Ground-truth masks of the Table 3 categories and their union ``overall``. ``lights``: the traffic
+    lights' signal heads only, or heads and stop lines (each line boxed with its head)."""
     semantic = np.asarray(semantic)
     instance = np.asarray(instance)
     if semantic.shape != instance.shape or semantic.ndim != 2:
         raise ValueError(f"semantic {semantic.shape} and instance {instance.shape} must be the same (H, W)")
+    if lights not in LIGHT_TRUTHS:
+        raise ValueError(f"lights must be one of {list(LIGHT_TRUTHS)}; got {lights!r}")
+    line = instance >= LIGHT_LINE_INSTANCE_BASE
+    if lights == "signal_and_line":  # a line takes its head's id, so the two are one instance
+        instance = np.where(line, instance - LIGHT_LINE_INSTANCE_BASE + LIGHT_INSTANCE_BASE, instance)
     masks: dict[str, np.ndarray] = {}
     for name, classes in CATEGORY_CLASSES.items():
         mask = np.zeros(semantic.shape, dtype=bool)
-        for cls in classes:  # boxes per (instance, class): one light's line and head share an instance id
+        for cls in classes:  # boxes per (instance, class)
             pixels = semantic == int(cls)
+            if name == "traffic_lights" and lights == "signal":
+                pixels &= ~line
             if pixels.any():
                 mask |= boxes_of(pixels, instance) if mode == "box" else pixels
         masks[name] = mask
@@ -391,8 +491,10 @@ def frame_metrics(
     """Every metric of one agent on one frame as flat columns: ``{category}_{metric}``,
     ``concept_{name}_iou``, the statistics and ``salient_fraction``. ``truth``: precomputed
     :func:`category_masks` (shared by the agents of a frame)."""
-    s = saliency_mask(cam_up, config.threshold)
-    masks = truth if truth is not None else category_masks(semantic, instance, config.gt_mask)
+    s = saliency_mask(cam_up, config)
+    masks = (
+        truth if truth is not None else category_masks(semantic, instance, config.gt_mask, config.light_truth)
+    )
     row: dict[str, float] = {}
     for name in CATEGORIES:
         si = shared_interest(s, masks[name])

@@ -12,12 +12,19 @@ os.environ.setdefault(
 )  # nothing here opens a window; keep any pygame import headless
 
 from dtcp_bench.sensors.bev import Bev, BevConfig, bev_channels
-from dtcp_bench.sensors.camera import LIGHT_INSTANCE_BASE, Camera, CameraConfig, CameraFrame
+from dtcp_bench.sensors.camera import (
+    LIGHT_INSTANCE_BASE,
+    LIGHT_LINE_INSTANCE_BASE,
+    Camera,
+    CameraConfig,
+    CameraFrame,
+)
 from dtcp_bench.sensors.raster import StaticLayers, convex_cover, convex_footprint, static_layers
 from dtcp_bench.sensors.weather import PROFILES, WeatherEffects, WeatherProfile
 
 __all__ = [
     "LIGHT_INSTANCE_BASE",
+    "LIGHT_LINE_INSTANCE_BASE",
     "PROFILES",
     "Bev",
     "BevConfig",

@@ -27,11 +27,17 @@ from dtcp_bench.sensors.raster import (
     topmost,
 )
 from dtcp_bench.sensors.weather import WeatherEffects
-from dtcp_bench.types import ActorKind, JunctionKind, LightState, SemanticClass, Weather
+from dtcp_bench.types import (
+    LIGHT_INSTANCE_BASE,
+    LIGHT_LINE_INSTANCE_BASE,
+    ActorKind,
+    JunctionKind,
+    LightState,
+    SemanticClass,
+    Weather,
+)
 from dtcp_bench.world.scene import ActorSnapshot, SceneSnapshot
 from dtcp_bench.world.town import Town
-
-LIGHT_INSTANCE_BASE = 100000  # instance id of approach k's light is LIGHT_INSTANCE_BASE + k
 
 ACTOR_CLASS: dict[ActorKind, SemanticClass] = {
     ActorKind.EGO: SemanticClass.EGO,
@@ -77,7 +83,7 @@ LIGHT_REFRESH = 20.0  # [m] the ego moves this far before the lights that may co
 class CameraFrame(NamedTuple):
     rgb: np.ndarray  # (H, W, 3) uint8
     semantic: np.ndarray  # (H, W) uint8 SemanticClass
-    instance: np.ndarray  # (H, W) int32: actor id, LIGHT_INSTANCE_BASE + approach index, 0 for none
+    instance: np.ndarray  # (H, W) int32: actor id, light head / stop line id (types.LIGHT_*), 0 for none
 
 
 def actor_rgb(actor: ActorSnapshot) -> tuple[int, int, int]:
@@ -221,7 +227,7 @@ class Camera:
             for i in near:
                 k = self._signalised[i]
                 values += [self._light_values[scene.light_states[k]]] * 2
-                ids += [LIGHT_INSTANCE_BASE + k] * 2
+                ids += [LIGHT_LINE_INSTANCE_BASE + k, LIGHT_INSTANCE_BASE + k]  # stop line, head
         actors = scene.actors
         if actors:
             d2 = ((np.array([a.position for a in actors]) - position) ** 2).sum(axis=1)

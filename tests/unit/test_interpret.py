@@ -18,20 +18,18 @@ from scipy import stats as sps
 from dtcp_bench.errors import ConfigError
 from dtcp_bench.report import interpret as m
 from dtcp_bench.report.interpret import InterpretConfig
-from dtcp_bench.types import SemanticClass
+from dtcp_bench.types import LIGHT_INSTANCE_BASE, LIGHT_LINE_INSTANCE_BASE, SemanticClass
 
 REPO = Path(__file__).resolve().parents[2]
 
 # ---------------------------------------------------------------------------------------------- EigenCam
 
 
-def _reference(feature_map: np.ndarray, centre: bool) -> np.ndarray:
-    """EigenCam as DEFINITIONS says, from numpy's SVD: the sign is the one whose projection correlates
-    positively with the channel-mean map (written independently of the implementation's sum(v1) rule)."""
+def _reference(feature_map: np.ndarray) -> np.ndarray:
+    """The uncentred EigenCam as DEFINITIONS says, from numpy's SVD: the sign is the one whose projection
+    correlates positively with the channel-mean map (written independently of the sum(v1) rule)."""
     c, h, w = feature_map.shape
     x = feature_map.reshape(c, h * w).T.astype(np.float64)
-    if centre:
-        x = x - x.mean(axis=0)
     _, _, vt = np.linalg.svd(x)
     p = x @ vt[0]
     if p @ x.mean(axis=1) < 0:
@@ -40,46 +38,98 @@ def _reference(feature_map: np.ndarray, centre: bool) -> np.ndarray:
     return (p / p.max()).reshape(h, w)
 
 
-@pytest.mark.parametrize("centre", [False, True])
-def test_eigencam_matches_a_numpy_svd_reference(centre: bool) -> None:
+def _grad_cam_1_5_7(activations: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """pytorch-grad-cam 1.5.7's EigenCAM of one (C, h, w) float32 activation map on one target layer,
+    restated step by step (the package itself needs torchvision, which does not import beside the CPU
+    torch build here): utils/svd_on_activations.py ``get_2d_projection`` (centre each channel, numpy SVD,
+    project on VT[0], float32), base_cam.py ``compute_cam_per_layer`` (ReLU, ``scale_cam_image`` with the
+    resize) and ``aggregate_multi_layers`` (ReLU, mean over one layer, ``scale_cam_image``). cv2.resize
+    INTER_LINEAR is stood in for by ``upsample``, checked against its half-pixel samples above.
+    Returns (the map before the resize, the final map)."""
+
+    def scale_cam_image(img: np.ndarray) -> np.ndarray:
+        img = img - np.min(img)
+        return img / (1e-7 + np.max(img))
+
+    reshaped = activations.reshape(activations.shape[0], -1).transpose()
+    reshaped = reshaped - reshaped.mean(axis=0)
+    _, _, vt = np.linalg.svd(reshaped, full_matrices=True)
+    projection = np.float32((reshaped @ vt[0, :]).reshape(activations.shape[1:]))
+    cam = scale_cam_image(np.maximum(projection, 0))
+    final = scale_cam_image(np.maximum(m.upsample(cam, size), 0))
+    return cam, final
+
+
+def test_uncentred_eigencam_matches_a_numpy_svd_reference() -> None:
     rng = np.random.default_rng(0)
     for f in (rng.normal(size=(16, 5, 7)), np.maximum(rng.normal(size=(32, 4, 4)), 0)):
-        cam = m.eigencam(f, centre=centre)
+        cam = m.eigencam(f, "uncentred")
         assert cam.shape == f.shape[1:] and cam.min() >= 0 and cam.max() == 1.0
-        np.testing.assert_allclose(cam, _reference(f, centre), atol=1e-12)
+        np.testing.assert_allclose(cam, _reference(f), atol=1e-12)
+
+
+def test_default_eigencam_is_pytorch_grad_cams() -> None:
+    rng = np.random.default_rng(0)
+    # post-ReLU maps like layer 4's, a signed map, and the student's own shape (128 x 8 x 8)
+    maps = [
+        np.maximum(rng.normal(size=(32, 4, 4)), 0),
+        rng.normal(size=(16, 5, 7)),
+        np.maximum(rng.normal(size=(128, 8, 8)), 0) * rng.uniform(0, 2, (128, 1, 1)),
+    ]
+    for f in (a.astype(np.float32) for a in maps):
+        size = (8 * f.shape[1], 8 * f.shape[2])
+        want_small, want = _grad_cam_1_5_7(f, size)
+        cam = m.eigencam(f)
+        np.testing.assert_allclose(cam, want_small, atol=1e-6)
+        np.testing.assert_allclose(m.saliency_map(cam, size), want, atol=1e-6)
+        assert m.saliency_map(cam, size).min() == 0.0 and m.saliency_map(cam, size).max() == pytest.approx(
+            1.0
+        )
+    assert InterpretConfig().eigencam == "grad_cam"
+    # the two variants differ: centring removes the mean pattern the uncentred map follows
+    f = np.maximum(rng.normal(size=(32, 6, 6)), 0).astype(np.float32)
+    assert not np.allclose(m.eigencam(f), m.eigencam(f, "uncentred"), atol=1e-3)
+    with pytest.raises(ValueError, match="variant"):
+        m.eigencam(f, "centred")  # type: ignore[arg-type]
 
 
 def test_eigencam_of_a_rank_one_map_is_its_spatial_factor() -> None:
     rng = np.random.default_rng(1)
     u = rng.uniform(0.1, 2.0, 12)  # channel loadings
     v = rng.uniform(0.0, 3.0, (4, 6))  # spatial pattern
-    cam = m.eigencam(u[:, None, None] * v[None])
+    cam = m.eigencam(u[:, None, None] * v[None], "uncentred")
     np.testing.assert_allclose(cam, v / v.max(), atol=1e-12)
     # loadings of mixed sign but positive sum: the map still follows v (the channel mean is mean(u) * v)
     u2 = np.array([3.0, -1.0, 0.5])
-    np.testing.assert_allclose(m.eigencam(u2[:, None, None] * v[None]), v / v.max(), atol=1e-12)
+    np.testing.assert_allclose(m.eigencam(u2[:, None, None] * v[None], "uncentred"), v / v.max(), atol=1e-12)
 
 
-def test_eigencam_sign_is_anchored_to_the_data_not_to_the_svd() -> None:
+def test_uncentred_eigencam_sign_is_anchored_to_the_data_not_to_the_svd() -> None:
     rng = np.random.default_rng(2)
     f = rng.normal(size=(8, 6, 6))
-    cam = m.eigencam(f)
-    assert np.array_equal(m.eigencam(3.0 * f), cam) or np.allclose(m.eigencam(3.0 * f), cam, atol=1e-12)
-    np.testing.assert_allclose(m.eigencam(f[::-1]), cam, atol=1e-12)  # channel order is irrelevant
+
+    def cam_of(a: np.ndarray) -> np.ndarray:
+        return m.eigencam(a, "uncentred")
+
+    cam = cam_of(f)
+    np.testing.assert_allclose(cam_of(3.0 * f), cam, atol=1e-12)
+    np.testing.assert_allclose(cam_of(f[::-1]), cam, atol=1e-12)  # channel order is irrelevant
     # negating the map negates the projection (v1 is unchanged: sum(v1) > 0 still), so the saliency moves
     # exactly to where it was not: disjoint supports that cover every position with a non-zero projection
-    neg = m.eigencam(-f)
+    neg = cam_of(-f)
     assert not np.any((cam > 0) & (neg > 0))
     assert np.all((cam > 0) | (neg > 0))
     # a non-negative rank-one map negated has no positively activated position at all
     v = rng.uniform(0.5, 1.0, (3, 3))
-    np.testing.assert_array_equal(m.eigencam(-(np.ones(4)[:, None, None] * v[None])), np.zeros((3, 3)))
+    np.testing.assert_array_equal(cam_of(-(np.ones(4)[:, None, None] * v[None])), np.zeros((3, 3)))
 
 
 def test_eigencam_degenerate_maps() -> None:
-    np.testing.assert_array_equal(m.eigencam(np.zeros((4, 3, 3))), np.zeros((3, 3)))
-    np.testing.assert_array_equal(m.eigencam(np.full((4, 3, 3), 2.0)), np.ones((3, 3)))
-    np.testing.assert_array_equal(m.eigencam(np.full((4, 3, 3), 2.0), centre=True), np.zeros((3, 3)))
+    for variant in ("grad_cam", "uncentred"):
+        np.testing.assert_array_equal(m.eigencam(np.zeros((4, 3, 3)), variant), np.zeros((3, 3)))
+    np.testing.assert_array_equal(m.eigencam(np.full((4, 3, 3), 2.0), "uncentred"), np.ones((3, 3)))
+    # centred, a constant map has nothing left: all zero, as pytorch-grad-cam's 0 / (1e-7 + 0)
+    np.testing.assert_array_equal(m.eigencam(np.full((4, 3, 3), 2.0)), np.zeros((3, 3)))
     with pytest.raises(ValueError, match="non-finite"):
         m.eigencam(np.full((2, 2, 2), np.nan))
     with pytest.raises(ValueError, match=r"\(C, h, w\)"):
@@ -100,20 +150,59 @@ def test_upsample_is_exact_on_constants_and_uses_half_pixel_centres() -> None:
     np.testing.assert_array_equal(m.upsample(a, (3, 4)), a)  # same size: identity
 
 
-def test_saliency_mask_threshold_is_a_fraction_of_the_maximum() -> None:
+def test_max_fraction_mask_threshold_is_a_fraction_of_the_maximum() -> None:
     cam = np.array([[0.0, 0.2, 0.4], [0.5, 0.8, 0.9]])
     # 0.5 x 0.9 = 0.45; 0.6 x 0.9 = 0.54; the same fractions of a map scaled by 1/2
-    np.testing.assert_array_equal(m.saliency_mask(cam, 0.5), [[False, False, False], [True, True, True]])
-    np.testing.assert_array_equal(m.saliency_mask(cam, 0.6), [[False, False, False], [False, True, True]])
-    np.testing.assert_array_equal(m.saliency_mask(cam / 2, 0.6), m.saliency_mask(cam, 0.6))
-    np.testing.assert_array_equal(m.saliency_mask(cam, 0.0), cam > 0)
-    np.testing.assert_array_equal(m.saliency_mask(cam, 1.0), cam == 0.9)
-    assert not m.saliency_mask(np.zeros((2, 2)), 0.0).any()
-    assert InterpretConfig().threshold == 0.5
+    mask = m.binarise_max_fraction
+    np.testing.assert_array_equal(mask(cam, 0.5), [[False, False, False], [True, True, True]])
+    np.testing.assert_array_equal(mask(cam, 0.6), [[False, False, False], [False, True, True]])
+    np.testing.assert_array_equal(mask(cam / 2, 0.6), mask(cam, 0.6))
+    np.testing.assert_array_equal(mask(cam, 0.0), cam > 0)
+    np.testing.assert_array_equal(mask(cam, 1.0), cam == 0.9)
+    assert not mask(np.zeros((2, 2)), 0.0).any()
+    config = InterpretConfig(binarise="max_fraction", threshold=0.5)
+    np.testing.assert_array_equal(m.saliency_mask(cam, config), mask(cam, 0.5))
     with pytest.raises(ConfigError, match="threshold"):
         InterpretConfig(threshold=1.5)
     with pytest.raises(ConfigError, match="statistic"):
         InterpretConfig(statistic="centroid")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="binarise"):
+        InterpretConfig(binarise="otsu")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="num_std"):
+        InterpretConfig(num_std=-1.0)
+
+
+def _binarize_std_reference(batch: np.ndarray, num_std: float = 1) -> np.ndarray:
+    """Shared Interest's ``util.binarize_std`` (mitvis/shared-interest), restated: normalize_0to1 over each
+    map, then >= mean + num_std * np.std of the normalised map."""
+    axis = (1, 2)
+    lo = batch.min(axis=axis, keepdims=True)
+    hi = batch.max(axis=axis, keepdims=True)
+    normalized = (batch - lo) / (hi - lo)
+    mean = normalized.mean(axis=axis, keepdims=True)
+    std = normalized.std(axis=axis, keepdims=True)
+    return (normalized >= mean + num_std * std).astype("uint8")
+
+
+def test_default_mask_is_shared_interests_mean_plus_one_std() -> None:
+    cam = np.array([[0.0, 0.2, 0.4], [0.5, 0.8, 0.9]])
+    # normalised: 0, 2/9, 4/9, 5/9, 8/9, 1; mean 14/27 = 0.519; population std 0.349; threshold 0.868
+    np.testing.assert_array_equal(m.binarise_std(cam), [[False, False, False], [False, True, True]])
+    np.testing.assert_array_equal(m.binarise_std(cam, 0.0), [[False, False, False], [True, True, True]])
+    assert InterpretConfig().binarise == "mean_std" and InterpretConfig().num_std == 1.0
+    np.testing.assert_array_equal(m.saliency_mask(cam, InterpretConfig()), m.binarise_std(cam))
+    rng = np.random.default_rng(3)
+    maps = rng.gamma(2.0, size=(5, 32, 24))
+    for k in (0.0, 1.0, 2.0):
+        want = _binarize_std_reference(maps, k).astype(bool)
+        got = np.stack([m.binarise_std(a, k) for a in maps])
+        np.testing.assert_array_equal(got, want)
+    assert not m.binarise_std(np.full((3, 3), 0.4)).any()  # constant: nothing salient (the reference: NaN)
+    # a ramp k/100, k = 0..100: mean 0.5, std sqrt((101^2 - 1) / 12) / 100 = 0.2915, so mean + 1 std keeps
+    # k >= 80 (21 pixels) where half the maximum keeps k >= 50 (51 pixels)
+    ramp = np.arange(101.0)[None, :] / 100.0
+    assert m.binarise_std(ramp).sum() == 21 and m.binarise_std(ramp)[0, 80]
+    assert m.binarise_max_fraction(ramp, 0.5).sum() == 51
 
 
 # ------------------------------------------------------------------------------------------ Shared Interest
@@ -145,25 +234,31 @@ def test_ground_truth_boxes_pixels_and_concepts() -> None:
     inst = np.zeros((6, 6), dtype=np.int32)
     sem[1, 1] = sem[1, 2] = sem[2, 1] = SemanticClass.PEDESTRIAN  # an L-shaped walker, id 7
     inst[1, 1] = inst[1, 2] = inst[2, 1] = 7
-    sem[4, 4] = SemanticClass.LIGHT_RED  # a light's line and head, one instance id
+    sem[4, 4] = SemanticClass.LIGHT_RED  # approach 3's stop line (its own id) and signal head
     sem[5, 5] = SemanticClass.LIGHT_RED
-    inst[4, 4] = inst[5, 5] = 100003
+    inst[4, 4] = LIGHT_LINE_INSTANCE_BASE + 3
+    inst[5, 5] = LIGHT_INSTANCE_BASE + 3
     sem[0, 5] = SemanticClass.EGO
     sem[3, :] = SemanticClass.ROAD
     sem[5, 0] = SemanticClass.SIDEWALK
-    boxes = m.category_masks(sem, inst, "box")
+    boxes = m.category_masks(sem, inst, "box", "signal_and_line")  # head and line boxed together
     assert boxes["pedestrians"].sum() == 4 and boxes["pedestrians"][1:3, 1:3].all()
     assert boxes["traffic_lights"].sum() == 4 and boxes["traffic_lights"][4:6, 4:6].all()
     assert not boxes["vehicles"].any() and not boxes["cyclists"].any()
     np.testing.assert_array_equal(boxes["overall"], boxes["pedestrians"] | boxes["traffic_lights"])
-    pixels = m.category_masks(sem, inst, "pixels")
+    pixels = m.category_masks(sem, inst, "pixels", "signal_and_line")
     assert pixels["pedestrians"].sum() == 3 and pixels["traffic_lights"].sum() == 2
+    signal = m.category_masks(sem, inst, "box")  # the default: the signal head only
+    assert signal["traffic_lights"].sum() == 1 and signal["traffic_lights"][5, 5]
+    assert m.category_masks(sem, inst, "pixels")["traffic_lights"].sum() == 1
     concepts = m.concept_masks(sem)
     assert concepts["road"].sum() == 6 and concepts["sidewalk"].sum() == 1 and not concepts["roadline"].any()
     # saliency on rows 3-5: road IoU 6/18, sidewalk 1/18
     s = np.zeros((6, 6))
     s[3:, :] = 1.0
-    row = m.frame_metrics(s, sem, inst, InterpretConfig(gt_mask="box"))
+    row = m.frame_metrics(
+        s, sem, inst, InterpretConfig(gt_mask="box", binarise="max_fraction", light_truth="signal_and_line")
+    )
     assert row["concept_road_iou"] == 6 / 18 and row["concept_sidewalk_iou"] == 1 / 18
     assert math.isnan(row["concept_roadline_iou"]) and math.isnan(row["vehicles_iou"])
     assert row["traffic_lights_gtc"] == 1.0 and row["traffic_lights_sc"] == 4 / 18
@@ -272,7 +367,7 @@ def _student(tmp_path: Path, name: str) -> Path:
     return spec
 
 
-@pytest.mark.parametrize("driver", ["first", "rule_based"])
+@pytest.mark.parametrize("driver", ["own", "first", "rule_based"])
 def test_driver_smoke_writes_every_output_for_both_agents(tmp_path: Path, driver: str) -> None:
     from dtcp_bench.evaluate.interpret_run import (
         FIGURE_FILE,
@@ -302,8 +397,16 @@ def test_driver_smoke_writes_every_output_for_both_agents(tmp_path: Path, driver
     assert [a["name"] for a in saved["agents"]] == ["tcp", "dtcp"] and saved["n_frames"] == 3
     assert set(saved["shared_interest"]) == {"tcp", "dtcp"} and set(saved["correlation"]) == {"tcp", "dtcp"}
     assert saved["driver"]["mode"] == driver
-    assert saved["driver"]["name"] == ("tcp" if driver == "first" else "rule_based")
+    if driver != "own":
+        assert saved["driver"]["name"] == ("tcp" if driver == "first" else "rule_based")
     assert {f["step"] for f in saved["frames"]} == {0, 10, 20} and len(saved["frames"]) == 6
+    assert saved["n_frames_by_agent"] == {"tcp": 3, "dtcp": 3}
+    if driver == "own":  # each agent on its own run: the two agents' frames are different pictures
+        by_agent = {a: [f for f in saved["frames"] if f["agent"] == a] for a in ("tcp", "dtcp")}
+        assert [f["step"] for f in by_agent["tcp"]] == [0, 10, 20] == [f["step"] for f in by_agent["dtcp"]]
+    else:  # a shared driver: both agents scored on the same frames, so the ground truth agrees
+        for a, b in zip(saved["frames"][::2], saved["frames"][1::2], strict=True):
+            assert a["step"] == b["step"] and a["overall_iou"] == a["overall_iou"]
     assert result["comparisons"][0]["baseline"] == "tcp" and result["comparisons"][0]["agent"] == "dtcp"
     assert all(0.0 <= f["salient_fraction"] <= 1.0 for f in saved["frames"])
     assert "Table 4" in (out / TABLES_MD).read_text()
@@ -317,13 +420,15 @@ def test_cli_interpret_help_and_errors(tmp_path: Path) -> None:
     runner = CliRunner()
     shown = runner.invoke(app, ["interpret", "--help"])
     assert shown.exit_code == 0
-    for option in ("--agents", "--suite", "--max-steps", "--stride", "--threshold", "--driver"):
+    for option in ("--agents", "--suite", "--max-steps", "--stride", "--threshold", "--driver", "--binarise"):
         assert option in shown.output
     spec = _student(tmp_path, "tcp")
     args = ["interpret", "--agents", str(spec), "--suite", "smoke", "--out", str(tmp_path / "o")]
     bad = runner.invoke(app, [*args, "--driver", "rule_base"])
     assert bad.exit_code == 2 and 'Did you mean "rule_based"?' in bad.output and "Traceback" not in bad.output
     assert runner.invoke(app, [*args, "--threshold", "2"]).exit_code == 2
+    bad_mode = runner.invoke(app, [*args, "--binarise", "otsu"])
+    assert bad_mode.exit_code == 2 and "binarise" in bad_mode.output and "Traceback" not in bad_mode.output
 
 
 def test_driver_refuses_an_agent_without_a_feature_map(tmp_path: Path) -> None:

@@ -11,6 +11,7 @@ from matplotlib.path import Path as MplPath
 
 from dtcp_bench.sensors import (
     LIGHT_INSTANCE_BASE,
+    LIGHT_LINE_INSTANCE_BASE,
     Bev,
     BevConfig,
     Camera,
@@ -181,6 +182,9 @@ def test_signal_in_view_has_its_state_class_and_instance(town):
     mask = frame.instance == LIGHT_INSTANCE_BASE + k
     assert mask.sum() > 10
     assert set(np.unique(frame.semantic[mask])) == {SemanticClass.LIGHT_RED}
+    line = frame.instance == LIGHT_LINE_INSTANCE_BASE + k  # the stop line: the same class, its own id
+    assert line.sum() > 10 and not (line & mask).any()
+    assert set(np.unique(frame.semantic[line])) == {SemanticClass.LIGHT_RED}
 
 
 def test_weathers_change_only_the_rgb(town):
@@ -400,7 +404,7 @@ def reference_render(camera: Camera, scene: SceneSnapshot, weather: Weather | No
             state = scene.light_states[k]
             shapes += list(light)
             values += [int(pack_rgbs([LIGHT_RGB[state]], [LIGHT_CLASS[state]])[0])] * 2
-            ids += [LIGHT_INSTANCE_BASE + k] * 2
+            ids += [LIGHT_LINE_INSTANCE_BASE + k, LIGHT_INSTANCE_BASE + k]
     radius2 = (g.max_distance_m() + ACTOR_REACH) ** 2
     for actor in [*(a for a in scene.actors if ((a.position - ego.position) ** 2).sum() < radius2), ego]:
         shapes.append(actor.polygon)
