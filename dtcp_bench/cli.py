@@ -573,6 +573,22 @@ def study_cmd(
         [], "--set", help="Override a profile field, KEY=VALUE (JSON values), e.g. --set epochs=5."
     ),
     progress: bool = typer.Option(True, help="Show progress bars."),
+    dry_run: bool = typer.Option(
+        False,
+        "--dry-run",
+        help="Print the expected wall time of each step (here, on Ray, on one GPU); run nothing.",
+    ),
+    calibrate: Path | None = typer.Option(
+        None,
+        help="--dry-run: unit costs from this finished study folder (default: the README's quick study).",
+    ),
+    ray_workers: int = typer.Option(
+        32, help="--dry-run: one-core workers of a distributed backend to price (Ray: not built yet)."
+    ),
+    gpu_samples_per_s: float = typer.Option(
+        2000.0, help="--dry-run: training samples/s of one GPU (an assumption: not measured here)."
+    ),
+    gpu_cores: int = typer.Option(16, help="--dry-run: CPU cores of the GPU box (route runs)."),
 ) -> None:
     """Expert -> dataset -> TCP and DTCP x training seeds -> selection -> held-out evaluation -> report."""
     import time
@@ -587,6 +603,13 @@ def study_cmd(
         check_overrides(StudyProfile, overrides)
         prof = get_profile(profile, overrides)
         check_profile(prof)
+        if dry_run:
+            from dtcp_bench import cost
+
+            costs = cost.calibrate(calibrate) if calibrate is not None else cost.MEASURED
+            rows = cost.estimate(prof, costs, ray_workers, gpu_samples_per_s, gpu_cores)
+            typer.echo(cost.render(prof, rows, costs, ray_workers, gpu_samples_per_s, gpu_cores))
+            return
         check_out_dir(out or Path("runs/study") / prof.name)
         ledger = run_study(prof, out or Path("runs/study") / prof.name, progress=progress, echo=typer.echo)
     except DtcpBenchError as exc:

@@ -46,6 +46,7 @@ STUDY_FILE = "study.json"
 STUDY_FORMAT = "dtcp-study-v1"
 STUDENT_ENTRY_POINT = "dtcp_bench.policy.agent:TCPAgent"
 REPORT_VERSION = 2  # bump when the report gains sections, so a finished study writes its report again
+INTERPRET_DRIVER = "own"  # each student is scored on its own runs (Tables 3-4)
 
 
 class StudyError(DtcpBenchError):
@@ -789,6 +790,7 @@ def run_interpret(profile: StudyProfile, out: Path) -> dict[str, Any]:
         max_routes=profile.interpret_max_routes,
         max_steps=profile.interpret_max_steps,
         stride=profile.interpret_stride,
+        driver=INTERPRET_DRIVER,
     )
     return {"out": str(out / "interpret"), "n_frames": summary.get("n_frames")}
 
@@ -923,15 +925,20 @@ def run_study(
     if profile.curve_every_epochs:
         curve_inputs = [train_inputs, p["eval_suite"], p["eval_max_routes"], p["eval_seeds"]]
         curve = _step(ledger, "curve", curve_inputs, lambda: learning_curve(profile, out, progress), echo)
+    interp_inputs: list[Any] = []
     if profile.interpret:
+        from dtcp_bench.report.interpret import InterpretConfig
+
         interp_inputs = [
             select_inputs,
             p["interpret_max_routes"],
             p["interpret_max_steps"],
             p["interpret_stride"],
+            # the definitions and who drives: changing a default re-runs the tables
+            {"config": InterpretConfig().to_dict(), "driver": INTERPRET_DRIVER},
         ]
         _step(ledger, "interpret", interp_inputs, lambda: run_interpret(profile, out), echo)
-    report_inputs = [eval_inputs, p["n_boot"], p["interpret"]]
+    report_inputs = [eval_inputs, p["n_boot"], p["interpret"], interp_inputs]
     report_inputs += (
         [REPORT_VERSION, p["curve_every_epochs"]] if p["curve_every_epochs"] else [REPORT_VERSION]
     )
