@@ -274,6 +274,11 @@ def evaluate_cmd(
         help="Criteria table: dtcp (this world's: deviation 8/4 m, blocked 60 s, 10 Hz) or lb1 (LB 1.0's "
         "own: 30/15 m, 180 s, 20 Hz).",
     ),
+    backend: str = typer.Option(
+        "local",
+        help="local (a process pool of --workers) or ray (route runs as Ray tasks on --workers Ray workers; "
+        "the cluster at RAY_ADDRESS, else a local Ray). Same records either way.",
+    ),
 ) -> None:
     """Evaluate an agent on every route x seed of a suite, scored as CARLA Leaderboard 1.0."""
     from dtcp_bench.evaluate import evaluate, parse_seeds
@@ -299,6 +304,7 @@ def evaluate_cmd(
             progress=progress,
             tags=tags,
             criteria=table,
+            backend=backend,
         )
     except DtcpBenchError as exc:
         _fail(exc)
@@ -589,6 +595,11 @@ def study_cmd(
         2000.0, help="--dry-run: training samples/s of one GPU (an assumption: not measured here)."
     ),
     gpu_cores: int = typer.Option(16, help="--dry-run: CPU cores of the GPU box (route runs)."),
+    backend: str = typer.Option(
+        "local",
+        help="local (process pools) or ray (the route runs of selection, evaluation and the curve as Ray "
+        "tasks; RAY_ADDRESS, else a local Ray). Collection and training stay local.",
+    ),
 ) -> None:
     """Expert -> dataset -> TCP and DTCP x training seeds -> selection -> held-out evaluation -> report."""
     import time
@@ -611,7 +622,11 @@ def study_cmd(
             typer.echo(cost.render(prof, rows, costs, ray_workers, gpu_samples_per_s, gpu_cores))
             return
         check_out_dir(out or Path("runs/study") / prof.name)
-        ledger = run_study(prof, out or Path("runs/study") / prof.name, progress=progress, echo=typer.echo)
+        if backend not in ("local", "ray"):
+            raise ConfigError(None, "--backend", "local or ray", backend)
+        ledger = run_study(
+            prof, out or Path("runs/study") / prof.name, progress=progress, echo=typer.echo, backend=backend
+        )
     except DtcpBenchError as exc:
         _fail(exc)
     folder = out or Path("runs/study") / prof.name

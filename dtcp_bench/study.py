@@ -504,27 +504,42 @@ def _student_spec(
     )
 
 
-def _evaluate_one(job: dict[str, Any]) -> dict[str, Any]:
-    """One evaluation in a worker process (one core: its routes in lockstep when the agent allows)."""
+def _evaluate_one(job: dict[str, Any], workers: int = 1, backend: str = "local") -> dict[str, Any]:
+    """One evaluation: in a worker process on one core (its routes in lockstep when the agent allows), or,
+    with ``backend="ray"``, from a driver thread with its route runs as Ray tasks on ``workers`` workers."""
     from dtcp_bench.evaluate import evaluate
     from dtcp_bench.experts.roach.qualify import global_driving_score
 
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
-    summary = evaluate(**job, workers=1, resume=True, progress=False)
+    summary = evaluate(**job, workers=workers, resume=True, progress=False, backend=backend)
     return {"results": str(job["out_dir"]), "global_ds": global_driving_score(summary)}
 
 
 def evaluate_many(
-    jobs: dict[str, dict[str, Any]], workers: int, progress: bool, desc: str
+    jobs: dict[str, dict[str, Any]], workers: int, progress: bool, desc: str, backend: str = "local"
 ) -> dict[str, dict[str, Any]]:
-    """Run several evaluations (name → ``evaluate`` keyword arguments), ``workers`` at a time, each on one
-    core; returns name → {"results", "global_ds"}. Each evaluation resumes by itself, so an interrupted batch
-    loses only the route runs in flight."""
+    """Run several evaluations (name → ``evaluate`` keyword arguments); returns name → {"results",
+    "global_ds"}. ``backend="local"``: ``workers`` evaluations at a time, each on one core. ``"ray"``: all at
+    once from driver threads, every route run a Ray task (``workers`` Ray workers per evaluation at most;
+    the cluster schedules them). Each evaluation resumes by itself, so an interrupted batch loses only the
+    route runs in flight."""
     from tqdm import tqdm
 
     results: dict[str, dict[str, Any]] = {}
     bar = tqdm(total=len(jobs), unit="evaluation", desc=desc, disable=not progress)
     try:
+        if backend == "ray" and jobs:
+            from concurrent.futures import ThreadPoolExecutor
+
+            from dtcp_bench.evaluate.ray_backend import ensure_ray
+
+            ensure_ray(workers)  # once, before the threads
+            with ThreadPoolExecutor(max_workers=len(jobs)) as threads:
+                futures = {n: threads.submit(_evaluate_one, jobs[n], workers, "ray") for n in jobs}
+                for name, future in futures.items():
+                    results[name] = future.result()
+                    bar.update(1)
+            return results
         if workers <= 1 or len(jobs) <= 1:
             for name, job in jobs.items():
                 results[name] = _evaluate_one(job)
@@ -662,6 +677,7 @@ def select_runs(
     workers: int,
     progress: bool,
     tags: dict[str, dict[str, Any]] | None = None,
+    backend: str = "local",
 ) -> dict[str, dict[str, Any]]:
     """Closed-loop selection of several training runs (name → run folder): every candidate of every run is
     driven (``workers`` evaluations at a time, each resumable), then each run keeps its best. A run's
@@ -672,14 +688,16 @@ def select_runs(
         for key, entry, job in candidate_jobs(run_dir, run, drive_dirs[run], setup, (tags or {}).get(run)):
             jobs[key] = job
             entries.setdefault(run, []).append((key, entry))
-    driven = evaluate_many(jobs, workers, progress, "select: candidates")
+    driven = evaluate_many(jobs, workers, progress, "select: candidates", backend)
     return {
         run: choose_checkpoint(run_dir, [{**e, **driven[k]} for k, e in entries.get(run, [])], setup)
         for run, run_dir in run_dirs.items()
     }
 
 
-def select_checkpoints(profile: StudyProfile, out: Path, progress: bool) -> dict[str, Any]:
+def select_checkpoints(
+    profile: StudyProfile, out: Path, progress: bool, backend: str = "local"
+) -> dict[str, Any]:
     """Closed-loop selection: each run's top-k checkpoints (by validation loss) are driven on the select
     suite; the best global DS wins (ties: the lower validation loss). Writes ``selected.pt`` and
     ``selection.json`` in the run folder and ``OUT/agents/{run}.toml``."""
@@ -692,6 +710,7 @@ def select_checkpoints(profile: StudyProfile, out: Path, progress: bool) -> dict
         profile.workers,
         progress,
         tags,
+        backend,
     )
     chosen: dict[str, Any] = {}
     for run, model, seed, lam in runs:
@@ -717,7 +736,7 @@ def select_checkpoints(profile: StudyProfile, out: Path, progress: bool) -> dict
     return chosen
 
 
-def evaluate_all(profile: StudyProfile, out: Path, progress: bool) -> dict[str, Any]:
+def evaluate_all(profile: StudyProfile, out: Path, progress: bool, backend: str = "local") -> dict[str, Any]:
     results: dict[str, Any] = {}
     entries: list[tuple[str, str, dict[str, Any]]] = []
     for spec_path in profile.expert_rows:
@@ -743,11 +762,13 @@ def evaluate_all(profile: StudyProfile, out: Path, progress: bool) -> dict[str, 
         }
         for name, spec_path, tags in entries
     }
-    results.update(evaluate_many(jobs, profile.workers, progress, "evaluate"))
+    results.update(evaluate_many(jobs, profile.workers, progress, "evaluate", backend))
     return results
 
 
-def learning_curve(profile: StudyProfile, out: Path, progress: bool) -> dict[str, Any]:
+def learning_curve(
+    profile: StudyProfile, out: Path, progress: bool, backend: str = "local"
+) -> dict[str, Any]:
     """Drive every learning-curve checkpoint of the curve run (``checkpoints/every/``) on the eval suite; the
     report plots their DS against optimiser steps and frames seen, beside the run's open-loop metrics."""
     run, model, seed, _ = profile.runs()[0]
@@ -773,7 +794,7 @@ def learning_curve(profile: StudyProfile, out: Path, progress: bool) -> dict[str
             "max_routes": profile.eval_max_routes,
             "tags": {"method": model, "train_seed": seed, "role": "curve", "epoch": epoch},
         }
-    driven = evaluate_many(jobs, profile.workers, progress, "learning curve")
+    driven = evaluate_many(jobs, profile.workers, progress, "learning curve", backend)
     points = {name: {"epoch": epochs[name], **driven[name]} for name in jobs}
     return {"run": str(run_dir), "points": points}
 
@@ -897,8 +918,11 @@ def run_study(
     out: str | Path,
     progress: bool = True,
     echo: Callable[[str], None] = print,
+    backend: str = "local",
 ) -> dict[str, Any]:
-    """Run (or resume) the study of ``profile`` into ``out``; returns the ledger."""
+    """Run (or resume) the study of ``profile`` into ``out``; returns the ledger. ``backend="ray"`` drives
+    the route runs of selection, evaluation and the learning curve as Ray tasks (same records; the backend
+    is not part of the profile, so a study may switch between steps)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     ledger = Ledger(out, profile)
@@ -917,14 +941,18 @@ def run_study(
     train_inputs += [p["select_every_epochs"]] if p["select_every_epochs"] else []
     _step(ledger, "train", train_inputs, lambda: train_students(profile, out, progress), echo)
     select_inputs = [train_inputs, p["select_suite"], p["select_max_routes"], p["select_seeds"]]
-    _step(ledger, "select", select_inputs, lambda: select_checkpoints(profile, out, progress), echo)
+    _step(ledger, "select", select_inputs, lambda: select_checkpoints(profile, out, progress, backend), echo)
     eval_inputs = [select_inputs, p["eval_suite"], p["eval_max_routes"], p["eval_seeds"], p["expert_rows"]]
     eval_inputs += [p["blind_seeds"]] if p["blind_seeds"] else []
-    evaluated = _step(ledger, "evaluate", eval_inputs, lambda: evaluate_all(profile, out, progress), echo)
+    evaluated = _step(
+        ledger, "evaluate", eval_inputs, lambda: evaluate_all(profile, out, progress, backend), echo
+    )
     curve = None
     if profile.curve_every_epochs:
         curve_inputs = [train_inputs, p["eval_suite"], p["eval_max_routes"], p["eval_seeds"]]
-        curve = _step(ledger, "curve", curve_inputs, lambda: learning_curve(profile, out, progress), echo)
+        curve = _step(
+            ledger, "curve", curve_inputs, lambda: learning_curve(profile, out, progress, backend), echo
+        )
     interp_inputs: list[Any] = []
     if profile.interpret:
         from dtcp_bench.report.interpret import InterpretConfig

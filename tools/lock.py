@@ -37,7 +37,8 @@ ROOT = Path(__file__).resolve().parent.parent
 LOCK = ROOT / "requirements.lock"
 PYPROJECT = ROOT / "pyproject.toml"
 PROJECT = "dtcp-bench"
-INSTALLED_EXTRAS = ("dev", "minari")  # what `make install` asks for (`.[dev]`; minari's is a subset of dev)
+# what `make install` asks for (`.[dev]`; the minari and ray extras are subsets of dev)
+INSTALLED_EXTRAS = ("dev", "minari", "ray")
 # installer tooling, not the project's: pip and setuptools are never pinned here
 UNLOCKED = frozenset({"pip", "setuptools", "wheel", canonicalize_name(PROJECT)})
 HEADER = """\

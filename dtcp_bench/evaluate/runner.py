@@ -603,8 +603,12 @@ def evaluate(
     progress: bool = True,
     criteria: Criteria = DEFAULT_CRITERIA,
     tags: dict[str, Any] | None = None,
+    backend: str = "local",
 ) -> dict[str, Any]:
     """Evaluate one agent on every route x seed of a suite; returns the summary written to summary.json.
+
+    ``backend``: "local" (a process pool of ``workers``) or "ray" (route runs as Ray tasks on ``workers``
+    Ray workers, :mod:`dtcp_bench.evaluate.ray_backend`); the records are the same either way.
 
     ``tags`` are free labels stored in the manifest and summary (the study writes ``method`` and
     ``train_seed``; the report groups by them).
@@ -619,6 +623,8 @@ def evaluate(
         raise ConfigError(None, "seeds", "distinct non-negative integers", seeds)
     if workers < 1:
         raise ConfigError(None, "workers", "an integer >= 1", workers)
+    if backend not in ("local", "ray"):
+        raise ConfigError(None, "backend", "'local' or 'ray'", backend)
     if record_worst < 0:
         raise ConfigError(None, "record_worst", "an integer >= 0", record_worst)
     if resume and overwrite:
@@ -674,7 +680,17 @@ def evaluate(
         log.info("resume: %d of %d route runs already finished in %s", len(grid) - len(todo), len(grid), out)
 
     _run_grid(
-        todo, spec, agent, env_resolved, header, records_path, criteria, workers, progress, agent_period
+        todo,
+        spec,
+        agent,
+        env_resolved,
+        header,
+        records_path,
+        criteria,
+        workers,
+        progress,
+        agent_period,
+        backend,
     )
 
     latest = read_records(records_path)
@@ -712,6 +728,7 @@ def _run_grid(
     workers: int,
     progress: bool,
     agent_period: int = 1,
+    backend: str = "local",
 ) -> None:
     from tqdm import tqdm
 
@@ -719,6 +736,21 @@ def _run_grid(
     runner = RouteRunner(spec, agent, env_config, header, records_path, criteria, agent_period=agent_period)
     lanes = runner.lanes
     try:
+        if backend == "ray" and todo:
+            from dtcp_bench.evaluate.ray_backend import run_chunks
+
+            def keep(record: dict[str, Any]) -> None:
+                append_jsonl(records_path, record)
+                _report(record, bar)
+
+            def lost(task: RouteTask, exc: BaseException) -> dict[str, Any]:
+                return _lost_record(task, header, criteria, exc)
+
+            chunks = [todo[i : i + lanes] for i in range(0, len(todo), lanes)]
+            run_chunks(
+                chunks, str(spec.path), env_config, header, criteria, agent_period, workers, keep, lost
+            )
+            return
         if workers == 1 or len(todo) <= 1:
             try:
                 records = runner.run_many(todo) if lanes > 1 else (runner.run(task) for task in todo)
@@ -737,6 +769,35 @@ def _run_grid(
                     _report(record, bar)
     finally:
         bar.close()
+
+
+def _lost_record(
+    task: RouteTask, header: dict[str, Any], criteria: Criteria, exc: BaseException
+) -> dict[str, Any]:
+    """The record of a route run whose worker died under it: "Failed - Simulation crashed", so the entry
+    is "Crashed" and ``--resume`` runs it again, as LB 1.0 does with a run its simulator lost."""
+    score = score_route(
+        route_id=task.route_id,
+        index=task.route_index,
+        rc=0.0,
+        completed=False,
+        infractions=[],
+        route_length=0.0,
+        failure=FAILURE_SIMULATION_CRASHED,
+        criteria=criteria,
+    )
+    base = {
+        "route_id": task.route_id,
+        "index": task.route_index,
+        "seed": task.seed,
+        "episode_seed": task.episode_seed,
+        **header,
+    }
+    detail = {"reason": FAILURE_SIMULATION_CRASHED, "where": "worker", **_exception_detail(exc)}
+    record = {**base, **score.to_dict(), "failure": detail, "infraction_events": []}
+    record["meta"] = {**record.get("meta", {}), "duration_game": 0.0}
+    record["wallclock"] = {"duration_system": 0.0, "started_at": _now(), "finished_at": _now()}
+    return record
 
 
 def single_threaded_pool(processes: int, initializer: Any, initargs: tuple[Any, ...]) -> Any:

@@ -1,0 +1,133 @@
+"""Route runs as Ray tasks: ``evaluate --backend ray`` (and ``study --backend ray``).
+
+Ray is an optional extra (``pip install -e ".[ray]"``). With ``RAY_ADDRESS`` set the grid goes to that
+cluster; otherwise a local Ray is started with ``workers`` CPUs. Each Ray worker is an actor that loads the
+agent once and runs chunks of route runs with the same :class:`~dtcp_bench.evaluate.runner.RouteRunner` the
+local process pool uses (in lockstep when the agent drives several routes at once), so a run's record is
+the same whichever backend ran it: it depends only on (agent, route, seed, env config). Records come back to
+this process, which appends them to ``records.jsonl`` as they finish; a chunk whose worker dies is recorded
+as "Failed - Simulation crashed" (re-run by ``--resume``, as LB 1.0 re-runs a crashed route) and a fresh
+worker takes the next chunk.
+
+The cluster's nodes must see the agent spec, its checkpoint and the suite at the paths this process uses
+(a shared file system, or the same checkout on every node).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from dtcp_bench.errors import DtcpBenchError
+
+log = logging.getLogger(__name__)
+
+THREAD_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+BACKENDS = ("local", "ray")
+
+
+class RayUnavailableError(DtcpBenchError):
+    """``--backend ray`` without Ray installed."""
+
+
+def import_ray() -> Any:
+    try:
+        import ray
+    except ImportError as exc:  # pragma: no cover - depends on the environment
+        raise RayUnavailableError(
+            "--backend ray needs Ray: pip install -e '.[ray]' (or pip install ray)"
+        ) from exc
+    return ray
+
+
+def ensure_ray(workers: int) -> Any:
+    """Ray, initialised: the cluster at ``RAY_ADDRESS`` when set, else a local instance of ``workers`` CPUs
+    (kept for the rest of this process, so a study's many evaluations start it once)."""
+    ray = import_ray()
+    if not ray.is_initialized():
+        env = {"env_vars": {**THREAD_ENV, "SDL_VIDEODRIVER": "dummy"}}
+        address = os.environ.get("RAY_ADDRESS")
+        if address:
+            ray.init(address=address, runtime_env=env, log_to_driver=False)
+        else:
+            ray.init(num_cpus=workers, include_dashboard=False, runtime_env=env, log_to_driver=False)
+    return ray
+
+
+class _RouteWorker:
+    """One Ray worker: the agent loaded once, route runs in turn or in lockstep (never writes files)."""
+
+    def __init__(
+        self,
+        spec_path: str,
+        env_config: dict[str, Any],
+        header: dict[str, Any],
+        criteria: Any,
+        agent_period: int,
+    ) -> None:
+        from dtcp_bench.evaluate.agent_spec import instantiate, load_agent_spec
+        from dtcp_bench.evaluate.runner import RouteRunner, _limit_threads
+
+        os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+        spec = load_agent_spec(spec_path)
+        agent = instantiate(spec)
+        _limit_threads()
+        self.runner = RouteRunner(spec, agent, env_config, header, None, criteria, agent_period=agent_period)
+
+    def run(self, tasks: Sequence[Any]) -> list[dict[str, Any]]:
+        if self.runner.lanes > 1:
+            return list(self.runner.run_many(tasks))
+        return [self.runner.run(task) for task in tasks]
+
+
+def run_chunks(
+    chunks: Sequence[Sequence[Any]],
+    spec_path: str,
+    env_config: dict[str, Any],
+    header: dict[str, Any],
+    criteria: Any,
+    agent_period: int,
+    workers: int,
+    on_record: Callable[[dict[str, Any]], None],
+    lost: Callable[[Any, BaseException], dict[str, Any]],
+) -> None:
+    """Run every chunk of route runs on Ray workers (``workers`` actors at most); ``on_record`` gets each
+    record as its chunk finishes; a chunk whose worker died gets ``lost(task, error)`` records instead."""
+    ray = ensure_ray(workers)
+    actor_class = ray.remote(num_cpus=1)(_RouteWorker)
+    args = (spec_path, env_config, header, criteria, agent_period)
+    queue = list(chunks)
+    pending: dict[Any, tuple[Any, Sequence[Any]]] = {}
+
+    def submit(actor: Any) -> None:
+        if queue:
+            chunk = queue.pop(0)
+            pending[actor.run.remote(chunk)] = (actor, chunk)
+
+    actors = [actor_class.remote(*args) for _ in range(min(max(1, workers), len(queue)))]
+    for actor in actors:
+        submit(actor)
+    try:
+        while pending:
+            (ref,), _ = ray.wait(list(pending), num_returns=1)
+            actor, chunk = pending.pop(ref)
+            try:
+                records = ray.get(ref)
+            except (ray.exceptions.RayActorError, ray.exceptions.WorkerCrashedError) as exc:
+                log.warning("a Ray worker died with %d route run(s): %s", len(chunk), exc)
+                records = [lost(task, exc) for task in chunk]
+                ray.kill(actor, no_restart=True)
+                actor = actor_class.remote(*args)
+                actors.append(actor)
+            except ray.exceptions.RayTaskError as exc:  # a bug, not a route failure: raise it here
+                raise exc.as_instanceof_cause() from None
+            for record in records:
+                on_record(record)
+            submit(actor)
+    finally:
+        for ref in pending:
+            ray.cancel(ref, force=True)
+        for actor in actors:
+            ray.kill(actor, no_restart=True)
