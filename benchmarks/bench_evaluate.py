@@ -58,9 +58,13 @@ privileged = true
 """
 
 
-def timed(agent: Path, suite: Path, seeds: list[int], out: Path, workers: int) -> tuple[float, dict]:
+def timed(
+    agent: Path, suite: Path, seeds: list[int], out: Path, workers: int, backend: str = "local"
+) -> tuple[float, dict]:
     start = time.perf_counter()
-    summary = evaluate(agent, suite, seeds, out, workers=workers, progress=False, overwrite=True)
+    summary = evaluate(
+        agent, suite, seeds, out, workers=workers, progress=False, overwrite=True, backend=backend
+    )
     return time.perf_counter() - start, summary
 
 
@@ -75,6 +79,11 @@ def main() -> None:
     parser.add_argument("--seeds", default="0-3")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    parser.add_argument(
+        "--ray",
+        action="store_true",
+        help="also time --workers N with --backend ray on a local Ray (started before the clock)",
+    )
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
     seeds = parse_seeds(args.seeds)
@@ -90,6 +99,18 @@ def main() -> None:
             agent.write_text(AGENT)
         t1, s1 = timed(agent, suite, seeds, root / "w1", 1)
         tn, sn = timed(agent, suite, seeds, root / "wn", args.workers)
+        ray_figures: dict[str, float | bool] = {}
+        if args.ray:
+            from dtcp_bench.evaluate.ray_backend import ensure_ray
+
+            t0 = time.perf_counter()
+            ensure_ray(args.workers)
+            start_s = time.perf_counter() - t0
+            tr, sr = timed(agent, suite, seeds, root / "ray", args.workers, backend="ray")
+            same_ray = [strip_nondeterministic(r) for r in sr["_checkpoint"]["records"]] == [
+                strip_nondeterministic(r) for r in sn["_checkpoint"]["records"]
+            ]
+            ray_figures = {"ray_start_s": start_s, "seconds_ray": tr, "ray_identical": same_ray}
     n = len(s1["_checkpoint"]["records"])
     same = [strip_nondeterministic(r) for r in s1["_checkpoint"]["records"]] == [
         strip_nondeterministic(r) for r in sn["_checkpoint"]["records"]
@@ -104,12 +125,21 @@ def main() -> None:
         f"runs_per_s_{args.workers}": n / tn,
         "ratio": t1 / tn,
         "identical_records": same,
+        **ray_figures,
     }
     print(
         f"evaluate {n} route runs: workers=1 {t1:.2f} s ({n / t1:.2f} runs/s), "
         f"workers={args.workers} {tn:.2f} s ({n / tn:.2f} runs/s); ratio {t1 / tn:.2f}x (target >= 1.8x); "
         f"identical records: {same}"
     )
+    if ray_figures:
+        tr = float(ray_figures["seconds_ray"])
+        print(
+            f"--backend ray, {args.workers} workers: {tr:.2f} s ({n / tr:.2f} runs/s), "
+            f"{100 * (tr / tn - 1):+.0f} % against the process pool (target within 10 %), plus "
+            f"{ray_figures['ray_start_s']:.1f} s to start Ray once; "
+            f"identical records: {ray_figures['ray_identical']}"
+        )
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(result, indent=2) + "\n")

@@ -25,7 +25,7 @@ BENCHMARKS = [
     # is amortised as in real evaluations; on the 200 m smoke routes it is 1.7-1.8x
     (
         "bench_evaluate.py",
-        ["--suite", "routes/val.toml", "--seeds", "0-1", "--agent", "agents/rule_based.toml"],
+        ["--suite", "routes/val.toml", "--seeds", "0-1", "--agent", "agents/rule_based.toml", "--ray"],
     ),
 ]
 
