@@ -226,7 +226,7 @@ def interpret(
     table.to_csv(out / FRAMES_FILE, index=False)
     for key, df in tables.items():
         df.to_csv(out / TABLE_FILES[key], index=False)
-    (out / TABLES_MD).write_text(render_tables(tables, config) + "\n")
+    (out / TABLES_MD).write_text(render_tables(tables, config, driver) + "\n")
     _write_figure(out / FIGURE_FILE, _pick(figure, figure_frames), names, config)
     return result
 
@@ -321,20 +321,40 @@ def _pick(frames: list[_FigureFrame], k: int) -> list[_FigureFrame]:
     return [pool[i] for i in idx]
 
 
-def render_tables(tables: dict[str, pd.DataFrame], config: InterpretConfig) -> str:
-    """The markdown of Table 3, the concept table and Table 4."""
+def render_tables(tables: dict[str, pd.DataFrame], config: InterpretConfig, driver: str = "own") -> str:
+    """The markdown of Table 3, the concept table and Table 4, each with the definitions that produced it."""
+    cam = {"grad_cam": "EigenCAM as pytorch-grad-cam 1.5.7 computes it", "uncentred": "uncentred EigenCam"}
+    if config.binarise == "mean_std":
+        mask = f"salient pixels >= mean + {config.num_std:g} std of the min-max map (Shared Interest)"
+    else:
+        mask = f"salient pixels >= {config.threshold:g} x the map's maximum"
+    lights = "signal heads" if config.light_truth == "signal" else "signal heads with their stop lines"
+    frames = (
+        "each agent on the frames of its own runs"
+        if driver == "own"
+        else f"every agent on the same frames ({driver} drives)"
+    )
+    saliency = f"Saliency: {cam[config.eigencam]}; {mask}; frames: {frames}."
     parts = [
         f"Definitions: {config.describe()}.",
         "",
         "## Table 3: Shared Interest (mean over frames)",
         "",
+        f"{saliency} Ground truth: {config.gt_mask} masks of the renderer's instances; traffic lights = "
+        f"{lights}.",
+        "",
         metrics.to_markdown(tables["shared_interest"]),
         "",
         "## Concept IoU (road, roadline, sidewalk)",
         "",
+        f"{saliency} Concepts: the renderer's exact semantic pixels.",
+        "",
         metrics.to_markdown(tables["concepts"]),
         "",
         f"## Table 4: saliency-steering Pearson correlation (primary statistic: {config.statistic})",
+        "",
+        f"{saliency} Statistic per frame: {config.statistic} (the others follow); Fisher's z against the "
+        "first agent.",
         "",
         metrics.to_markdown(tables["correlation"]),
     ]

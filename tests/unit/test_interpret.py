@@ -409,7 +409,12 @@ def test_driver_smoke_writes_every_output_for_both_agents(tmp_path: Path, driver
             assert a["step"] == b["step"] and a["overall_iou"] == a["overall_iou"]
     assert result["comparisons"][0]["baseline"] == "tcp" and result["comparisons"][0]["agent"] == "dtcp"
     assert all(0.0 <= f["salient_fraction"] <= 1.0 for f in saved["frames"])
-    assert "Table 4" in (out / TABLES_MD).read_text()
+    tables_md = (out / TABLES_MD).read_text()
+    assert "Table 4" in tables_md
+    # each table names the definitions that produced it, the frames included
+    frames = "each agent on the frames of its own runs" if driver == "own" else f"({driver} drives)"
+    assert tables_md.count(frames) == 3 and tables_md.count("pytorch-grad-cam 1.5.7") >= 3
+    assert "mean + 1 std" in tables_md and "traffic lights = signal heads." in tables_md
 
 
 def test_cli_interpret_help_and_errors(tmp_path: Path) -> None:
