@@ -334,6 +334,9 @@ def collect_cmd(
         help="Recovery data: a JSON object of PerturbConfig fields, '{}' for its defaults (a steer offset of "
         "0.1-0.3 for 0.5-1.5 s, 0.1 times per second; the expert's clean action is recorded).",
     ),
+    backend: str = typer.Option(
+        "local", help="local (a process pool of --workers) or ray (each episode a Ray task; same dataset)."
+    ),
 ) -> None:
     """Record expert demonstrations (camera, measurements, expert actions and outputs) into a dataset."""
     from dtcp_bench.data.collect import PerturbConfig, collect
@@ -359,6 +362,7 @@ def collect_cmd(
             semantic="instance" if instance else semantic,
             progress=progress,
             perturb=perturb_config,
+            backend=backend,
         )
     except DtcpBenchError as exc:
         _fail(exc)
@@ -597,8 +601,8 @@ def study_cmd(
     gpu_cores: int = typer.Option(16, help="--dry-run: CPU cores of the GPU box (route runs)."),
     backend: str = typer.Option(
         "local",
-        help="local (process pools) or ray (the route runs of selection, evaluation and the curve as Ray "
-        "tasks; RAY_ADDRESS, else a local Ray). Collection and training stay local.",
+        help="local (process pools) or ray (collection episodes, training runs and every route run as Ray "
+        "tasks; RAY_ADDRESS, else a local Ray). Same results either way.",
     ),
 ) -> None:
     """Expert -> dataset -> TCP and DTCP x training seeds -> selection -> held-out evaluation -> report."""

@@ -408,7 +408,7 @@ def qualify_expert(profile: StudyProfile, out: Path) -> dict[str, Any]:
     return {"ready": True, "global_ds": verdict["global_ds"], "source": str(out / "qualify"), "reused": False}
 
 
-def collect_data(profile: StudyProfile, out: Path, progress: bool) -> dict[str, Any]:
+def collect_data(profile: StudyProfile, out: Path, progress: bool, backend: str = "local") -> dict[str, Any]:
     from dtcp_bench.data.collect import PerturbConfig, collect
 
     perturb = None if profile.collect_perturb is None else PerturbConfig(**profile.collect_perturb)
@@ -422,6 +422,7 @@ def collect_data(profile: StudyProfile, out: Path, progress: bool) -> dict[str, 
         progress=progress,
         perturb=perturb,
         semantic=_needs_semantic(profile),
+        backend=backend,
     )
     keep = ("episodes", "frames", "mean_driving_score")
     return {"root": str(out / "data"), **{k: summary[k] for k in keep if k in summary}}
@@ -444,13 +445,34 @@ def _train_one(args: tuple[dict[str, Any], str]) -> str:
     return str(train(config, out))
 
 
-def train_students(profile: StudyProfile, out: Path, progress: bool) -> dict[str, Any]:
+def train_students(
+    profile: StudyProfile, out: Path, progress: bool, backend: str = "local"
+) -> dict[str, Any]:
+    """Every training run of the study: ``profile.workers`` at a time in local processes (one torch thread
+    each), or with ``backend="ray"`` each a Ray task (one CPU, and one GPU when the cluster has them; the
+    runs write under ``out``, a path every node must see)."""
     jobs = []
     for run, model, seed, lam in profile.runs():
         config = train_config(profile, out, run, model, seed, lam)
         jobs.append((config.to_dict(), str(out / "train" / run)))
     workers = max(1, min(profile.workers, len(jobs)))
-    if workers == 1:
+    if backend == "ray":
+        from dtcp_bench.evaluate.ray_backend import ensure_ray
+
+        ray = ensure_ray(profile.workers)
+        gpus = 1 if ray.cluster_resources().get("GPU", 0) >= 1 else 0
+        task = ray.remote(num_cpus=1, num_gpus=gpus)(_train_one)
+        refs = [task.remote(job) for job in jobs]
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(refs), desc="training runs (Ray)", disable=not progress)
+        remaining = list(refs)
+        while remaining:
+            _, remaining = ray.wait(remaining, num_returns=1)
+            bar.update(1)
+        bar.close()
+        best = ray.get(refs)
+    elif workers == 1:
         best = [_train_one(job) for job in jobs]
     else:
         from tqdm import tqdm
@@ -920,9 +942,10 @@ def run_study(
     echo: Callable[[str], None] = print,
     backend: str = "local",
 ) -> dict[str, Any]:
-    """Run (or resume) the study of ``profile`` into ``out``; returns the ledger. ``backend="ray"`` drives
-    the route runs of selection, evaluation and the learning curve as Ray tasks (same records; the backend
-    is not part of the profile, so a study may switch between steps)."""
+    """Run (or resume) the study of ``profile`` into ``out``; returns the ledger. ``backend="ray"`` makes the
+    collection episodes, the training runs (with a GPU each when the cluster has them) and the route runs
+    of selection, evaluation and the learning curve Ray tasks (same results; the backend is not part of
+    the profile, so a study may switch between steps)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     ledger = Ledger(out, profile)
@@ -935,11 +958,11 @@ def run_study(
     collect_inputs = [expert_id, p["collect_suite"], p["collect_episodes"], p["collect_seed"]]
     collect_inputs += [p["collect_perturb"]] if p["collect_perturb"] is not None else []
     collect_inputs += ["semantic"] if _needs_semantic(profile) else []
-    _step(ledger, "collect", collect_inputs, lambda: collect_data(profile, out, progress), echo)
+    _step(ledger, "collect", collect_inputs, lambda: collect_data(profile, out, progress, backend), echo)
     train_inputs = [collect_inputs, profile.runs(), p["epochs"], p["batch_size"], p["lr"], p["network"]]
     train_inputs += [p["train"], p["curve_every_epochs"]] if p["train"] or p["curve_every_epochs"] else []
     train_inputs += [p["select_every_epochs"]] if p["select_every_epochs"] else []
-    _step(ledger, "train", train_inputs, lambda: train_students(profile, out, progress), echo)
+    _step(ledger, "train", train_inputs, lambda: train_students(profile, out, progress, backend), echo)
     select_inputs = [train_inputs, p["select_suite"], p["select_max_routes"], p["select_seeds"]]
     _step(ledger, "select", select_inputs, lambda: select_checkpoints(profile, out, progress, backend), echo)
     eval_inputs = [select_inputs, p["eval_suite"], p["eval_max_routes"], p["eval_seeds"], p["expert_rows"]]

@@ -314,8 +314,12 @@ def collect(
     semantic: bool | str = False,
     progress: bool = True,
     perturb: PerturbConfig | None = None,
+    backend: str = "local",
 ) -> dict[str, Any]:
     """Record ``episodes`` episodes of the agent of ``agent_spec`` on ``suite`` into the dataset ``out``.
+
+    ``backend="ray"``: each episode a Ray task on at most ``workers`` Ray workers, which write into ``out``
+    (a path every node must see); the dataset is the local pool's.
 
     Resumes: finished episodes of the same plan are skipped and half-written ones removed first. Returns a
     summary: counts (requested, written now, skipped), frames, mean DS and one row per planned episode.
@@ -333,6 +337,8 @@ def collect(
         raise ConfigError(None, "seed", "a non-negative integer", seed)
     if workers < 1:
         raise ConfigError(None, "workers", "an integer >= 1", workers)
+    if backend not in ("local", "ray"):
+        raise ConfigError(None, "backend", "'local' or 'ray'", backend)
     spec = load_agent_spec(agent_spec)
     loaded = load_suite(suite)
     if not loaded.routes:
@@ -351,7 +357,7 @@ def collect(
     rows: dict[str, dict[str, Any]] = {}
     bar = tqdm(total=len(todo), unit="episode", desc=f"collect {spec.name}", disable=not progress)
     try:
-        for row in _run(todo, spec.path, root, seed, semantic, workers, perturb):
+        for row in _run(todo, spec.path, root, seed, semantic, workers, perturb, backend):
             rows[row["episode_id"]] = row
             bar.update(1)
             ds = row["driving_score"]
@@ -389,8 +395,16 @@ def _run(
     semantic: bool | str,
     workers: int,
     perturb: PerturbConfig | None,
+    backend: str = "local",
 ) -> Iterable[dict[str, Any]]:
     if not todo:
+        return
+    if backend == "ray":
+        from dtcp_bench.evaluate.ray_backend import collect_on_ray
+
+        rows: list[dict[str, Any]] = []
+        collect_on_ray(todo, str(spec_path), str(root), seed, semantic, perturb, workers, rows.append)
+        yield from rows
         return
     if workers == 1 or len(todo) == 1:
         collector = Collector(spec_path, root, seed, semantic, perturb)

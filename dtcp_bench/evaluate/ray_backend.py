@@ -82,6 +82,53 @@ class _RouteWorker:
         return [self.runner.run(task) for task in tasks]
 
 
+def run_on_actors(
+    worker_class: type,
+    init_args: tuple[Any, ...],
+    items: Sequence[Any],
+    workers: int,
+    on_result: Callable[[Any], None],
+    lost: Callable[[Any, BaseException], Any],
+) -> None:
+    """Run ``worker.run(item)`` for every item on at most ``workers`` Ray actors of ``worker_class`` (built
+    once each from ``init_args``); ``on_result`` gets each result as it comes. An item whose actor died gets
+    ``lost(item, error)`` instead, and a fresh actor takes the next item."""
+    ray = ensure_ray(workers)
+    actor_class = ray.remote(num_cpus=1)(worker_class)
+    queue = list(items)
+    pending: dict[Any, tuple[Any, Any]] = {}
+
+    def submit(actor: Any) -> None:
+        if queue:
+            item = queue.pop(0)
+            pending[actor.run.remote(item)] = (actor, item)
+
+    actors = [actor_class.remote(*init_args) for _ in range(min(max(1, workers), len(queue)))]
+    for actor in actors:
+        submit(actor)
+    try:
+        while pending:
+            (ref,), _ = ray.wait(list(pending), num_returns=1)
+            actor, item = pending.pop(ref)
+            try:
+                result = ray.get(ref)
+            except (ray.exceptions.RayActorError, ray.exceptions.WorkerCrashedError) as exc:
+                log.warning("a Ray worker died: %s", exc)
+                result = lost(item, exc)
+                ray.kill(actor, no_restart=True)
+                actor = actor_class.remote(*init_args)
+                actors.append(actor)
+            except ray.exceptions.RayTaskError as exc:  # a bug, not a lost worker: raise it here
+                raise exc.as_instanceof_cause() from None
+            on_result(result)
+            submit(actor)
+    finally:
+        for ref in pending:
+            ray.cancel(ref, force=True)
+        for actor in actors:
+            ray.kill(actor, no_restart=True)
+
+
 def run_chunks(
     chunks: Sequence[Sequence[Any]],
     spec_path: str,
@@ -93,41 +140,63 @@ def run_chunks(
     on_record: Callable[[dict[str, Any]], None],
     lost: Callable[[Any, BaseException], dict[str, Any]],
 ) -> None:
-    """Run every chunk of route runs on Ray workers (``workers`` actors at most); ``on_record`` gets each
-    record as its chunk finishes; a chunk whose worker died gets ``lost(task, error)`` records instead."""
-    ray = ensure_ray(workers)
-    actor_class = ray.remote(num_cpus=1)(_RouteWorker)
-    args = (spec_path, env_config, header, criteria, agent_period)
-    queue = list(chunks)
-    pending: dict[Any, tuple[Any, Sequence[Any]]] = {}
+    """Every chunk of route runs on Ray workers; ``on_record`` gets each record as its chunk finishes; a
+    chunk whose worker died gets ``lost(task, error)`` records instead."""
 
-    def submit(actor: Any) -> None:
-        if queue:
-            chunk = queue.pop(0)
-            pending[actor.run.remote(chunk)] = (actor, chunk)
+    def each(records: list[dict[str, Any]]) -> None:
+        for record in records:
+            on_record(record)
 
-    actors = [actor_class.remote(*args) for _ in range(min(max(1, workers), len(queue)))]
-    for actor in actors:
-        submit(actor)
-    try:
-        while pending:
-            (ref,), _ = ray.wait(list(pending), num_returns=1)
-            actor, chunk = pending.pop(ref)
-            try:
-                records = ray.get(ref)
-            except (ray.exceptions.RayActorError, ray.exceptions.WorkerCrashedError) as exc:
-                log.warning("a Ray worker died with %d route run(s): %s", len(chunk), exc)
-                records = [lost(task, exc) for task in chunk]
-                ray.kill(actor, no_restart=True)
-                actor = actor_class.remote(*args)
-                actors.append(actor)
-            except ray.exceptions.RayTaskError as exc:  # a bug, not a route failure: raise it here
-                raise exc.as_instanceof_cause() from None
-            for record in records:
-                on_record(record)
-            submit(actor)
-    finally:
-        for ref in pending:
-            ray.cancel(ref, force=True)
-        for actor in actors:
-            ray.kill(actor, no_restart=True)
+    run_on_actors(
+        _RouteWorker,
+        (spec_path, env_config, header, criteria, agent_period),
+        chunks,
+        workers,
+        each,
+        lambda chunk, exc: [lost(task, exc) for task in chunk],
+    )
+
+
+class _CollectWorker:
+    """One Ray worker of ``collect --backend ray``: the expert loaded once; episodes written where the
+    dataset is (a path every node sees)."""
+
+    def __init__(self, spec_path: str, root: str, seed: int, semantic: Any, perturb: Any) -> None:
+        from pathlib import Path
+
+        from dtcp_bench.data.collect import Collector
+        from dtcp_bench.evaluate.runner import _limit_threads
+
+        os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+        self.collector = Collector(spec_path, Path(root), seed, semantic, perturb)
+        _limit_threads()
+
+    def run(self, task: Any) -> dict[str, Any]:
+        return self.collector.run(task)
+
+
+def collect_on_ray(
+    todo: Sequence[Any],
+    spec_path: str,
+    root: str,
+    seed: int,
+    semantic: Any,
+    perturb: Any,
+    workers: int,
+    on_row: Callable[[dict[str, Any]], None],
+) -> None:
+    """Every collection episode a Ray task; an episode whose worker died is left unwritten (its row says
+    so) and ``--resume`` collects it again."""
+
+    def lost(task: Any, exc: BaseException) -> dict[str, Any]:
+        return {
+            "episode_id": task.episode_id,
+            "route_id": task.route_id,
+            "episode_seed": task.episode_seed,
+            "outcome": f"Failed - worker died ({type(exc).__name__})",
+            "driving_score": None,
+            "num_frames": 0,
+            "written": False,
+        }
+
+    run_on_actors(_CollectWorker, (spec_path, root, seed, semantic, perturb), todo, workers, on_row, lost)

@@ -91,3 +91,49 @@ def test_a_dead_worker_is_a_crashed_run_and_resume_runs_it_again(tmp_path: Path)
     records = _records(out)
     assert not any(simulation_crashed(r) for r in records.values())
     assert again["entry_status"] != "Crashed"
+
+
+@pytest.mark.slow
+def test_collection_and_training_on_ray_give_the_local_dataset_and_weights(tmp_path: Path) -> None:
+    import shutil
+    from dataclasses import replace
+
+    import torch
+
+    from dtcp_bench.data.collect import collect
+    from dtcp_bench.study import get_profile, train_students
+
+    rule_based = REPO / "agents" / "rule_based.toml"
+    rows = {}
+    for backend in ("local", "ray"):
+        summary = collect(
+            rule_based, "smoke", 2, 0, tmp_path / backend / "data", workers=2, progress=False, backend=backend
+        )
+        rows[backend] = [
+            {k: r[k] for k in ("episode_id", "num_frames", "driving_score", "written")}
+            for r in summary["episodes"]
+        ]
+    assert rows["local"] == rows["ray"] and all(r["written"] for r in rows["ray"])
+    arrays = sorted(p.relative_to(tmp_path / "local") for p in (tmp_path / "local").rglob("*.npy"))
+    assert arrays and arrays == sorted(
+        p.relative_to(tmp_path / "ray") for p in (tmp_path / "ray").rglob("*.npy")
+    )
+    for rel in arrays:  # every recorded array, byte for byte
+        assert (tmp_path / "local" / rel).read_bytes() == (tmp_path / "ray" / rel).read_bytes(), rel
+
+    # one smoke-sized training run per backend on the same data: the same weights
+    profile = replace(
+        get_profile("smoke"), methods=("tcp",), train_seeds=(0,), epochs=1, curve_every_epochs=0
+    )
+    shutil.rmtree(tmp_path / "ray" / "data")
+    shutil.copytree(tmp_path / "local" / "data", tmp_path / "ray" / "data")
+    for backend in ("local", "ray"):
+        train_students(profile, tmp_path / backend, progress=False, backend=backend)
+    weights = {
+        b: torch.load(tmp_path / b / "train" / "tcp_s0" / "checkpoints" / "last.pt", weights_only=False)[
+            "model"
+        ]
+        for b in ("local", "ray")
+    }
+    assert weights["local"].keys() == weights["ray"].keys()
+    assert all(torch.equal(weights["local"][k], weights["ray"][k]) for k in weights["local"])
