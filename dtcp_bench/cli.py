@@ -593,7 +593,7 @@ def study_cmd(
         help="--dry-run: unit costs from this finished study folder (default: the README's quick study).",
     ),
     ray_workers: int = typer.Option(
-        32, help="--dry-run: one-core workers of a distributed backend to price (Ray: not built yet)."
+        32, help="--dry-run: one-core Ray workers to price (study --backend ray on a cluster)."
     ),
     gpu_samples_per_s: float = typer.Option(
         2000.0, help="--dry-run: training samples/s of one GPU (an assumption: not measured here)."

@@ -8,8 +8,8 @@ produced it, divided by the same work count), by default the quick study measure
 (:data:`MEASURED`); ``--calibrate DIR`` re-measures them from any finished study.
 
 Three settings are priced: this machine (the profile's ``workers`` processes, one core each), N one-core
-workers of a distributed backend such as Ray (not built yet: route runs and episodes spread over all of
-them; training runs, one per worker, at most as many at once as there are runs), and one GPU box (training
+Ray workers (``study --backend ray``: route runs and episodes spread over all of them; training runs, one
+per worker, at most as many at once as there are runs), and one GPU box (training
 on the GPU at a given samples/s, route runs on its CPU cores). GPU training speed has not been measured
 here (no GPU); it is an input, and the table says so.
 """
@@ -297,8 +297,8 @@ def render(
         "study's bfloat16 batch-64 one."
         " A student's km costs depend on how it drives (a weak one times out).",
         f"- The {ray_workers}-worker column prices route runs, episodes and training runs spread over "
-        "one-core workers, as a distributed backend would run them; no such backend is built yet "
-        "(the local process pool of the first column is what `study` runs today).",
+        "one-core workers, as `study --backend ray` runs them on a cluster of that size (training runs "
+        "stay one core each).",
         f"- The GPU's {gpu_samples_per_s:g} training samples/s is an input (--gpu-samples-per-s), not a "
         "measurement: no GPU has run the device check here. Route runs stay on CPU cores (the simulator "
         "is CPU-bound).",
