@@ -47,12 +47,21 @@ def ensure_ray(workers: int) -> Any:
     (kept for the rest of this process, so a study's many evaluations start it once)."""
     ray = import_ray()
     if not ray.is_initialized():
-        env = {"env_vars": {**THREAD_ENV, "SDL_VIDEODRIVER": "dummy"}}
         address = os.environ.get("RAY_ADDRESS")
-        if address:
+        if address:  # a cluster's workers get the thread limits through the job's runtime environment
+            env = {"env_vars": {**THREAD_ENV, "SDL_VIDEODRIVER": "dummy"}}
             ray.init(address=address, runtime_env=env, log_to_driver=False)
-        else:
-            ray.init(num_cpus=workers, include_dashboard=False, runtime_env=env, log_to_driver=False)
+        else:  # a local Ray's workers inherit this environment (a runtime_env would forgo its warm workers)
+            saved = {k: os.environ.get(k) for k in (*THREAD_ENV, "SDL_VIDEODRIVER")}
+            os.environ.update({**THREAD_ENV, "SDL_VIDEODRIVER": os.environ.get("SDL_VIDEODRIVER", "dummy")})
+            try:
+                ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+            finally:
+                for key, value in saved.items():
+                    if value is None:
+                        os.environ.pop(key, None)
+                    else:
+                        os.environ[key] = value
     return ray
 
 
