@@ -288,8 +288,26 @@ def _file_hash(path: Path) -> str:
     return h.hexdigest()
 
 
+# profile fields that do not change a study's results: a study folder resumes across a change of them
+NOT_IDENTITY = ("description", "workers")
+
+
+def _identity_hash(profile: dict[str, Any]) -> str:
+    """The hash of what a study's results depend on. A field the stored profile predates counts as its
+    default (fields are added with a default that keeps the old behaviour)."""
+    full = dict(profile)
+    for f in dataclasses.fields(StudyProfile):
+        if f.name not in full and f.default is not dataclasses.MISSING:
+            full[f.name] = f.default
+        elif f.name not in full and f.default_factory is not dataclasses.MISSING:
+            full[f.name] = f.default_factory()
+    return _hash({k: v for k, v in full.items() if k not in NOT_IDENTITY})
+
+
 class Ledger:
-    """``OUT/study.json``: which steps are done, with what inputs, how long they took. Written atomically."""
+    """``OUT/study.json``: which steps are done, with what inputs, how long they took. Written atomically.
+
+    A folder holds one study: a profile that differs in anything but ``NOT_IDENTITY`` is refused."""
 
     def __init__(self, out: Path, profile: StudyProfile) -> None:
         self.path = out / STUDY_FILE
@@ -305,12 +323,14 @@ class Ledger:
                     f"{self.path}: expected a JSON object (a study ledger), got {type(data).__name__}; "
                     "delete it to start over"
                 )
-            if data.get("profile_hash") != _hash(profile.to_dict()):
+            if _identity_hash(data.get("profile", {})) != _identity_hash(profile.to_dict()):
                 old = data.get("profile", {}).get("name")
                 raise StudyError(
                     f"{out} holds a study of another profile (profile {old!r}, hash "
                     f"{data.get('profile_hash')}); use another --out, or delete {self.path} to start over"
                 )
+        if data:  # the same study: its text and worker count may have changed, the results cannot have
+            data["profile"], data["profile_hash"] = profile.to_dict(), _hash(profile.to_dict())
         self.data = data or {
             "format": STUDY_FORMAT,
             "profile": profile.to_dict(),

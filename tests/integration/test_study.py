@@ -51,6 +51,16 @@ def test_ledger_skips_done_steps_and_refuses_another_profile(tmp_path: Path) -> 
     assert len(calls) == 2
     with pytest.raises(StudyError, match="another profile"):
         Ledger(tmp_path, get_profile("smoke", {"epochs": 9}))
+    # its text and worker count do not change results: the same study resumes, its steps still done
+    same = Ledger(tmp_path, get_profile("smoke", {"workers": 1, "description": "edited"}))
+    assert same.done("collect", ["b"]) is not None and same.data["profile"]["workers"] == 1
+    # a ledger written before a profile field existed: that field counts as its default
+    stored = json.loads((tmp_path / "study.json").read_text())
+    del stored["profile"]["select_every_epochs"]
+    (tmp_path / "study.json").write_text(json.dumps(stored))
+    assert Ledger(tmp_path, profile).done("collect", ["b"]) is not None
+    with pytest.raises(StudyError, match="another profile"):  # unless the profile now sets another value
+        Ledger(tmp_path, get_profile("smoke", {"select_every_epochs": 1}))
 
 
 @pytest.mark.slow
