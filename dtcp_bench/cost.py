@@ -113,7 +113,11 @@ def work(profile: Any, frames: float | None = None, costs: UnitCosts = MEASURED)
     students = n_runs + blind
     experts = len(profile.expert_rows)
     curve_points = profile.epochs // profile.curve_every_epochs if profile.curve_every_epochs > 0 else 0
-    runs_eval = eval_routes * seeds_eval  # route runs of one evaluation on the eval suite
+    # Ray jobs of one student evaluation: its route runs in chunks of the lockstep width
+    width = max(1, int(profile.eval_batch_width))
+    runs_eval = math.ceil(eval_routes * seeds_eval / width)
+    runs_sel = math.ceil(select_routes * seeds_sel / width)
+    expert_runs = eval_routes * seeds_eval  # the experts drive one route at a time
     out = [
         Work("qualify", qualify_km, "expert km", qualify_routes, qualify_routes),
         Work("collect", collect_km, "collect km", profile.collect_episodes, profile.collect_episodes),
@@ -122,11 +126,11 @@ def work(profile: Any, frames: float | None = None, costs: UnitCosts = MEASURED)
             "select",
             candidates * select_km * seeds_sel,
             "student km",
-            candidates * select_routes * seeds_sel,
+            candidates * runs_sel,
             candidates,
         ),
         Work("evaluate", students * eval_km * seeds_eval, "student km", students * runs_eval, students),
-        Work("evaluate experts", experts * eval_km * seeds_eval, "expert km", experts * runs_eval, experts),
+        Work("evaluate experts", experts * eval_km * seeds_eval, "expert km", experts * expert_runs, experts),
         Work(
             "curve", curve_points * eval_km * seeds_eval, "student km", curve_points * runs_eval, curve_points
         ),
@@ -140,7 +144,7 @@ def work(profile: Any, frames: float | None = None, costs: UnitCosts = MEASURED)
         cap = profile.interpret_max_steps * INTERPRET_METRES_PER_STEP
         km = sum(min(loaded.lengths[i], cap) for i in ids) / 1000.0
         out.append(
-            Work("interpret", len(profile.methods) * km, "student km", len(profile.methods) * len(ids), 1)
+            Work("interpret", len(profile.methods) * km, "student km", 1, 1)  # one process, in turn
         )
     return out
 
@@ -197,7 +201,7 @@ def estimate(
 
 def calibrate(study_dir: str | Path) -> UnitCosts:
     """Unit costs from a finished study: each step's wall time × its workers / the step's work count.
-    The evaluate step (students and experts in one wall time) is not used: its prediction is the check."""
+    The student rate pools selection, evaluation (less its expert rows) and the learning curve."""
     from dtcp_bench.study import StudyProfile
 
     path = Path(study_dir) / "study.json"
@@ -219,17 +223,22 @@ def calibrate(study_dir: str | Path) -> UnitCosts:
     counted = {w.step: w for w in work(profile, frames=frames)}
     cores = profile.workers
 
-    def core_seconds(step: str) -> float:
-        """Measured wall × the cores it kept busy (the inverse of ``_wall`` over its local jobs)."""
+    def core_seconds(step: str, wall: float | None = None) -> float:
+        """A wall time × the cores it kept busy (the inverse of ``_wall`` over the step's local jobs)."""
         w = counted[step]
-        return float(steps[step]["wall_s"]) * w.local_jobs / math.ceil(w.local_jobs / max(1, cores))
+        measured = float(steps[step]["wall_s"]) if wall is None else wall
+        return measured * w.local_jobs / math.ceil(w.local_jobs / max(1, cores))
 
     # a student's cost per km depends on how it drives (a weak one times out, a blocked one stands): pool
-    # every student step of the study; the expert rows of `evaluate` are priced at the qualify rate
+    # every student step of the study. `evaluate`'s wall time holds its expert rows too: their wall time,
+    # priced at the qualify rate as estimate() prices them, comes off first
     student_steps = [s for s in ("select", "evaluate", "curve") if steps.get(s, {}).get("status") == "done"]
-    expert_eval = counted["evaluate experts"].units * per_unit(counted["qualify"], core_seconds("qualify"))
-    student_core_s = sum(core_seconds(s) for s in student_steps) - (
-        expert_eval if "evaluate" in student_steps else 0.0
+    expert_rate = per_unit(counted["qualify"], core_seconds("qualify"))
+    experts = counted["evaluate experts"]
+    expert_wall = _wall(experts.units * expert_rate, experts.local_jobs, cores)
+    student_core_s = sum(
+        core_seconds(s, float(steps[s]["wall_s"]) - expert_wall) if s == "evaluate" else core_seconds(s)
+        for s in student_steps
     )
     student_km = sum(counted[s].units for s in student_steps)
     collect_km = counted["collect"].units

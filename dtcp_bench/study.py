@@ -519,11 +519,12 @@ def write_student_spec(
     path.parent.mkdir(parents=True, exist_ok=True)
     rel = os.path.relpath(checkpoint, path.parent)
     kwargs = [f"blind = {'true' if blind else 'false'}", f"batch_width = {int(batch_width)}"]
+    # JSON strings are TOML basic strings: quotes and backslashes in names and paths come out escaped
     text = (
-        f'name = "{name}"\n'
-        f'entry_point = "{STUDENT_ENTRY_POINT}"\n'
-        f'checkpoint = "{rel}"\n'
-        f'description = "{description}"\n'
+        f"name = {json.dumps(name)}\n"
+        f"entry_point = {json.dumps(STUDENT_ENTRY_POINT)}\n"
+        f"checkpoint = {json.dumps(rel)}\n"
+        f"description = {json.dumps(description)}\n"
         "\n[kwargs]\n" + "".join(f"{line}\n" for line in kwargs)
     )
     if controller:
@@ -561,10 +562,10 @@ def evaluate_many(
     jobs: dict[str, dict[str, Any]], workers: int, progress: bool, desc: str, backend: str = "local"
 ) -> dict[str, dict[str, Any]]:
     """Run several evaluations (name → ``evaluate`` keyword arguments); returns name → {"results",
-    "global_ds"}. ``backend="local"``: ``workers`` evaluations at a time, each on one core. ``"ray"``: all at
-    once from driver threads, every route run a Ray task (``workers`` Ray workers per evaluation at most;
-    the cluster schedules them). Each evaluation resumes by itself, so an interrupted batch loses only the
-    route runs in flight."""
+    "global_ds"}. ``backend="local"``: ``workers`` evaluations at a time, each on one core. ``"ray"``:
+    ``workers`` at a time from driver threads, every route run a Ray task (up to ``workers`` Ray workers
+    per evaluation; the cluster schedules them). Each evaluation resumes by itself, so an interrupted batch
+    loses only the route runs in flight."""
     from tqdm import tqdm
 
     results: dict[str, dict[str, Any]] = {}
@@ -576,7 +577,8 @@ def evaluate_many(
             from dtcp_bench.evaluate.ray_backend import ensure_ray
 
             ensure_ray(workers)  # once, before the threads
-            with ThreadPoolExecutor(max_workers=len(jobs)) as threads:
+            # at most `workers` evaluations at once, each on up to `workers` Ray workers
+            with ThreadPoolExecutor(max_workers=max(1, min(len(jobs), workers))) as threads:
                 futures = {n: threads.submit(_evaluate_one, jobs[n], workers, "ray") for n in jobs}
                 for name, future in futures.items():
                     results[name] = future.result()
@@ -666,9 +668,9 @@ def candidate_jobs(
         stem = Path(entry["file"]).stem + ("_every" if entry["file"].startswith("every/") else "")
         spec = write_student_spec(
             drive_dir / f"{stem}.toml",
-            f"{run}_{stem}",
+            f"{Path(run).name}_{stem}",
             ckpt,
-            f"{run} candidate {stem}",
+            f"{Path(run).name} candidate {stem}",
             batch_width=setup.batch_width,
             controller=setup.controller,
         )

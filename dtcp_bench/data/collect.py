@@ -361,7 +361,8 @@ def collect(
             rows[row["episode_id"]] = row
             bar.update(1)
             ds = row["driving_score"]
-            bar.set_postfix_str(f"{row['route_id']}: DS {ds:.1f} {row['outcome']}", refresh=False)
+            shown = "–" if ds is None else f"{ds:.1f}"
+            bar.set_postfix_str(f"{row['route_id']}: DS {shown} {row['outcome']}", refresh=False)
     finally:
         bar.close()
         manifest = dataset.update_manifest()
@@ -402,9 +403,7 @@ def _run(
     if backend == "ray":
         from dtcp_bench.evaluate.ray_backend import collect_on_ray
 
-        rows: list[dict[str, Any]] = []
-        collect_on_ray(todo, str(spec_path), str(root), seed, semantic, perturb, workers, rows.append)
-        yield from rows
+        yield from collect_on_ray(todo, str(spec_path), str(root), seed, semantic, perturb, workers)
         return
     if workers == 1 or len(todo) == 1:
         collector = Collector(spec_path, root, seed, semantic, perturb)

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import logging
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 from dtcp_bench.errors import DtcpBenchError
@@ -91,30 +91,34 @@ class _RouteWorker:
         return [self.runner.run(task) for task in tasks]
 
 
-def run_on_actors(
+def iter_on_actors(
     worker_class: type,
     init_args: tuple[Any, ...],
     items: Sequence[Any],
     workers: int,
-    on_result: Callable[[Any], None],
     lost: Callable[[Any, BaseException], Any],
-) -> None:
-    """Run ``worker.run(item)`` for every item on at most ``workers`` Ray actors of ``worker_class`` (built
-    once each from ``init_args``); ``on_result`` gets each result as it comes. An item whose actor died gets
-    ``lost(item, error)`` instead, and a fresh actor takes the next item."""
+) -> Iterator[Any]:
+    """``worker.run(item)`` for every item on at most ``workers`` Ray actors of ``worker_class`` (built from
+    ``init_args``), yielding each result as it comes. An item whose actor died yields ``lost(item, error)``
+    and a fresh actor takes the next item; an actor that cannot start (its ``__init__`` raised) or a task
+    that raised stops the run with that error. An actor is let go as soon as no item is left for it, so
+    evaluations running side by side never hold idle CPUs while another waits for one."""
     ray = ensure_ray(workers)
     actor_class = ray.remote(num_cpus=1)(worker_class)
     queue = list(items)
     pending: dict[Any, tuple[Any, Any]] = {}
+    actors: list[Any] = []
 
     def submit(actor: Any) -> None:
         if queue:
             item = queue.pop(0)
             pending[actor.run.remote(item)] = (actor, item)
+        else:
+            ray.kill(actor, no_restart=True)
 
-    actors = [actor_class.remote(*init_args) for _ in range(min(max(1, workers), len(queue)))]
-    for actor in actors:
-        submit(actor)
+    for _ in range(min(max(1, workers), len(queue))):
+        actors.append(actor_class.remote(*init_args))
+        submit(actors[-1])
     try:
         while pending:
             (ref,), _ = ray.wait(list(pending), num_returns=1)
@@ -122,6 +126,8 @@ def run_on_actors(
             try:
                 result = ray.get(ref)
             except (ray.exceptions.RayActorError, ray.exceptions.WorkerCrashedError) as exc:
+                if getattr(exc, "actor_init_failed", False):  # it never ran anything: a setup error
+                    raise DtcpBenchError(f"a Ray worker could not start: {exc}") from None
                 log.warning("a Ray worker died: %s", exc)
                 result = lost(item, exc)
                 ray.kill(actor, no_restart=True)
@@ -129,12 +135,10 @@ def run_on_actors(
                 actors.append(actor)
             except ray.exceptions.RayTaskError as exc:  # a bug, not a lost worker: raise it here
                 raise exc.as_instanceof_cause() from None
-            on_result(result)
+            yield result
             submit(actor)
     finally:
-        for ref in pending:
-            ray.cancel(ref, force=True)
-        for actor in actors:
+        for actor in actors:  # killing an actor also ends the task it runs
             ray.kill(actor, no_restart=True)
 
 
@@ -152,18 +156,15 @@ def run_chunks(
     """Every chunk of route runs on Ray workers; ``on_record`` gets each record as its chunk finishes; a
     chunk whose worker died gets ``lost(task, error)`` records instead."""
 
-    def each(records: list[dict[str, Any]]) -> None:
-        for record in records:
-            on_record(record)
-
-    run_on_actors(
+    for records in iter_on_actors(
         _RouteWorker,
         (spec_path, env_config, header, criteria, agent_period),
         chunks,
         workers,
-        each,
         lambda chunk, exc: [lost(task, exc) for task in chunk],
-    )
+    ):
+        for record in records:
+            on_record(record)
 
 
 class _CollectWorker:
@@ -192,10 +193,9 @@ def collect_on_ray(
     semantic: Any,
     perturb: Any,
     workers: int,
-    on_row: Callable[[dict[str, Any]], None],
-) -> None:
-    """Every collection episode a Ray task; an episode whose worker died is left unwritten (its row says
-    so) and ``--resume`` collects it again."""
+) -> Iterator[dict[str, Any]]:
+    """Every collection episode a Ray task, each row yielded as it finishes; an episode whose worker died
+    is left unwritten (its row says so) and ``--resume`` collects it again."""
 
     def lost(task: Any, exc: BaseException) -> dict[str, Any]:
         return {
@@ -208,4 +208,4 @@ def collect_on_ray(
             "written": False,
         }
 
-    run_on_actors(_CollectWorker, (spec_path, root, seed, semantic, perturb), todo, workers, on_row, lost)
+    yield from iter_on_actors(_CollectWorker, (spec_path, root, seed, semantic, perturb), todo, workers, lost)

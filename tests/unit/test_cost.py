@@ -37,15 +37,16 @@ def test_work_counts_follow_the_profile_and_the_suites() -> None:
     assert got["train"].units == pytest.approx(4 * 2 * 1000.0 * 0.9) and got["train"].jobs == 4
     assert got["select"].units == pytest.approx(4 * 2 * first) and got["select"].local_jobs == 8
     # 4 students + 2 blind (seed 0 of each method), both routes, one seed
-    assert got["evaluate"].units == pytest.approx(6 * both) and got["evaluate"].jobs == 12
+    assert got["evaluate"].units == pytest.approx(6 * both) and got["evaluate"].jobs == 6  # 1 chunk each
     assert got["evaluate"].local_jobs == 6 and got["evaluate experts"].units == pytest.approx(both)
     assert got["curve"].units == pytest.approx(2 * both)  # a point every epoch of 2
     periodic = replace(smoke, epochs=20, select_every_epochs=10)
     assert {w.step: w for w in cost.work(periodic, frames=1000.0)}["select"].local_jobs == 4 * (2 + 2)
 
 
-def test_calibration_inverts_the_estimate(tmp_path: Path) -> None:
-    profile = replace(get_profile("quick"), workers=2)
+@pytest.mark.parametrize("workers", [2, 4])
+def test_calibration_inverts_the_estimate(tmp_path: Path, workers: int) -> None:
+    profile = replace(get_profile("quick"), workers=workers)
     truth = cost.UnitCosts(9.0, 11.0, 40.0, 0.005, 1500.0, "made up")
     rows = {r.step: r for r in cost.estimate(profile, truth)}
     collect_km = {w.step: w for w in cost.work(profile, costs=truth)}["collect"].units
@@ -69,9 +70,8 @@ def test_calibration_inverts_the_estimate(tmp_path: Path) -> None:
     assert got.collect_s_per_km == pytest.approx(11.0)
     assert got.train_s_per_sample == pytest.approx(0.005)
     assert got.frames_per_km == pytest.approx(1500.0)
-    # pooled over select, evaluate and curve; evaluate's expert rows priced at the expert rate. Exact
-    # because each step's local jobs fill whole rounds of the 2 cores (20, 12 + 1 and 2 evaluations)
-    assert got.student_s_per_km == pytest.approx(40.0, rel=0.02)
+    # pooled over select, evaluate (less its expert row, priced at the expert rate) and the curve
+    assert got.student_s_per_km == pytest.approx(40.0)
 
 
 def test_calibration_refuses_an_unfinished_or_reused_study(tmp_path: Path) -> None:

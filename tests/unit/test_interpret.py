@@ -406,7 +406,11 @@ def test_driver_smoke_writes_every_output_for_both_agents(tmp_path: Path, driver
         assert [f["step"] for f in by_agent["tcp"]] == [0, 10, 20] == [f["step"] for f in by_agent["dtcp"]]
     else:  # a shared driver: both agents scored on the same frames, so the ground truth agrees
         for a, b in zip(saved["frames"][::2], saved["frames"][1::2], strict=True):
-            assert a["step"] == b["step"] and a["overall_iou"] == a["overall_iou"]
+            assert a["step"] == b["step"] and a["agent"] != b["agent"]
+            # which categories are in view is the ground truth's alone: the same for both agents (a
+            # category not in view has no IoU, written as null)
+            for name in m.CATEGORIES:
+                assert (a[f"{name}_iou"] is None) == (b[f"{name}_iou"] is None), name
     assert result["comparisons"][0]["baseline"] == "tcp" and result["comparisons"][0]["agent"] == "dtcp"
     assert all(0.0 <= f["salient_fraction"] <= 1.0 for f in saved["frames"])
     tables_md = (out / TABLES_MD).read_text()
