@@ -45,7 +45,7 @@ class UnitCosts:
 MEASURED = UnitCosts(
     expert_s_per_km=7.96,
     collect_s_per_km=9.03,
-    student_s_per_km=35.23,
+    student_s_per_km=34.94,
     train_s_per_sample=0.00631,
     frames_per_km=1644.0,
     source="quick study, commit e69ef9c, idle 2-core machine (README)",
