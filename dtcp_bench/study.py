@@ -30,7 +30,6 @@ import json
 import logging
 import math
 import os
-import shutil
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -39,6 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from dtcp_bench.errors import ConfigError, DtcpBenchError, UnknownNameError, build_checked
+from dtcp_bench.fileio import atomic_write_bytes, atomic_write_text, sha256_file
 
 log = logging.getLogger(__name__)
 
@@ -281,11 +281,7 @@ def _hash(obj: Any) -> str:
 
 
 def _file_hash(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for chunk in iter(lambda: handle.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+    return sha256_file(path)
 
 
 # profile fields that do not change a study's results: a study folder resumes across a change of them
@@ -361,9 +357,7 @@ class Ledger:
 
     def save(self) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.path.with_name(f".{self.path.name}.tmp")
-        tmp.write_text(json.dumps(self.data, indent=2, default=str) + "\n")
-        os.replace(tmp, self.path)
+        atomic_write_text(self.path, json.dumps(self.data, indent=2, default=str) + "\n")
 
 
 def _step(
@@ -694,9 +688,7 @@ def choose_checkpoint(
     if not candidates:
         raise ConfigError(run_dir / "checkpoints" / "index.json", "top", "at least one checkpoint", "none")
     best = sorted(candidates, key=lambda c: (-c["global_ds"], c["val_loss"], c["epoch"]))[0]
-    tmp = run_dir / "selected.pt.tmp"
-    shutil.copyfile(run_dir / "checkpoints" / best["file"], tmp)
-    os.replace(tmp, run_dir / "selected.pt")
+    atomic_write_bytes(run_dir / "selected.pt", (run_dir / "checkpoints" / best["file"]).read_bytes())
     selection = {
         "selected": best["file"],
         "epoch": best["epoch"],

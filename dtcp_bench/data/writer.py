@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
-import hashlib
 import json
 import logging
 import os
@@ -38,22 +37,13 @@ from dtcp_bench.data.schema import (
     derive_future,
 )
 from dtcp_bench.errors import UnknownNameError
+from dtcp_bench.fileio import atomic_write_text, sha256_file
 from dtcp_bench.types import RoadOption
 
 logger = logging.getLogger(__name__)
 # provenance keys that may change when a collection is resumed (recorded in the manifest's "resumed_with"):
 # a new commit of the code; everything that decides what an episode contains must match
 RESUMABLE_PROVENANCE = frozenset({"git_sha"})
-
-_HASH_CHUNK = 1 << 20  # [bytes] read size when hashing a file
-
-
-def sha256_file(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(_HASH_CHUNK):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 def dataset_error(file: str | Path, key: str, expected: str, got: object) -> DatasetError:
@@ -109,12 +99,8 @@ def check_episode_record(record: dict[str, Any], path: Path) -> dict[str, Any]:
 
 
 def _write_json_atomic(path: Path, data: Any) -> None:
-    tmp = path.with_name(f"{TEMP_PREFIX}{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}")
-    with open(tmp, "w") as f:
-        json.dump(data, f, indent=2, sort_keys=True)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    text = json.dumps(data, indent=2, sort_keys=True)
+    atomic_write_text(path, text, fsync=True, prefix=TEMP_PREFIX, suffix="")
 
 
 class EpisodeWriter:

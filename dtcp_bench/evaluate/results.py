@@ -22,6 +22,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
+from dtcp_bench.fileio import atomic_write_text
 from dtcp_bench.scoring import (
     GLOBAL_LABELS,
     INFRACTION_KEYS,
@@ -149,9 +150,7 @@ def strip_nondeterministic(record: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def write_json(path: Path, obj: Any) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(dumps(obj, indent=2) + "\n")
-    tmp.replace(path)
+    atomic_write_text(path, dumps(obj, indent=2) + "\n")
 
 
 # ------------------------------------------------------------------------------------------------------------

@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
 import random
 import time
 from collections.abc import Iterator, Sequence
@@ -28,6 +27,7 @@ from tqdm import tqdm
 from dtcp_bench.data.dataset import EXPERT_TARGETS, FrameDataset, FrameItem, Normalisation, collate_frames
 from dtcp_bench.data.writer import Episode, finished_episodes
 from dtcp_bench.errors import ConfigError, DtcpBenchError, UnknownNameError
+from dtcp_bench.fileio import atomic_write_text
 from dtcp_bench.models import MODEL_KINDS, TCP, LossWeights, ModelKind, TCPConfig, TCPOutputs, compute_losses
 from dtcp_bench.models.checkpoint import (
     CheckpointError,
@@ -505,9 +505,7 @@ class _Run:
             "samples_seen": self.step * self.config.batch_size,
             "metric": VAL_METRICS[self.config.val_metric],
         }
-        tmp = self.ckpt_dir / f".{INDEX_FILE}.tmp"
-        tmp.write_text(json.dumps(index, indent=2) + "\n")
-        os.replace(tmp, self.ckpt_dir / INDEX_FILE)
+        atomic_write_text(self.ckpt_dir / INDEX_FILE, json.dumps(index, indent=2) + "\n")
 
     # -- epochs -------------------------------------------------------------------------------------
     def _loader(self, subset: Subset[FrameItem], shuffle: bool, seed: int) -> DataLoader[FrameItem]:
@@ -691,9 +689,7 @@ def _append_metrics(out: Path, row: dict[str, Any]) -> None:
     epochs after its checkpoint first, so the file always matches the weights."""
     path = out / METRICS_FILE
     rows = [r for r in read_metrics(out) if int(r.get("epoch", 0)) < int(row["epoch"])] + [row]
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in rows))
-    os.replace(tmp, path)
+    atomic_write_text(path, "".join(json.dumps(r, sort_keys=True) + "\n" for r in rows))
 
 
 def read_metrics(run_dir: str | Path) -> list[dict[str, Any]]:

@@ -6,11 +6,12 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 from collections.abc import Sequence
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
+
+from dtcp_bench.fileio import atomic_write_text
 
 log = logging.getLogger(__name__)
 
@@ -85,7 +86,5 @@ def qualify(
         "summary_values": summary.get("values"),
     }
     path = verdict_path(spec, out)
-    tmp = path.with_name("." + path.name + ".tmp")
-    tmp.write_text(json.dumps(verdict, indent=2) + "\n")
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(verdict, indent=2) + "\n")
     return ready, verdict

@@ -36,6 +36,7 @@ import numpy as np
 from dtcp_bench.errors import ConfigError, DtcpBenchError, did_you_mean
 from dtcp_bench.experts.roach.control import MEASUREMENT_SPEED_SCALE
 from dtcp_bench.experts.roach.env_wrapper import RoachEnv, RoachEnvConfig
+from dtcp_bench.fileio import atomic_write_text, sha256_file
 
 log = logging.getLogger(__name__)
 
@@ -406,8 +407,7 @@ def warm_start(
         th.save(policy.state_dict(), weights.with_suffix(".tmp"))
         os.replace(weights.with_suffix(".tmp"), weights)
         state = {"fits": fit + 1, "rows": n, "env_rng": env.rng_state, "stats": stats, "settings": settings}
-        state_file.with_suffix(".tmp").write_text(json.dumps(state, indent=2) + "\n")
-        os.replace(state_file.with_suffix(".tmp"), state_file)
+        atomic_write_text(state_file, json.dumps(state, indent=2) + "\n")
         (folder / f"policy_{fit}.pt").unlink(missing_ok=True)
     return {**stats, "bc_dagger_rounds": float(bc.dagger_rounds)}
 
@@ -558,7 +558,6 @@ def _callbacks(config: TrainConfig, envs: list[RoachEnv], extra: dict[str, Any])
 
 def _load_parent(policy: Any, path: Path) -> dict[str, Any]:
     """Copy a trained checkpoint's policy weights into ``policy`` (strict); the parent's record."""
-    import hashlib
 
     from dtcp_bench.experts.roach.agent import load_policy
 
@@ -569,7 +568,7 @@ def _load_parent(policy: Any, path: Path) -> dict[str, Any]:
         raise TrainingError(f"init_policy {path}: its network does not match this run's: {exc}") from None
     return {
         "checkpoint": str(path),
-        "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+        "sha256": sha256_file(path),
         **{k: meta[k] for k in ("config", "num_timesteps", "bc", "parent") if k in meta},
     }
 
