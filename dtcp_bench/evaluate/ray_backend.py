@@ -24,7 +24,6 @@ from dtcp_bench.errors import DtcpBenchError
 
 log = logging.getLogger(__name__)
 
-THREAD_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
 BACKENDS = ("local", "ray")
 
 
@@ -45,23 +44,19 @@ def import_ray() -> Any:
 def ensure_ray(workers: int) -> Any:
     """Ray, initialised: the cluster at ``RAY_ADDRESS`` when set, else a local instance of ``workers`` CPUs
     (kept for the rest of this process, so a study's many evaluations start it once)."""
+    from dtcp_bench.evaluate.runner import THREAD_VARS, environ_set
+
     ray = import_ray()
     if not ray.is_initialized():
+        one_thread = dict.fromkeys(THREAD_VARS, "1")
         address = os.environ.get("RAY_ADDRESS")
         if address:  # a cluster's workers get the thread limits through the job's runtime environment
-            env = {"env_vars": {**THREAD_ENV, "SDL_VIDEODRIVER": "dummy"}}
+            env = {"env_vars": {**one_thread, "SDL_VIDEODRIVER": "dummy"}}
             ray.init(address=address, runtime_env=env, log_to_driver=False)
         else:  # a local Ray's workers inherit this environment (a runtime_env would forgo its warm workers)
-            saved = {k: os.environ.get(k) for k in (*THREAD_ENV, "SDL_VIDEODRIVER")}
-            os.environ.update({**THREAD_ENV, "SDL_VIDEODRIVER": os.environ.get("SDL_VIDEODRIVER", "dummy")})
-            try:
+            display = os.environ.get("SDL_VIDEODRIVER", "dummy")
+            with environ_set({**one_thread, "SDL_VIDEODRIVER": display}):
                 ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
-            finally:
-                for key, value in saved.items():
-                    if value is None:
-                        os.environ.pop(key, None)
-                    else:
-                        os.environ[key] = value
     return ray
 
 

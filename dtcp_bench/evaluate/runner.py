@@ -24,6 +24,7 @@ import sys
 import time
 import traceback
 from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -117,6 +118,47 @@ def _now() -> str:
     return datetime.now(UTC).isoformat(timespec="milliseconds")
 
 
+def _record_base(task: RouteTask, header: dict[str, Any]) -> dict[str, Any]:
+    """The identity fields every record of a route run starts with."""
+    return {
+        "route_id": task.route_id,
+        "index": task.route_index,
+        "seed": task.seed,
+        "episode_seed": task.episode_seed,
+        **header,
+    }
+
+
+def _crashed_score(task: RouteTask, criteria: Criteria) -> RouteScore:
+    """The score of a run the simulator lost before driving anything: "Failed - Simulation crashed"."""
+    return score_route(
+        route_id=task.route_id,
+        index=task.route_index,
+        rc=0.0,
+        completed=False,
+        infractions=[],
+        route_length=0.0,
+        failure=FAILURE_SIMULATION_CRASHED,
+        criteria=criteria,
+    )
+
+
+@contextmanager
+def environ_set(values: dict[str, str]) -> Iterator[None]:
+    """``os.environ`` with ``values`` set for the block (child processes started in it inherit them),
+    restored afterwards."""
+    saved = {key: os.environ.get(key) for key in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+
+
 StepHook = Callable[[Any], None]
 
 
@@ -147,16 +189,7 @@ class _RouteDrive:
         except Exception as exc:  # the world could not build this route: nothing was driven
             detail = {"reason": FAILURE_SIMULATION_CRASHED, "where": "reset", **_exception_detail(exc)}
             log.warning("route %s seed %d: simulation crashed at reset: %s", task.route_id, task.seed, exc)
-            score = score_route(
-                route_id=task.route_id,
-                index=task.route_index,
-                rc=0.0,
-                completed=False,
-                infractions=[],
-                route_length=0.0,
-                failure=FAILURE_SIMULATION_CRASHED,
-                criteria=self.runner.criteria,
-            )
+            score = _crashed_score(task, self.runner.criteria)
             self.crashed_at_reset = (
                 score,
                 {"failure": detail, "infraction_events": [], "_meta": {"duration_game": 0.0}},
@@ -310,13 +343,7 @@ class RouteRunner:
             self._close_lane(lane)
 
     def _base(self, task: RouteTask) -> dict[str, Any]:
-        return {
-            "route_id": task.route_id,
-            "index": task.route_index,
-            "seed": task.seed,
-            "episode_seed": task.episode_seed,
-            **self.header,
-        }
+        return _record_base(task, self.header)
 
     def _started(self, task: RouteTask) -> tuple[str, float]:
         """Write the "Started" line of a cell (when writing); (its start time, its clock)."""
@@ -776,25 +803,9 @@ def _lost_record(
 ) -> dict[str, Any]:
     """The record of a route run whose worker died under it: "Failed - Simulation crashed", so the entry
     is "Crashed" and ``--resume`` runs it again, as LB 1.0 does with a run its simulator lost."""
-    score = score_route(
-        route_id=task.route_id,
-        index=task.route_index,
-        rc=0.0,
-        completed=False,
-        infractions=[],
-        route_length=0.0,
-        failure=FAILURE_SIMULATION_CRASHED,
-        criteria=criteria,
-    )
-    base = {
-        "route_id": task.route_id,
-        "index": task.route_index,
-        "seed": task.seed,
-        "episode_seed": task.episode_seed,
-        **header,
-    }
     detail = {"reason": FAILURE_SIMULATION_CRASHED, "where": "worker", **_exception_detail(exc)}
-    record = {**base, **score.to_dict(), "failure": detail, "infraction_events": []}
+    score = _crashed_score(task, criteria).to_dict()
+    record = {**_record_base(task, header), **score, "failure": detail, "infraction_events": []}
     record["meta"] = {**record.get("meta", {}), "duration_game": 0.0}
     record["wallclock"] = {"duration_system": 0.0, "started_at": _now(), "finished_at": _now()}
     return record
@@ -806,16 +817,8 @@ def single_threaded_pool(processes: int, initializer: Any, initargs: tuple[Any, 
     Spawned children import numpy (and maybe torch) before the initializer runs, so the limit goes through
     the environment they inherit (``THREAD_VARS``), which is restored in this process afterwards.
     """
-    saved = {var: os.environ.get(var) for var in THREAD_VARS}
-    os.environ.update(dict.fromkeys(THREAD_VARS, "1"))
-    try:
+    with environ_set(dict.fromkeys(THREAD_VARS, "1")):
         return mp.get_context("spawn").Pool(processes, initializer=initializer, initargs=initargs)
-    finally:
-        for var, value in saved.items():
-            if value is None:
-                os.environ.pop(var, None)
-            else:
-                os.environ[var] = value
 
 
 def _report(record: dict[str, Any], bar: Any) -> None:
