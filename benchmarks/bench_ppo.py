@@ -22,8 +22,9 @@ import time
 from typing import Any
 
 
-def _train_fps(args: tuple[bool, int, str, int]) -> float:
-    fast_paths, steps, suite, seed = args
+def make_ppo(suite: str, seed: int, fast_paths: bool = True) -> Any:
+    """The benchmarked setting: a fresh PPO (Beta policy, one env, one torch thread, rollout 512, 4 epochs),
+    warmed up by one rollout (town rasters, caches, first reset)."""
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import DummyVecEnv
@@ -34,10 +35,9 @@ def _train_fps(args: tuple[bool, int, str, int]) -> float:
 
     torch.set_num_threads(1)
     env = RoachEnv(RoachEnvConfig(suite=suite, env_config={"fast_paths": fast_paths}), seed=seed)
-    vec = DummyVecEnv([lambda: env])
     model = PPO(
         BetaActorCriticPolicy,
-        vec,
+        DummyVecEnv([lambda: env]),
         n_steps=512,
         batch_size=256,
         n_epochs=4,
@@ -45,7 +45,13 @@ def _train_fps(args: tuple[bool, int, str, int]) -> float:
         seed=seed,
         device="cpu",
     )
-    model.learn(512)  # warm-up: town rasters, caches, first reset
+    model.learn(512)
+    return model
+
+
+def _train_fps(args: tuple[bool, int, str, int]) -> float:
+    fast_paths, steps, suite, seed = args
+    model = make_ppo(suite, seed, fast_paths)
     t0 = time.perf_counter()
     model.learn(steps, reset_num_timesteps=False)
     return steps / (time.perf_counter() - t0)

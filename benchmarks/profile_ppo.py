@@ -24,6 +24,7 @@ import argparse
 import cProfile
 import json
 import pstats
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -56,27 +57,10 @@ def main() -> None:
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
 
-    import torch
-    from stable_baselines3 import PPO
-    from stable_baselines3.common.vec_env import DummyVecEnv
+    sys.path.insert(0, str(Path(__file__).resolve().parent))  # the benchmarks folder is not a package
+    from bench_ppo import make_ppo
 
-    from dtcp_bench.experts.roach.distributions import BetaActorCriticPolicy
-    from dtcp_bench.experts.roach.env_wrapper import RoachEnv, RoachEnvConfig
-    from dtcp_bench.experts.roach.train import policy_kwargs
-
-    torch.set_num_threads(1)
-    env = RoachEnv(RoachEnvConfig(suite=args.suite), seed=2021)
-    model = PPO(
-        BetaActorCriticPolicy,
-        DummyVecEnv([lambda: env]),
-        n_steps=512,
-        batch_size=256,
-        n_epochs=4,
-        policy_kwargs=policy_kwargs(),
-        seed=2021,
-        device="cpu",
-    )
-    model.learn(512)  # warm-up: town rasters, caches, first reset
+    model = make_ppo(args.suite, seed=2021)
     profiler = cProfile.Profile()
     t0 = time.perf_counter()
     profiler.enable()

@@ -17,6 +17,7 @@ here (no GPU); it is an input, and the table says so.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 from collections.abc import Sequence
@@ -63,20 +64,25 @@ class Work:
     local_jobs: int  # the pieces the local process pool spreads (whole evaluations, episodes, runs)
 
 
-def _km(suite: str, max_routes: int | None) -> tuple[float, int]:
-    """(km of the suite's first ``max_routes`` routes, their number)."""
+@functools.lru_cache(maxsize=16)
+def _suite(name: str) -> Any:
+    """A suite loaded once per process (the work count reads the eval suite twice, and a town build is
+    not free)."""
     from dtcp_bench.world.suite import load_suite
 
-    loaded = load_suite(suite)
+    return load_suite(name)
+
+
+def _km(suite: str, max_routes: int | None) -> tuple[float, int]:
+    """(km of the suite's first ``max_routes`` routes, their number)."""
+    loaded = _suite(suite)
     ids = loaded.ids[:max_routes] if max_routes is not None else loaded.ids
     return sum(loaded.lengths[i] for i in ids) / 1000.0, len(ids)
 
 
 def _collect_km(profile: Any) -> float:
     """km the collection drives: its episodes go round the suite's routes in order."""
-    from dtcp_bench.world.suite import load_suite
-
-    loaded = load_suite(profile.collect_suite)
+    loaded = _suite(profile.collect_suite)
     ids = loaded.ids
     return sum(loaded.lengths[ids[k % len(ids)]] for k in range(profile.collect_episodes)) / 1000.0
 
@@ -136,9 +142,7 @@ def work(profile: Any, frames: float | None = None, costs: UnitCosts = MEASURED)
         ),
     ]
     if profile.interpret:
-        from dtcp_bench.world.suite import load_suite
-
-        loaded = load_suite(profile.eval_suite)
+        loaded = _suite(profile.eval_suite)
         ids = loaded.ids
         ids = ids[: profile.interpret_max_routes] if profile.interpret_max_routes is not None else ids
         cap = profile.interpret_max_steps * INTERPRET_METRES_PER_STEP

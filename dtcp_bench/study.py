@@ -280,10 +280,6 @@ def _hash(obj: Any) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-def _file_hash(path: Path) -> str:
-    return sha256_file(path)
-
-
 # profile fields that do not change a study's results: a study folder resumes across a change of them
 NOT_IDENTITY = ("description", "workers")
 
@@ -700,7 +696,7 @@ def choose_checkpoint(
         "select_every_epochs": setup.every_epochs,
         "controller": setup.controller,
         "candidates": sorted(candidates, key=lambda c: c["epoch"]),
-        "sha256": _file_hash(run_dir / "selected.pt"),
+        "sha256": sha256_file(run_dir / "selected.pt"),
     }
     (run_dir / "selection.json").write_text(json.dumps(selection, indent=2) + "\n")
     return selection

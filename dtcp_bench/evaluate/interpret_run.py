@@ -323,25 +323,20 @@ def _pick(frames: list[_FigureFrame], k: int) -> list[_FigureFrame]:
 
 def render_tables(tables: dict[str, pd.DataFrame], config: InterpretConfig, driver: str = "own") -> str:
     """The markdown of Table 3, the concept table and Table 4, each with the definitions that produced it."""
-    cam = {"grad_cam": "EigenCAM as pytorch-grad-cam 1.5.7 computes it", "uncentred": "uncentred EigenCam"}
-    if config.binarise == "mean_std":
-        mask = f"salient pixels >= mean + {config.num_std:g} std of the min-max map (Shared Interest)"
-    else:
-        mask = f"salient pixels >= {config.threshold:g} x the map's maximum"
-    lights = "signal heads" if config.light_truth == "signal" else "signal heads with their stop lines"
+    words = config.phrases()
     frames = (
         "each agent on the frames of its own runs"
         if driver == "own"
         else f"every agent on the same frames ({driver} drives)"
     )
-    saliency = f"Saliency: {cam[config.eigencam]}; {mask}; frames: {frames}."
+    saliency = f"Saliency: {words['cam']}; {words['mask']}; frames: {frames}."
     parts = [
         f"Definitions: {config.describe()}.",
         "",
         "## Table 3: Shared Interest (mean over frames)",
         "",
         f"{saliency} Ground truth: {config.gt_mask} masks of the renderer's instances; traffic lights = "
-        f"{lights}.",
+        f"{words['lights']}.",
         "",
         metrics.to_markdown(tables["shared_interest"]),
         "",

@@ -101,16 +101,24 @@ class InterpretConfig:
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
+    def phrases(self) -> dict[str, str]:
+        """The saliency map, the mask and the traffic-light truth in words (tables and reports print them)."""
+        cam = {
+            "grad_cam": "EigenCAM as pytorch-grad-cam 1.5.7 computes it",
+            "uncentred": "uncentred EigenCam",
+        }
+        if self.binarise == "mean_std":
+            mask = f"salient pixels >= mean + {self.num_std:g} std of the min-max map (Shared Interest)"
+        else:
+            mask = f"salient pixels >= {self.threshold:g} x the map's maximum"
+        lights = "signal heads" if self.light_truth == "signal" else "signal heads with their stop lines"
+        return {"cam": cam[self.eigencam], "mask": mask, "lights": lights}
+
     def describe(self) -> str:
         """One line naming the definitions behind the tables (the report prints it beside them)."""
-        cam = {"grad_cam": "EigenCAM as pytorch-grad-cam 1.5.7", "uncentred": "uncentred EigenCam"}
-        if self.binarise == "mean_std":
-            mask = f"salient >= mean + {self.num_std:g} std of the min-max map (Shared Interest)"
-        else:
-            mask = f"salient >= {self.threshold:g} x max"
-        lights = "signal heads" if self.light_truth == "signal" else "signal heads and their stop lines"
+        p = self.phrases()
         return (
-            f"{cam[self.eigencam]}; {mask}; ground truth: {self.gt_mask}, traffic lights = {lights}; "
+            f"{p['cam']}; {p['mask']}; ground truth: {self.gt_mask}, traffic lights = {p['lights']}; "
             f"Table 4 statistic first: {self.statistic}"
         )
 
