@@ -14,7 +14,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from dtcp_bench.sensors import kernels
+from dtcp_bench.sensors.kernels import gather_static
 from dtcp_bench.sensors.raster import (
     STATIC_PIXELS_PER_METRE,
     EgoGrid,
@@ -197,7 +197,7 @@ class Camera:
         start = self._row_start
         np.add(along, cell0, out=start, casting="unsafe")  # (row0 + fwd sin, col0 + fwd cos) as float32
         out = np.empty(self._pixels, dtype=np.uint32)
-        kernels.gather_static(self._packed, start, across, w, out)  # trunc(row) * w + trunc(col), gathered
+        gather_static(self._packed, start, across, w, out)  # trunc(row) * w + trunc(col), gathered
         return out
 
     def _rotate(self, heading: float) -> tuple[float, np.ndarray, np.ndarray]:

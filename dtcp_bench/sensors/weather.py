@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dtcp_bench.sensors import kernels
+from dtcp_bench.sensors.kernels import GAIN, KEEP, OFFSET, weather_pass
 from dtcp_bench.types import Weather
 
 
@@ -161,7 +161,7 @@ class WeatherEffects:
         Per colour value, in float32: ``(rgb * gain + offset) * keep + add``, clipped to [0, 255] and
         truncated to uint8, where ``add`` and ``keep`` are the seed's window of the noise tile and a pass
         that changes nothing (gain 1, offset 0, no rain) is skipped. One compiled loop
-        (:func:`kernels.weather_pass`).
+        (:func:`~dtcp_bench.sensors.kernels.weather_pass`).
         """
         weather = Weather(weather)
         h, w = self.shape
@@ -176,14 +176,14 @@ class WeatherEffects:
         add, keep = self.frame_banks(weather)
         dy, dx = window_offset(seed, h, w)
         passes = (
-            (kernels.GAIN if gain is not None else 0)
-            | (kernels.OFFSET if offset is not None else 0)
-            | (kernels.KEEP if keep is not None else 0)
+            (GAIN if gain is not None else 0)
+            | (OFFSET if offset is not None else 0)
+            | (KEEP if keep is not None else 0)
         )
         rgb = np.empty((h, w, 3), dtype=np.uint8)
         semantic = np.empty((h, w), dtype=np.uint8)
         unused = self._unused
-        kernels.weather_pass(
+        weather_pass(
             frame,
             unused if gain is None else gain.reshape(h, 3 * w),
             unused if offset is None else offset.reshape(h, 3 * w),

@@ -9,7 +9,6 @@ from that.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
 
 import numpy as np
 from highway_env.vehicle.behavior import IDMVehicle
@@ -17,9 +16,7 @@ from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import Obstacle
 
 from dtcp_bench.types import ActorKind, EdgeKey, JunctionKind, LightState, RoadOption
-
-if TYPE_CHECKING:
-    from dtcp_bench.world.road import TownRoad
+from dtcp_bench.world.road_view import ActorRoad
 
 LOOKAHEAD = 40.0  # [m] car following looks this far into the next lane of the route
 STOP_LINE_MARGIN = 0.8  # [m] a stopping vehicle's front bumper stays this far behind the stop line
@@ -50,7 +47,7 @@ class TownVehicle(IDMVehicle):
     NO_LANE_CHANGE_BEFORE_END = 30.0  # [m] no lane changes this close to the end of a road
     DEFAULT_TARGET_SPEED = 10.0  # [m/s], clipped by the lane's speed limit
 
-    road: TownRoad
+    road: ActorRoad
     speed: float
     heading: float
     position: np.ndarray
@@ -375,7 +372,7 @@ class Pedestrian(Vehicle):
     WIDTH = 0.7  # [m]
     WALK_SPEED = 1.3  # [m/s]
 
-    road: TownRoad
+    road: ActorRoad
     speed: float
     heading: float
     position: np.ndarray

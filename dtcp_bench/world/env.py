@@ -39,7 +39,7 @@ from dtcp_bench.world.route import (
     parse_route_request,
     plan_route,
 )
-from dtcp_bench.world.scenarios_runtime import ScenarioRunner
+from dtcp_bench.world.scenarios_runtime import ScenarioRunner, ScenarioWorld
 from dtcp_bench.world.scene import ActorSnapshot, SceneSnapshot
 from dtcp_bench.world.town import Town, approach_lines, list_towns, load_town
 from dtcp_bench.world.traffic import TrafficControl
@@ -302,7 +302,8 @@ class RouteDriveEnv(AbstractEnv):
         self.controlled_vehicles = [ego]
         self._next_actor_id = EGO_ID + 1
         self._progress_index = 0
-        self.scenarios = ScenarioRunner(self, request.scenarios, rng)
+        world = ScenarioWorld(self.road, self.town, self.route, self._new_id, self._progress_s)
+        self.scenarios = ScenarioRunner(world, request.scenarios, rng)
         counts = {
             "vehicles": request.vehicles if request.vehicles is not None else cfg["vehicles"],
             "cyclists": request.cyclists if request.cyclists is not None else cfg["cyclists"],
@@ -316,6 +317,11 @@ class RouteDriveEnv(AbstractEnv):
     def _new_id(self) -> int:
         self._next_actor_id += 1
         return self._next_actor_id - 1
+
+    def _progress_s(self) -> float:
+        """[m] the ego's progress along the route."""
+        assert self.route is not None
+        return float(self.route.cumulative[self._progress_index])
 
     def _spawn_background(
         self,
