@@ -38,10 +38,10 @@ class ConfigError(DtcpBenchError):
         self.expected = expected
         self.got = got
         self.hint = hint
-        msg = f"{self.file}: key '{key}': expected {expected}, got {got!r}."
+        self.detail = f"key '{key}': expected {expected}, got {got!r}."  # the message without its file
         if hint:
-            msg += f" {hint.strip()}"
-        super().__init__(msg)
+            self.detail += f" {hint.strip()}"
+        super().__init__(f"{self.file}: {self.detail}")
 
 
 class TownError(ConfigError):
@@ -94,17 +94,8 @@ def check_out_dir(out: str | Path, key: str = "--out") -> None:
 
 
 def build_checked(cls: Any, values: dict[str, Any], key: str) -> Any:
-    """``cls(**values)`` for a dataclass config, an unknown field or a wrong value reported under ``key``
-    (``key.field``, with the nearest field name suggested)."""
-    import dataclasses
+    """:func:`dtcp_bench.config.build` (``cls(**values)`` checked, mistakes named ``key.field``), under the
+    name the CLI imports; new code calls ``config.build`` (``config`` sits above ``errors``)."""
+    from dtcp_bench.config import build
 
-    names = [f.name for f in dataclasses.fields(cls)]
-    for name in values:
-        if name not in names:
-            raise ConfigError(
-                None, f"{key}.{name}", f"a {cls.__name__} field", name, did_you_mean(name, names)
-            )
-    try:
-        return cls(**values)
-    except TypeError as exc:
-        raise ConfigError(None, key, f"{cls.__name__} values", f"{values} ({exc})") from None
+    return build(cls, values, key)
