@@ -8,9 +8,9 @@ A checkpoint carries everything needed to rebuild the network from the file alon
 
 from __future__ import annotations
 
-import os
+import io
 import platform
-from dataclasses import asdict, fields
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +18,9 @@ import numpy as np
 import torch
 
 import dtcp_bench
-from dtcp_bench.errors import DtcpBenchError
+from dtcp_bench.config import build
+from dtcp_bench.errors import ConfigError, DtcpBenchError
+from dtcp_bench.fileio import atomic_write_bytes
 from dtcp_bench.models.config import TCPConfig
 from dtcp_bench.models.tcp import TCP
 
@@ -60,29 +62,24 @@ def model_config_to_dict(config: TCPConfig) -> dict[str, Any]:
 
 
 def model_config_from_dict(data: dict[str, Any], path: str | Path) -> TCPConfig:
-    known = {f.name for f in fields(TCPConfig)}
-    unknown = sorted(set(data) - known)
-    if unknown:
-        raise CheckpointError(path, f"model_config has unknown keys {unknown}")
+    """The checkpoint's ``model_config`` as a TCPConfig (its lists made tuples again); an unknown key or a
+    wrong value is a CheckpointError naming the file and the key."""
     values = dict(data)
     for key in ("image_size", "semantic_size"):
-        if key in values:
+        if isinstance(values.get(key), list):
             values[key] = tuple(values[key])
     try:
-        return TCPConfig(**values)
-    except DtcpBenchError as exc:
-        raise CheckpointError(path, f"model_config is invalid: {exc}") from None
+        return build(TCPConfig, values, "model_config")
+    except ConfigError as exc:
+        raise CheckpointError(path, f"model_config is invalid: {exc.detail}") from None
 
 
 def save_atomic(payload: dict[str, Any], path: Path) -> None:
-    """``torch.save`` to a temporary sibling, fsync, then ``os.replace``: a kill never leaves half a file."""
+    """``torch.save`` into memory, then one atomic, fsynced write: a kill never leaves half a file."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as handle:
-        torch.save(payload, handle)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
+    buffer = io.BytesIO()
+    torch.save(payload, buffer)
+    atomic_write_bytes(path, buffer.getvalue(), fsync=True)
 
 
 def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:

@@ -6,9 +6,10 @@ and keeps an 8×8 map at 128×128 so it trains on a CPU.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from typing import Literal, get_args
 
+from dtcp_bench.config import CONFIG, Real, pydantic_dataclass
 from dtcp_bench.errors import ConfigError, UnknownNameError
 
 ModelKind = Literal["tcp", "dtcp"]
@@ -18,7 +19,7 @@ SPEED_SCALE = 12.0  # [m/s] TCP feeds and regresses speed / 12
 DTCP_DIVERSITY_WEIGHT = 5e-5  # λ_div of DTCP (its config.py div_weight, paper supplementary sweep best)
 
 
-@dataclass(frozen=True)
+@pydantic_dataclass(frozen=True, config=CONFIG)
 class TCPConfig:
     """Sizes of the TCP network. The MLP sizes are TCP's; the image encoder defaults are CPU-sized."""
 
@@ -35,8 +36,8 @@ class TCPConfig:
     head_hidden_dim: int = 256  # hidden width of the policy, value and speed heads
     pred_len: int = 4  # future steps: waypoints at +0.5..+2.0 s, and future control steps
     action_dim: int = 2  # Beta-distributed actions (acc, steer), each on [0, 1] → 2a − 1
-    dropout: float = 0.5  # TCP's Dropout2d(0.5) on vectors, i.e. element-wise dropout
-    speed_scale: float = SPEED_SCALE  # [m/s] state speed = speed / speed_scale; speed head predicts it
+    dropout: Real = 0.5  # TCP's Dropout2d(0.5) on vectors, i.e. element-wise dropout
+    speed_scale: Real = SPEED_SCALE  # [m/s] state speed = speed / speed_scale; speed head predicts it
     # auxiliary semantic head (not in TCP): a small decoder from the layer-4 map to the camera's semantic
     # classes at semantic_size, trained with the camera's exact class map; 0 classes: no head
     semantic_classes: int = 0  # [-] e.g. 14 = len(SemanticClass)
@@ -67,19 +68,19 @@ class TCPConfig:
         return 1 + 2 + self.num_commands
 
 
-@dataclass(frozen=True)
+@pydantic_dataclass(frozen=True, config=CONFIG)
 class LossWeights:
     """Weights of the named loss terms (TCP's train.py/config.py); ``diversity`` > 0 makes it DTCP."""
 
-    waypoints: float = 1.0  # L1 of the 4 waypoints [m]
-    action: float = 1.0  # KL(expert Beta ‖ predicted Beta), current step
-    future_action: float = 1.0  # same, mean over the future steps
-    feature: float = 0.05  # MSE of j_traj and j_ctrl to the expert latent (TCP features_weight)
-    future_feature: float = 0.05  # MSE of the future control features to the future expert latents
-    value: float = 0.001  # MSE of both value heads to the expert value (TCP value_weight)
-    speed: float = 0.05  # L1 of the speed head to speed / 12 (TCP speed_weight)
-    semantic: float = 0.0  # cross-entropy of the auxiliary semantic head (not in TCP; needs semantic_classes)
-    diversity: float = 0.0  # λ_div on the attention-weighted maps: current + mean of future (DTCP 5e-5)
+    waypoints: Real = 1.0  # L1 of the 4 waypoints [m]
+    action: Real = 1.0  # KL(expert Beta ‖ predicted Beta), current step
+    future_action: Real = 1.0  # same, mean over the future steps
+    feature: Real = 0.05  # MSE of j_traj and j_ctrl to the expert latent (TCP features_weight)
+    future_feature: Real = 0.05  # MSE of the future control features to the future expert latents
+    value: Real = 0.001  # MSE of both value heads to the expert value (TCP value_weight)
+    speed: Real = 0.05  # L1 of the speed head to speed / 12 (TCP speed_weight)
+    semantic: Real = 0.0  # cross-entropy of the auxiliary semantic head (not in TCP; needs semantic_classes)
+    diversity: Real = 0.0  # λ_div on the attention-weighted maps: current + mean of future (DTCP 5e-5)
 
     @classmethod
     def for_model(cls, model: str) -> LossWeights:
