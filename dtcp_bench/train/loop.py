@@ -14,7 +14,7 @@ import random
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -24,11 +24,12 @@ from torch.utils.data import DataLoader, Subset, WeightedRandomSampler
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
+from dtcp_bench.config import CONFIG, FolderPath, Real, build, pydantic_dataclass
 from dtcp_bench.data.dataset import EXPERT_TARGETS, FrameDataset, FrameItem, Normalisation, collate_frames
 from dtcp_bench.data.writer import Episode, finished_episodes
 from dtcp_bench.errors import ConfigError, DtcpBenchError, UnknownNameError
 from dtcp_bench.fileio import atomic_write_text
-from dtcp_bench.models import MODEL_KINDS, TCP, LossWeights, ModelKind, TCPConfig, TCPOutputs, compute_losses
+from dtcp_bench.models import TCP, LossWeights, ModelKind, TCPConfig, TCPOutputs, compute_losses
 from dtcp_bench.models.checkpoint import (
     CheckpointError,
     load_state_strict,
@@ -64,23 +65,23 @@ class NonFiniteLossError(TrainingError):
     """A loss became NaN or infinite; training stopped and the last good checkpoint was kept."""
 
 
-@dataclass(frozen=True)
+@pydantic_dataclass(frozen=True, config=CONFIG)
 class TrainConfig:
     """One training run. Defaults are TCP's (spec §2) except the epoch count, which is CPU-sized."""
 
-    data: Path = Path("data/rule_based_train")  # dataset root (data/NAME)
+    data: FolderPath = Path("data/rule_based_train")  # dataset root (data/NAME)
     model: ModelKind = "dtcp"  # "tcp" or "dtcp" (= TCP + the feature diversity loss)
     seed: int = 0  # model init, episode split, shuffling, dropout
     epochs: int = 60  # TCP trains 60 epochs
     batch_size: int = 32  # frames per step (TCP: 32 per GPU)
-    lr: float = 1e-4  # Adam learning rate
-    weight_decay: float = 1e-7  # Adam weight decay
+    lr: Real = 1e-4  # Adam learning rate
+    weight_decay: Real = 1e-7  # Adam weight decay
     schedule: Literal["step", "none", "cosine"] = "step"  # StepLR (TCP), constant, or per-step cosine decay
     lr_step_epochs: int = 30  # [epochs] StepLR step size
-    lr_gamma: float = 0.5  # StepLR factor per step
+    lr_gamma: Real = 0.5  # StepLR factor per step
     warmup_steps: int = 0  # [optimiser steps] linear warm-up from 0 to lr before the schedule (not in TCP)
-    min_lr_factor: float = 0.0  # [-] the cosine schedule ends at lr × this
-    val_fraction: float = 0.1  # share of episodes held out for validation (whole episodes, at least 1)
+    min_lr_factor: Real = 0.0  # [-] the cosine schedule ends at lr × this
+    val_fraction: Real = 0.1  # share of episodes held out for validation (whole episodes, at least 1)
     val_metric: Literal["loss", "tcp"] = "loss"  # ranks the top-k: "loss" = mean total of compute_losses;
     # "tcp" = TCP's val_loss: waypoint L1 + L1(throttle) + 5·L1(steer) + L1(brake) of the control branch
     num_workers: int = 0  # DataLoader worker processes
@@ -90,10 +91,10 @@ class TrainConfig:
     keep_top_k: int = 3  # checkpoints kept by validation loss
     keep_every_epochs: int = 0  # also keep checkpoints/every/epoch_NNN.pt every this many epochs (0: none),
     # whatever their validation loss: the points of a learning curve
-    diversity_weight: float | None = None  # λ_div of DTCP; None: the preset's 5e-5 (the λ_div sweep sets it)
-    semantic_weight: float = 0.0  # auxiliary semantic loss (not in TCP): cross-entropy of the network's
+    diversity_weight: Real | None = None  # λ_div of DTCP; None: the preset's 5e-5 (the λ_div sweep sets it)
+    semantic_weight: Real = 0.0  # auxiliary semantic loss (not in TCP): cross-entropy of the network's
     # semantic head against the camera's class map (the dataset needs --semantic; network.semantic_classes)
-    reason_weights: dict[str, float] = field(default_factory=dict)  # sampling weight of frames by what the
+    reason_weights: dict[str, Real] = field(default_factory=dict)  # sampling weight of frames by what the
     # rule-based expert reacts to within the next 2 s (schema.EXPERT_REASONS, e.g. {"passing": 4}): rare
     # events (an obstacle to pass, a walker) seen more often; frames with no listed reason keep weight 1
     # --- which frames are trained on, and how often (none of these is in TCP; defaults change nothing)
@@ -101,25 +102,19 @@ class TrainConfig:
     # are near duplicates; TCP's data is 2 Hz)
     samples_per_epoch: int | None = None  # frames drawn per epoch, with replacement by weight; None: one
     # shuffled pass over the training frames (when every weight is 1)
-    standstill_speed: float = 0.1  # [m/s] a frame at or below this speed is a standstill frame
-    standstill_weight: float = 1.0  # sampling weight of standstill frames where the expert holds the brake
-    restart_weight: float = 1.0  # sampling weight of standstill frames where the expert moves off
+    standstill_speed: Real = 0.1  # [m/s] a frame at or below this speed is a standstill frame
+    standstill_weight: Real = 1.0  # sampling weight of standstill frames where the expert holds the brake
+    restart_weight: Real = 1.0  # sampling weight of standstill frames where the expert moves off
     # (throttle > 0): the inertia problem is a model that learns "stopped means stay stopped"
-    speed_input_noise: float = 0.0  # [m/s] std of Gaussian noise on the speed fed to the network in training
+    speed_input_noise: Real = 0.0  # [m/s] std of Gaussian noise on the speed fed to the network in training
     # --- photometric augmentation of the camera image, per frame (TCP: mild photometric, tcp_dtcp.md §2)
-    augment_prob: float = 0.0  # [-] probability of each transform below, drawn per frame
-    augment_brightness: float = 0.15  # [-] ± shift of the [0, 1] pixel values
-    augment_contrast: float = 0.25  # [-] contrast factor in 1 ± this
-    augment_noise: float = 0.03  # [-] std of additive Gaussian pixel noise on the [0, 1] scale
+    augment_prob: Real = 0.0  # [-] probability of each transform below, drawn per frame
+    augment_brightness: Real = 0.15  # [-] ± shift of the [0, 1] pixel values
+    augment_contrast: Real = 0.25  # [-] contrast factor in 1 ± this
+    augment_noise: Real = 0.03  # [-] std of additive Gaussian pixel noise on the [0, 1] scale
     network: TCPConfig = field(default_factory=TCPConfig)  # sizes of the network
 
-    def __post_init__(self) -> None:
-        if self.model not in MODEL_KINDS:
-            raise UnknownNameError("model", self.model, MODEL_KINDS)
-        if self.schedule not in ("step", "none", "cosine"):
-            raise ConfigError(None, "schedule", "'step', 'none' or 'cosine'", self.schedule)
-        if self.val_metric not in ("loss", "tcp"):
-            raise ConfigError(None, "val_metric", "'loss' or 'tcp'", self.val_metric)
+    def __post_init__(self) -> None:  # types (model, schedule, val_metric included) are checked already
         for name in ("epochs", "batch_size", "lr_step_epochs", "keep_top_k", "frame_stride"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -180,14 +175,17 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], path: str | Path = "<in-memory>") -> TrainConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise CheckpointError(path, f"train_config has unknown keys {unknown}")
+        """The config a checkpoint recorded (``to_dict``); an unknown key or a wrong value is a
+        CheckpointError naming the file and the key."""
         values = dict(data)
-        values["data"] = Path(values["data"])
-        values["network"] = model_config_from_dict(values["network"], path)
-        return cls(**values)
+        if isinstance(values.get("data"), str):
+            values["data"] = Path(values["data"])
+        if isinstance(values.get("network"), dict):
+            values["network"] = model_config_from_dict(values["network"], path)
+        try:
+            return build(cls, values, "train_config")
+        except ConfigError as exc:
+            raise CheckpointError(path, f"train_config is invalid: {exc.detail}") from None
 
 
 def split_episodes(episode_ids: Sequence[str], val_fraction: float, seed: int) -> tuple[list[str], list[str]]:
