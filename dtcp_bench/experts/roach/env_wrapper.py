@@ -26,16 +26,16 @@ drawn from the wrapper's own generator, so a run is reproducible from its seed a
 
 from __future__ import annotations
 
-import dataclasses
 import math
-from dataclasses import dataclass, field
+from dataclasses import field
 from typing import Any, Literal
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from dtcp_bench.errors import ConfigError, did_you_mean
+from dtcp_bench.config import CONFIG, Real, build, pydantic_dataclass
+from dtcp_bench.errors import ConfigError
 from dtcp_bench.experts.roach.control import (
     MEASUREMENT_NAMES,
     acc_steer_to_control,
@@ -50,7 +50,7 @@ ROUTE_SEARCH_AHEAD = 12  # [points] ... and ahead, for the reference point of d_
 TERMINATIONS_WITH_SPEED_PENALTY = ("collision", "red_light", "stop_sign")
 
 
-@dataclass(frozen=True)
+@pydantic_dataclass(frozen=True, config=CONFIG)
 class RoachEnvConfig:
     """Everything the training environment is made of, with units. Frozen; recorded in every checkpoint."""
 
@@ -59,25 +59,22 @@ class RoachEnvConfig:
     env_config: dict[str, Any] = field(default_factory=dict)  # RouteDrive overrides (camera is always off)
     desired_speed: Literal["rule_based", "limit"] = "rule_based"  # source of v_des in the speed reward
     # --- reward weights
-    w_speed: float = 1.0  # [-] per step
-    w_position: float = 0.5  # [1/m] Roach: -d_lat / 2
-    w_rotation: float = 1.0  # [1/rad]
-    steer_change_penalty: float = 0.1  # [-] Roach's r_action
-    steer_change_threshold: float = 0.01  # [-] of the steer command
-    terminal_penalty: float = 1.0  # [-] at any end but completion
-    speed_penalty: float = 1.0  # [s/m] × speed at a collision, red light or stop sign
+    w_speed: Real = 1.0  # [-] per step
+    w_position: Real = 0.5  # [1/m] Roach: -d_lat / 2
+    w_rotation: Real = 1.0  # [1/rad]
+    steer_change_penalty: Real = 0.1  # [-] Roach's r_action
+    steer_change_threshold: Real = 0.01  # [-] of the steer command
+    terminal_penalty: Real = 1.0  # [-] at any end but completion
+    speed_penalty: Real = 1.0  # [s/m] × speed at a collision, red light or stop sign
     # --- terminals
-    max_lateral_deviation: float = 3.5  # [m] from the route centre line (Roach)
-    blocked_speed: float = 0.1  # [m/s]
-    blocked_seconds: float = 40.0  # [s] (Roach 90 s; the longest legitimate wait here is under 20 s)
+    max_lateral_deviation: Real = 3.5  # [m] from the route centre line (Roach)
+    blocked_speed: Real = 0.1  # [m/s]
+    blocked_seconds: Real = 40.0  # [s] (Roach 90 s; the longest legitimate wait here is under 20 s)
 
     @classmethod
     def from_dict(cls, raw: dict[str, Any]) -> RoachEnvConfig:
-        names = [f.name for f in dataclasses.fields(cls)]
-        for key in raw:
-            if key not in names:
-                raise ConfigError(None, f"env.{key}", "a RoachEnvConfig field", key, did_you_mean(key, names))
-        return cls(**raw)
+        """Checked construction (:func:`dtcp_bench.config.build`); keys are named ``env.<field>``."""
+        return build(cls, raw, "env")
 
     def env_overrides(self) -> dict[str, Any]:
         return {**self.env_config, "render_camera": False}
@@ -143,7 +140,7 @@ class RoachEnv(gym.Wrapper):
 
     # ---------------------------------------------------------------- episode
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):  # type: ignore[override]
-        from dtcp_bench.evaluate.scorer import RouteScorer
+        from dtcp_bench.rollout.scorer import RouteScorer
 
         if seed is not None:
             self._rng = np.random.default_rng(seed)

@@ -21,22 +21,24 @@ deleted and ``OUT/bc/state.json`` stays as its record.
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import logging
 import os
 import random
 import re
-from dataclasses import dataclass, field
+from dataclasses import field
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
-from dtcp_bench.errors import ConfigError, DtcpBenchError, did_you_mean
+from dtcp_bench.config import CONFIG, Real, build, pydantic_dataclass
+from dtcp_bench.errors import ConfigError, DtcpBenchError
 from dtcp_bench.experts.roach.control import MEASUREMENT_SPEED_SCALE
 from dtcp_bench.experts.roach.env_wrapper import RoachEnv, RoachEnvConfig
-from dtcp_bench.fileio import atomic_write_text, sha256_file
+from dtcp_bench.fileio import atomic_write_bytes, atomic_write_text, sha256_file
 
 log = logging.getLogger(__name__)
 
@@ -50,43 +52,43 @@ ROACH_FORMAT = "dtcp-roach-v1"
 AGENT_ENTRY_POINT = "dtcp_bench.experts.roach.agent:RoachAgent"
 
 
-@dataclass(frozen=True)
+@pydantic_dataclass(frozen=True, config=CONFIG)
 class PPOConfig:
     """protocol.md §3.6, scaled for CPU where marked. SB3's KL early stop is Roach's (> 1.5 × target_kl)."""
 
-    learning_rate: float = 1e-4  # Roach 1e-5 with halving; 10x for short CPU runs (no schedule)
+    learning_rate: Real = 1e-4  # Roach 1e-5 with halving; 10x for short CPU runs (no schedule)
     n_steps: int = 1024  # [steps per env per update] Roach 12288 over 6 envs
     batch_size: int = 256  # Roach
     n_epochs: int = 10  # Roach up to 20; halved for CPU (the KL early stop usually ends sooner anyway)
-    gamma: float = 0.99  # Roach
-    gae_lambda: float = 0.9  # Roach
-    clip_range: float = 0.2  # Roach
-    ent_coef: float = 0.01  # Roach (constant)
-    vf_coef: float = 0.5  # Roach
-    max_grad_norm: float = 0.5  # Roach
-    target_kl: float = 0.01  # Roach
-    adam_eps: float = 1e-5  # Roach
+    gamma: Real = 0.99  # Roach
+    gae_lambda: Real = 0.9  # Roach
+    clip_range: Real = 0.2  # Roach
+    ent_coef: Real = 0.01  # Roach (constant)
+    vf_coef: Real = 0.5  # Roach
+    max_grad_norm: Real = 0.5  # Roach
+    target_kl: Real = 0.01  # Roach
+    adam_eps: Real = 1e-5  # Roach
 
 
-@dataclass(frozen=True)
+@pydantic_dataclass(frozen=True, config=CONFIG)
 class BCConfig:
     """Warm start: fit the policy's Beta log-likelihood (and the value) to rule-based expert driving."""
 
     steps: int = 5000  # [env steps] of demonstrations collected inside RoachEnv
     epochs: int = 8
     batch_size: int = 64  # small batches: more gradient steps per demonstration collected
-    learning_rate: float = 3e-4
-    max_grad_norm: float = 1.0
-    action_margin: float = (
+    learning_rate: Real = 3e-4
+    max_grad_norm: Real = 1.0
+    action_margin: Real = (
         0.1  # targets clipped into ±(1 - margin): a Beta with α, β > 1 has zero density at ±1, and
         # near it the likelihood rewards ever larger α, β without bound
     )
     # L1 between the Beta's mode (the action the agent drives with) and the expert's action, added to the
     # likelihood: the likelihood alone, on labels that sit at both ends (full throttle / holding the brake),
     # settles on a flat Beta (α = β = 1) whose mode is meaningless
-    mode_weight: float = 1.0
-    nll_weight: float = 1.0  # × the negative log-likelihood
-    value_weight: float = 0.5  # × MSE(value, discounted return to go)
+    mode_weight: Real = 1.0
+    nll_weight: Real = 1.0  # × the negative log-likelihood
+    value_weight: Real = 0.5  # × MSE(value, discounted return to go)
     # DAgger (Ross et al. 2011): after the first fit, ``dagger_rounds`` times drive ``dagger_steps`` steps
     # with the current policy (the expert's action with probability ``dagger_expert_share``), label each state
     # with the rule-based expert's action, add them to the demonstrations and fit again. Fixes the states
@@ -97,19 +99,19 @@ class BCConfig:
     randomise_previous_control: bool = True
     # braking is rare but decides every infraction: frames where the expert brakes get this share of the
     # total weight in the likelihood (0: the frames' own share)
-    brake_share: float = 0.0
+    brake_share: Real = 0.0
     # the inertia problem (Codevilla et al. 2019): at a standstill the expert holds the brake for seconds
     # (lights, stop signs, traffic) and accelerates for one frame, so a clone learns "stopped: stay
     # stopped". Frames below standstill_speed where the expert accelerates get this share of the standstill
     # frames' weight (0: their own share), so the policy must read the BEV to decide when to go.
-    standstill_go_share: float = 0.5
-    standstill_speed: float = 0.5  # [m/s]
+    standstill_go_share: Real = 0.5
+    standstill_speed: Real = 0.5  # [m/s]
     dagger_rounds: int = 0
     dagger_steps: int = 5000  # [env steps] per round
-    dagger_expert_share: float = 0.2  # [-] probability of executing the expert's action
+    dagger_expert_share: Real = 0.2  # [-] probability of executing the expert's action
 
 
-@dataclass(frozen=True)
+@pydantic_dataclass(frozen=True, config=CONFIG)
 class TrainConfig:
     """One training run, complete: recorded in every checkpoint, compared on resume."""
 
@@ -133,26 +135,11 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, raw: dict[str, Any]) -> TrainConfig:
-        raw = dict(raw)
-        names = [f.name for f in dataclasses.fields(cls)]
-        for key in raw:
-            if key not in names:
-                raise ConfigError(None, key, "a TrainConfig field", key, did_you_mean(key, names))
-        env = RoachEnvConfig.from_dict(dict(raw.pop("env", {}) or {}))
-        ppo = _sub(PPOConfig, raw.pop("ppo", {}) or {}, "ppo")
-        bc_raw = raw.pop("bc", None)
-        bc = _sub(BCConfig, bc_raw, "bc") if bc_raw is not None else None
-        return cls(**raw, env=env, ppo=ppo, bc=bc)
-
-
-def _sub(klass: Any, raw: dict[str, Any], prefix: str) -> Any:
-    names = [f.name for f in dataclasses.fields(klass)]
-    for key in raw:
-        if key not in names:
-            raise ConfigError(
-                None, f"{prefix}.{key}", f"a {klass.__name__} field", key, did_you_mean(key, names)
-            )
-    return klass(**raw)
+        """Checked construction from JSON-like values (:func:`dtcp_bench.config.build`): ``env`` and
+        ``ppo`` (absent or null: their defaults) and ``bc`` (null: none) are built from their tables, and a
+        mistake is named by its dotted key (``ppo.n_step``)."""
+        values = {**raw, "env": raw.get("env") or {}, "ppo": raw.get("ppo") or {}}
+        return build(cls, values)
 
 
 class TrainingError(DtcpBenchError):
@@ -232,7 +219,8 @@ def _restore_rng(states: dict[str, Any], envs: list[RoachEnv]) -> None:
 def save_checkpoint(
     model: Any, path: Path, config: TrainConfig, envs: list[RoachEnv], extra: dict | None = None
 ) -> Path:
-    """Write ``model`` (+ ``roach_meta``) to ``path`` atomically: a temporary file, then os.replace."""
+    """Write ``model`` (+ ``roach_meta``) to ``path`` atomically: saved into memory, then one fsynced write
+    of a temporary sibling and ``os.replace`` (a kill never leaves a torn checkpoint)."""
     setattr(
         model,
         META_KEY,
@@ -246,9 +234,9 @@ def save_checkpoint(
         },
     )
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp.zip")
-    model.save(str(tmp), include=[META_KEY])
-    os.replace(tmp, path)
+    buffer = io.BytesIO()
+    model.save(buffer, include=[META_KEY])
+    atomic_write_bytes(path, buffer.getvalue(), fsync=True)
     return path
 
 
@@ -403,7 +391,7 @@ def warm_start(
         stats = behaviour_clone(policy, {k: v[:n] for k, v in buffer.items()}, bc, seed + fit, progress)
         if fit:
             log.info("DAgger round %d/%d: %d samples", fit, bc.dagger_rounds, n)
-        weights = folder / f"policy_{fit + 1}.pt"
+        weights = folder / f"policy_{fit + 1}.pt"  # saved by name (its bytes carry the name), then renamed
         th.save(policy.state_dict(), weights.with_suffix(".tmp"))
         os.replace(weights.with_suffix(".tmp"), weights)
         state = {"fits": fit + 1, "rows": n, "env_rng": env.rng_state, "stats": stats, "settings": settings}
