@@ -7,7 +7,6 @@ every actor's footprint and the light states. Nothing here touches highway-env o
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 from dataclasses import dataclass
@@ -15,7 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from dtcp_bench.errors import ConfigError, did_you_mean
+from dtcp_bench.config import CONFIG, Real, build, pydantic_dataclass
+from dtcp_bench.errors import ConfigError
 from dtcp_bench.types import ActorKind, JunctionKind, LightState, RoadOption
 from dtcp_bench.world.env import MAX_ACCELERATION, MAX_DECELERATION, MAX_STEERING_ANGLE
 
@@ -26,84 +26,76 @@ EGO_WIDTH = 1.9  # [m] the env's EgoVehicle.WIDTH
 JUNCTION_EDGE_KINDS = ("connector", "entry", "ring", "exit")
 
 
-@dataclass(frozen=True)
+@pydantic_dataclass(frozen=True, config=CONFIG)
 class RuleBasedConfig:
     """Every gain and threshold of the expert, with units. ``agents/rule_based.toml`` [kwargs] override."""
 
     # --- lateral: pure pursuit
-    lookahead_min: float = 3.0  # [m]
-    lookahead_gain: float = 0.5  # [s] lookahead grows by this × speed
-    lookahead_max: float = 14.0  # [m]
+    lookahead_min: Real = 3.0  # [m]
+    lookahead_gain: Real = 0.5  # [s] lookahead grows by this × speed
+    lookahead_max: Real = 14.0  # [m]
     # --- longitudinal
-    max_lateral_acc: float = 2.5  # [m/s²] curve speed limit
-    comfort_decel: float = 2.5  # [m/s²] used to shape the speed profile towards slower points ahead
-    stop_decel: float = 3.0  # [m/s²] planned deceleration for stop lines and stopped actors
-    emergency_decel: float = 6.0  # [m/s²] beyond this required deceleration: full brake
-    yellow_decel: float = 3.0  # [m/s²] stop at yellow if it takes at most this
-    yellow_clear_time: float = 2.5  # [s] else go on yellow only if the tail clears the line this soon after
+    max_lateral_acc: Real = 2.5  # [m/s²] curve speed limit
+    comfort_decel: Real = 2.5  # [m/s²] used to shape the speed profile towards slower points ahead
+    stop_decel: Real = 3.0  # [m/s²] planned deceleration for stop lines and stopped actors
+    emergency_decel: Real = 6.0  # [m/s²] beyond this required deceleration: full brake
+    yellow_decel: Real = 3.0  # [m/s²] stop at yellow if it takes at most this
+    yellow_clear_time: Real = 2.5  # [s] else go on yellow only if the tail clears the line this soon after
     # the light turned yellow
-    kp_speed: float = 1.2  # [1/s] acceleration per m/s of speed error
-    ki_speed: float = 0.2  # [1/s²]
-    integral_limit: float = 2.0  # [m/s] anti-windup bound of the integrated speed error
-    hold_speed: float = 0.3  # [m/s] below this with a zero target: hold with the brake
+    kp_speed: Real = 1.2  # [1/s] acceleration per m/s of speed error
+    ki_speed: Real = 0.2  # [1/s²]
+    integral_limit: Real = 2.0  # [m/s] anti-windup bound of the integrated speed error
+    hold_speed: Real = 0.3  # [m/s] below this with a zero target: hold with the brake
     # --- stops
-    stop_line_margin: float = 0.8  # [m] front bumper stays this far behind a stop line
-    stop_sign_hold: float = 0.6  # [s] standstill before leaving a stop sign
-    stop_sign_window: float = 6.0  # [m] front bumper within this of the line counts as stopped at it
+    stop_line_margin: Real = 0.8  # [m] front bumper stays this far behind a stop line
+    stop_sign_hold: Real = 0.6  # [s] standstill before leaving a stop sign
+    stop_sign_window: Real = 6.0  # [m] front bumper within this of the line counts as stopped at it
     # --- collision corridor
-    corridor_margin: float = 1.0  # [m] beyond the ego half-width for moving actors
-    corridor_margin_static: float = 0.35  # [m] beyond the ego half-width for static obstacles
-    pedestrian_margin: float = 1.2  # [m] beyond the ego half-width for walkers
-    corridor_min_length: float = 20.0  # [m] checked ahead at least
-    corridor_time: float = 3.0  # [s] ... and this many seconds of travel
-    prediction_horizon: float = 2.5  # [s] constant-velocity prediction of actors
-    prediction_step: float = 0.5  # [s]
-    jam_gap: float = 5.0  # [m] bumper gap kept to a stopped actor ahead (room to steer round it)
-    time_gap: float = 1.2  # [s] car following
-    leader_decel: float = 5.0  # [m/s²] assumed braking of a leader (its braking distance counts as gap)
+    corridor_margin: Real = 1.0  # [m] beyond the ego half-width for moving actors
+    corridor_margin_static: Real = 0.35  # [m] beyond the ego half-width for static obstacles
+    pedestrian_margin: Real = 1.2  # [m] beyond the ego half-width for walkers
+    corridor_min_length: Real = 20.0  # [m] checked ahead at least
+    corridor_time: Real = 3.0  # [s] ... and this many seconds of travel
+    prediction_horizon: Real = 2.5  # [s] constant-velocity prediction of actors
+    prediction_step: Real = 0.5  # [s]
+    jam_gap: Real = 5.0  # [m] bumper gap kept to a stopped actor ahead (room to steer round it)
+    time_gap: Real = 1.2  # [s] car following
+    leader_decel: Real = 5.0  # [m/s²] assumed braking of a leader (its braking distance counts as gap)
     # --- junctions: yielding
-    yield_horizon: float = 6.0  # [s] prediction of crossing traffic
-    yield_step: float = 0.25  # [s]
-    yield_radius: float = 3.2  # [m] a predicted actor this close to the ego's junction path conflicts
-    yield_buffer: float = 1.5  # [s] safety margin around the ego's occupancy of a path point
-    yield_accel: float = 1.5  # [m/s²] the ego's assumed acceleration through a junction
-    yield_decision: float = 14.0  # [m] before the junction entry where yielding is decided
-    ring_margin: float = 3.0  # [m] beyond the outer ring lane still counts as on the ring
+    yield_horizon: Real = 6.0  # [s] prediction of crossing traffic
+    yield_step: Real = 0.25  # [s]
+    yield_radius: Real = 3.2  # [m] a predicted actor this close to the ego's junction path conflicts
+    yield_buffer: Real = 1.5  # [s] safety margin around the ego's occupancy of a path point
+    yield_accel: Real = 1.5  # [m/s²] the ego's assumed acceleration through a junction
+    yield_decision: Real = 14.0  # [m] before the junction entry where yielding is decided
+    ring_margin: Real = 3.0  # [m] beyond the outer ring lane still counts as on the ring
     # --- static obstacles: passing
-    nudge_clearance: float = 0.5  # [m] between the ego side and an obstacle while passing
-    nudge_ramp: float = 12.0  # [m] to move sideways (and back)
-    nudge_min_ramp: float = 6.0  # [m] shortest sideways move (when starting close behind an obstacle)
-    pass_speed: float = 5.0  # [m/s] at most while passing an obstacle
-    nudge_max_left: float = 3.0  # [m] largest offset to the left of the route centre line
-    nudge_max_right: float = 0.9  # [m] largest offset to the right (the kerb)
-    nudge_lookahead: float = 60.0  # [m] obstacles considered this far ahead
-    pass_clear_time: float = 4.0  # [s] extra time the oncoming lane must be clear while passing
-    parked_after: float = (
-        20.0  # [s] a vehicle standing still this long (not queued at a light) is an obstacle
-    )
+    nudge_clearance: Real = 0.5  # [m] between the ego side and an obstacle while passing
+    nudge_ramp: Real = 12.0  # [m] to move sideways (and back)
+    nudge_min_ramp: Real = 6.0  # [m] shortest sideways move (when starting close behind an obstacle)
+    pass_speed: Real = 5.0  # [m/s] at most while passing an obstacle
+    nudge_max_left: Real = 3.0  # [m] largest offset to the left of the route centre line
+    nudge_max_right: Real = 0.9  # [m] largest offset to the right (the kerb)
+    nudge_lookahead: Real = 60.0  # [m] obstacles considered this far ahead
+    pass_clear_time: Real = 4.0  # [s] extra time the oncoming lane must be clear while passing
+    parked_after: Real = 20.0  # [s] a vehicle standing still this long (not queued at a light) is an obstacle
     # --- deadlock breaker
-    creep_after: float = 15.0  # [s] stopped without a physical reason this long: creep
-    creep_speed: float = 1.5  # [m/s]
-    creep_clearance: float = 3.0  # [m] while creeping, stop for current footprints this close
+    creep_after: Real = 15.0  # [s] stopped without a physical reason this long: creep
+    creep_speed: Real = 1.5  # [m/s]
+    creep_clearance: Real = 3.0  # [m] while creeping, stop for current footprints this close
     # --- distillation targets
     # > 0: expose synthetic Beta targets for TCP's action loss, centred on the action taken: per dimension
     # of (acc, steer), x = (a + 1) / 2, alpha = 1 + k x, beta = 1 + k (1 - x), so the mode is exactly the
     # action and k sets how sure it is (TCP does the same for its rule-based brake override, with
     # (0.8, 5.5)). 0: none, and a dataset stores them as absent. Value and latent are never synthesised.
-    beta_concentration: float = 0.0  # [-]
+    beta_concentration: Real = 0.0  # [-]
 
     @classmethod
     def from_kwargs(cls, **kwargs: Any) -> RuleBasedConfig:
-        """Validated construction: unknown keys are refused by name, with a suggestion."""
-        names = [f.name for f in dataclasses.fields(cls)]
-        for key, value in kwargs.items():
-            if key not in names:
-                raise ConfigError(
-                    None, f"kwargs.{key}", "a RuleBasedConfig field", value, did_you_mean(key, names)
-                )
-            if not isinstance(value, (int, float)) or isinstance(value, bool):
-                raise ConfigError(None, f"kwargs.{key}", "a number", value)
-        return cls(**{k: float(v) for k, v in kwargs.items()})
+        """Checked construction (:func:`dtcp_bench.config.build`): an unknown key is refused by name, with
+        a suggestion, a value that is not a number by its key; numbers are recorded as floats."""
+        as_floats = {k: float(v) if type(v) is int else v for k, v in kwargs.items()}
+        return build(cls, as_floats, "kwargs")
 
 
 def synthetic_beta(control: np.ndarray, concentration: float) -> dict[str, np.ndarray] | None:

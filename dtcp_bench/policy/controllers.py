@@ -20,63 +20,55 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from dtcp_bench.config import CONFIG, Real, build, pydantic_dataclass
+
 WAYPOINT_DT = 0.5  # [s] between predicted waypoints (the dataset's future_waypoints)
 
 
-@dataclass(frozen=True)
+@pydantic_dataclass(frozen=True, config=CONFIG)
 class ControllerConfig:
     """PID gains and thresholds of the waypoint controller, and the fusion's weights. Units in comments."""
 
     # lateral PID on the normalised aim angle (1.0 = 90° to the right); retuned, see the module docstring
-    turn_kp: float = 1.5
-    turn_ki: float = 1.5
-    turn_kd: float = 0.6
+    turn_kp: Real = 1.5
+    turn_ki: Real = 1.5
+    turn_kd: Real = 0.6
     turn_window: int = 20  # [steps]
     # longitudinal PID on the speed error [m/s]
-    speed_kp: float = 5.0
-    speed_ki: float = 0.5
-    speed_kd: float = 1.0
+    speed_kp: Real = 5.0
+    speed_ki: Real = 0.5
+    speed_kd: Real = 1.0
     speed_window: int = 20  # [steps]
-    aim_dist: float = 4.0  # [m] the aim point is the waypoint whose segment midpoint is nearest this range
-    angle_thresh: float = 0.3  # [-] |angle_target - angle_last| above which the target point is steered at
-    dist_thresh: float = 10.0  # [m] ... when the target point is nearer than this
-    brake_speed: float = 0.4  # [m/s] desired speed below which the trajectory branch brakes
-    brake_ratio: float = 1.1  # [-] speed / desired above which it brakes
-    clip_delta: float = 0.25  # [m/s] the speed error fed to the PID is clipped to [0, clip_delta]
-    max_throttle: float = 0.75  # [-]
+    aim_dist: Real = 4.0  # [m] the aim point is the waypoint whose segment midpoint is nearest this range
+    angle_thresh: Real = 0.3  # [-] |angle_target - angle_last| above which the target point is steered at
+    dist_thresh: Real = 10.0  # [m] ... when the target point is nearer than this
+    brake_speed: Real = 0.4  # [m/s] desired speed below which the trajectory branch brakes
+    brake_ratio: Real = 1.1  # [-] speed / desired above which it brakes
+    clip_delta: Real = 0.25  # [m/s] the speed error fed to the PID is clipped to [0, clip_delta]
+    max_throttle: Real = 0.75  # [-]
     # situation-based fusion (tcp_agent.py): weight of the "other" branch
-    fusion_alpha: float = 0.3  # [-] straight: 0.3·ctrl + 0.7·traj; turning: 0.3·traj + 0.7·ctrl
+    fusion_alpha: Real = 0.3  # [-] straight: 0.3·ctrl + 0.7·traj; turning: 0.3·traj + 0.7·ctrl
     turn_history: int = 10  # [steps] of |fused steer| kept by the turning detector
-    turn_steer: float = 0.1  # [-] |steer| counted as turning
+    turn_steer: Real = 0.1  # [-] |steer| counted as turning
     turn_count: int = 5  # [steps] turning when more than this many of the history exceed turn_steer
     # creep rule (TransFuser's agent has one; not in TCP): after standing still this long the agent drives
     # at creep_throttle for creep_duration whatever the network says (steering as fused), then listens again.
     # It breaks the inertia deadlock (a student that has stopped and keeps predicting "stay stopped") at the
     # price of creeping at red lights it waits at too long. 0 switches it off.
-    creep_after: float = 0.0  # [s] of standstill before a creep; 0: off
-    creep_duration: float = 1.0  # [s]
-    creep_throttle: float = 0.5  # [-]
-    creep_speed: float = 0.1  # [m/s] below this the ego counts as standing still
-    control_hz: float = 10.0  # [Hz] the rate act() is called at (RouteDrive's policy frequency)
+    creep_after: Real = 0.0  # [s] of standstill before a creep; 0: off
+    creep_duration: Real = 1.0  # [s]
+    creep_throttle: Real = 0.5  # [-]
+    creep_speed: Real = 0.1  # [m/s] below this the ego counts as standing still
+    control_hz: Real = 10.0  # [Hz] the rate act() is called at (RouteDrive's policy frequency)
 
     @classmethod
     def from_dict(cls, raw: dict[str, Any], where: str = "controller") -> ControllerConfig:
-        from dataclasses import fields
-
-        from dtcp_bench.errors import ConfigError, did_you_mean
-
-        names = [f.name for f in fields(cls)]
-        for key in raw:
-            if key not in names:
-                raise ConfigError(
-                    None, f"{where}.{key}", "a ControllerConfig field", key, did_you_mean(key, names)
-                )
-        return cls(**raw)
+        """Checked construction (:func:`dtcp_bench.config.build`); keys are named ``<where>.<field>``."""
+        return build(cls, raw, where)
 
 
 class PIDController:
