@@ -23,7 +23,7 @@ from dtcp_bench.sensors.raster import (
 )
 from dtcp_bench.types import ActorKind, JunctionKind, LightState
 from dtcp_bench.world.scene import SceneSnapshot
-from dtcp_bench.world.town import Town
+from dtcp_bench.world.town_model import Town
 
 ON = 255  # value of a set mask pixel
 VEHICLE_KINDS = (ActorKind.VEHICLE, ActorKind.CYCLIST, ActorKind.OBSTACLE)

@@ -37,7 +37,7 @@ from dtcp_bench.types import (
     Weather,
 )
 from dtcp_bench.world.scene import ActorSnapshot, SceneSnapshot
-from dtcp_bench.world.town import Town
+from dtcp_bench.world.town_model import Town
 
 ACTOR_CLASS: dict[ActorKind, SemanticClass] = {
     ActorKind.EGO: SemanticClass.EGO,

@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from dtcp_bench.types import JunctionKind, SemanticClass
-from dtcp_bench.world.town import Town
+from dtcp_bench.world.town_model import Town
 
 STATIC_PIXELS_PER_METRE = 4.0  # [px/m] resolution of the pre-rendered town
 CURVE_SAMPLE_STEP = 0.5  # [m] between samples of a curved lane's centre line

@@ -15,7 +15,7 @@ from highway_env.road.road import Road
 from dtcp_bench.types import ActorKind, CollisionEvent, EdgeKey, JunctionKind, LightState
 from dtcp_bench.world.actors import RING_YIELD_DISTANCE, Pedestrian, TownVehicle, actor_kind
 from dtcp_bench.world.fast import FastRoadMixin
-from dtcp_bench.world.town import Junction, Town
+from dtcp_bench.world.town_model import Junction, Town
 from dtcp_bench.world.traffic import TrafficControl
 
 LEADER_CLEARANCE = 0.4  # [m] lateral gap below which an actor ahead is followed (it would be brushed)

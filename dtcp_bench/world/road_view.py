@@ -8,7 +8,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from dtcp_bench.types import EdgeKey
-from dtcp_bench.world.town import Junction, Town
+from dtcp_bench.world.town_model import Junction, Town
 from dtcp_bench.world.traffic import TrafficControl
 
 

@@ -12,7 +12,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from dtcp_bench.errors import RouteError, did_you_mean
 from dtcp_bench.types import EdgeKey, LaneIndex, RoadOption, Weather
 from dtcp_bench.world.scenarios import ScenarioSpec
-from dtcp_bench.world.town import DIRECTIONS, Town, turn_between
+from dtcp_bench.world.town_layout import DIRECTIONS, turn_between
+from dtcp_bench.world.town_model import Town
 
 DENSE_HOP = 1.0  # [m] spacing of the dense route (the leaderboard's hop resolution)
 KEYPOINT_SPACING = 30.0  # [m] at most between keypoints (target points)

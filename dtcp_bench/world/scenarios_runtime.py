@@ -29,7 +29,8 @@ from dtcp_bench.world.scenarios import (
     RedLightRunner,
     UnprotectedLeftTurn,
 )
-from dtcp_bench.world.town import DIRECTIONS, Town, direction_name, node_in, right_of
+from dtcp_bench.world.town_layout import DIRECTIONS, direction_name, node_in, right_of
+from dtcp_bench.world.town_model import Town
 
 KERB_STEP = 1.0  # [m] walkers and cyclists wait this far beyond the kerb
 OCCLUDER_SIZE = (4.8, 2.1)  # [m] the parked van hiding a walker (length, width)

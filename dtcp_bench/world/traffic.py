@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dtcp_bench.types import EdgeKey, JunctionKind, LightState, RoadOption
-from dtcp_bench.world.town import Junction, Town
+from dtcp_bench.world.town_model import Junction, Town
 
 CONFLICT_CLEARANCE = 2.6  # [m] two connector centre lines closer than this conflict
 ONCOMING_HORIZON = 4.0  # [s] a left turner yields to oncoming traffic that would arrive within this time
