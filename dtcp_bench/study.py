@@ -37,7 +37,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from dtcp_bench.errors import ConfigError, DtcpBenchError, UnknownNameError, build_checked
+from dtcp_bench.config import CONFIG, Real, build, pydantic_dataclass
+from dtcp_bench.errors import ConfigError, DtcpBenchError, UnknownNameError
 from dtcp_bench.fileio import atomic_write_bytes, atomic_write_text, sha256_file
 
 log = logging.getLogger(__name__)
@@ -53,7 +54,7 @@ class StudyError(DtcpBenchError):
     """A study cannot go on as asked (an unqualified expert, a changed profile in an existing folder)."""
 
 
-@dataclass(frozen=True)
+@pydantic_dataclass(frozen=True, config=CONFIG)
 class StudyProfile:
     """Everything a study is made of. Frozen; its hash guards the output folder."""
 
@@ -65,7 +66,7 @@ class StudyProfile:
     expert: str = "agents/rule_based_beta.toml"
     qualify_suite: str = "train"
     qualify_max_routes: int | None = None  # None: the whole suite
-    qualify_threshold: float = 80.0  # [DS]
+    qualify_threshold: Real = 80.0  # [DS]
     # --- collection
     collect_suite: str = "train"
     collect_episodes: int = 28
@@ -76,13 +77,13 @@ class StudyProfile:
     train_seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
     epochs: int = 60
     batch_size: int = 32
-    lr: float = 1e-4
+    lr: Real = 1e-4
     keep_top_k: int = 3
     network: dict[str, Any] = field(default_factory=dict)  # TCPConfig overrides
     train: dict[str, Any] = field(
         default_factory=dict
     )  # any other TrainConfig field (schedule, weights, ...)
-    diversity_weights: tuple[float, ...] = ()  # λ_div sweep: extra DTCP runs "dtcp_l{λ}" (paper supplement)
+    diversity_weights: tuple[Real, ...] = ()  # λ_div sweep: extra DTCP runs "dtcp_l{λ}" (paper supplement)
     # --- diagnostics
     blind_seeds: int = 0  # per method, the first this many training seeds are also evaluated blind
     curve_every_epochs: int = 0  # > 0: the first method's first seed keeps a checkpoint this often, and
@@ -208,17 +209,12 @@ def get_profile(name: str, overrides: dict[str, Any] | None = None) -> StudyProf
         raise UnknownNameError("profile", name, list(PROFILES))
     profile = PROFILES[name]
     if overrides:
-        names = {f.name for f in dataclasses.fields(StudyProfile)}
-        for key in overrides:
-            if key not in names:
-                from dtcp_bench.errors import did_you_mean
-
-                raise ConfigError(None, key, "a StudyProfile field", key, did_you_mean(key, sorted(names)))
-        typed: dict[str, Any] = {}
-        for key, value in overrides.items():
-            current = getattr(profile, key)
-            typed[key] = tuple(value) if isinstance(current, tuple) and isinstance(value, list) else value
-        profile = dataclasses.replace(profile, **typed)
+        current = {f.name: getattr(profile, f.name) for f in dataclasses.fields(StudyProfile)}
+        typed = {  # JSON lists stand for the tuple fields
+            key: tuple(value) if isinstance(current.get(key), tuple) and isinstance(value, list) else value
+            for key, value in overrides.items()
+        }
+        profile = build(StudyProfile, {**current, **typed})
     for method in profile.methods:
         if method not in ("tcp", "dtcp"):
             raise ConfigError(None, "methods", "tcp and/or dtcp", method)
@@ -229,10 +225,10 @@ def get_profile(name: str, overrides: dict[str, Any] | None = None) -> StudyProf
     if profile.collect_perturb is not None:
         from dtcp_bench.data.collect import PerturbConfig
 
-        build_checked(PerturbConfig, profile.collect_perturb, "collect_perturb")
+        build(PerturbConfig, profile.collect_perturb, "collect_perturb")
     from dtcp_bench.policy.controllers import ControllerConfig
 
-    build_checked(ControllerConfig, profile.controller, "controller")
+    build(ControllerConfig, profile.controller, "controller")
     for name in ("select_every_epochs", "curve_every_epochs"):
         value = getattr(profile, name)
         if not isinstance(value, int) or isinstance(value, bool) or value < 0:
@@ -256,7 +252,7 @@ def train_config(profile: StudyProfile, out: Path, run: str, model: str, seed: i
             raise ConfigError(None, f"train.{name}", "a field the profile sets itself, not under train", name)
     curve = profile.curve_every_epochs if run == profile.runs()[0][0] else 0
     keep_every = math.gcd(curve, profile.select_every_epochs)  # gcd(n, 0) = n; 0 when both are off
-    return build_checked(
+    return build(
         TrainConfig,
         {
             "data": out / "data",
@@ -268,7 +264,7 @@ def train_config(profile: StudyProfile, out: Path, run: str, model: str, seed: i
             "keep_top_k": profile.keep_top_k,
             "device": "cpu",
             "diversity_weight": lam,
-            "network": build_checked(TCPConfig, network, "network"),
+            "network": build(TCPConfig, network, "network"),
             **({"keep_every_epochs": keep_every} if keep_every else {}),
             **extra,
         },

@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from dtcp_bench.config import CONFIG, Real, pydantic_dataclass
 from dtcp_bench.data.recorder import RecordingWrapper
 from dtcp_bench.data.writer import DatasetRoot, load_episode
 from dtcp_bench.errors import ConfigError, DtcpBenchError
@@ -78,7 +79,7 @@ def git_sha() -> str | None:
     return result.stdout.strip() or None
 
 
-@dataclass(frozen=True)
+@pydantic_dataclass(frozen=True, config=CONFIG)
 class PerturbConfig:
     """Recovery data (DART, Laskey et al. 2017, in the form driving datasets use: LBC, TransFuser): at random
     moments the steer actually executed is the expert's plus a constant offset for a short while; the expert
@@ -87,17 +88,17 @@ class PerturbConfig:
     frame whose 2 s of future waypoints run through one (those labels show the offset, not the expert), and
     keeps the recovery that follows. Seeded from the episode seed."""
 
-    rate: float = 0.1  # [1/s] perturbations started per second of driving (at speed)
-    min_duration: float = 0.5  # [s]
-    max_duration: float = 1.5  # [s]
-    min_steer: float = 0.1  # [-] |steer offset| drawn uniformly in [min_steer, max_steer], random sign
-    max_steer: float = 0.3  # [-]
-    min_speed: float = 2.0  # [m/s] no perturbation starts below this speed
+    rate: Real = 0.1  # [1/s] perturbations started per second of driving (at speed)
+    min_duration: Real = 0.5  # [s]
+    max_duration: Real = 1.5  # [s]
+    min_steer: Real = 0.1  # [-] |steer offset| drawn uniformly in [min_steer, max_steer], random sign
+    max_steer: Real = 0.3  # [-]
+    min_speed: Real = 2.0  # [m/s] no perturbation starts below this speed
 
-    def __post_init__(self) -> None:
+    def __post_init__(self) -> None:  # the types are checked already (config.CONFIG)
         for name in ("rate", "min_duration", "max_duration", "min_steer", "max_steer", "min_speed"):
             value = getattr(self, name)
-            if not isinstance(value, (int, float)) or isinstance(value, bool) or not value >= 0:
+            if not value >= 0:
                 raise ConfigError(None, f"perturb.{name}", "a non-negative number", value)
         if self.max_duration < self.min_duration or self.max_steer < self.min_steer:
             raise ConfigError(None, "perturb", "min_* <= max_*", dataclasses.asdict(self))

@@ -348,12 +348,16 @@ def test_cli_values_are_checked_before_any_work(
 
 
 def test_a_valid_profile_override_passes_the_check() -> None:
-    from dtcp_bench.cli import check_profile
-    from dtcp_bench.study import get_profile
+    from dtcp_bench.cli import check_overrides, check_profile
+    from dtcp_bench.study import StudyProfile, get_profile
 
     check_profile(get_profile("smoke", {"epochs": 3, "eval_seeds": [0, 1], "lr": 1}))
+    # a profile of the wrong type is not built at all (StudyProfile checks its own types) ...
+    with pytest.raises(ConfigError, match=r"key 'interpret_stride': expected an integer, got 2\.5"):
+        get_profile("smoke", {"interpret_stride": 2.5})
+    # ... and the CLI, which checks its --set values first, names its option
     with pytest.raises(ConfigError, match=r"--set interpret_stride': expected an integer, got 2\.5"):
-        check_profile(get_profile("smoke", {"interpret_stride": 2.5}))
+        check_overrides(StudyProfile, {"interpret_stride": 2.5})
 
 
 def test_data_verify_on_a_missing_folder_is_a_problem_not_a_traceback(tmp_path: Path) -> None:
