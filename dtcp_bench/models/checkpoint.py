@@ -61,15 +61,20 @@ def model_config_to_dict(config: TCPConfig) -> dict[str, Any]:
     return asdict(config)
 
 
-def model_config_from_dict(data: dict[str, Any], path: str | Path) -> TCPConfig:
-    """The checkpoint's ``model_config`` as a TCPConfig (its lists made tuples again); an unknown key or a
-    wrong value is a CheckpointError naming the file and the key."""
+def model_config_values(data: dict[str, Any]) -> dict[str, Any]:
+    """A recorded ``model_config`` as TCPConfig values: its (JSON) lists made tuples again."""
     values = dict(data)
     for key in ("image_size", "semantic_size"):
         if isinstance(values.get(key), list):
             values[key] = tuple(values[key])
+    return values
+
+
+def model_config_from_dict(data: dict[str, Any], path: str | Path) -> TCPConfig:
+    """The checkpoint's ``model_config`` as a TCPConfig; an unknown key or a wrong value is a
+    CheckpointError naming the file and the key."""
     try:
-        return build(TCPConfig, values, "model_config")
+        return build(TCPConfig, model_config_values(data), "model_config")
     except ConfigError as exc:
         raise CheckpointError(path, f"model_config is invalid: {exc.detail}") from None
 

@@ -33,8 +33,8 @@ from dtcp_bench.models import TCP, LossWeights, ModelKind, TCPConfig, TCPOutputs
 from dtcp_bench.models.checkpoint import (
     CheckpointError,
     load_state_strict,
-    model_config_from_dict,
     model_config_to_dict,
+    model_config_values,
     read_checkpoint,
     save_atomic,
     versions,
@@ -181,7 +181,7 @@ class TrainConfig:
         if isinstance(values.get("data"), str):
             values["data"] = Path(values["data"])
         if isinstance(values.get("network"), dict):
-            values["network"] = model_config_from_dict(values["network"], path)
+            values["network"] = model_config_values(values["network"])  # errors: train_config.network.*
         try:
             return build(cls, values, "train_config")
         except ConfigError as exc:
