@@ -191,52 +191,15 @@ class RuleBasedExpert:
         near = (geo.s > s_e - EGO_LENGTH) & (geo.s < s_e + 15.0)
         if np.any(np.abs(offsets[near]) > 0.3) and v_target > cfg.pass_speed:
             v_target, stop_reason = cfg.pass_speed, "passing"
-        constraints: list[tuple[float, float, str, bool]] = []  # (distance, speed there, reason, physical)
-        constraints += self._light_and_stop_constraints(geo, priv, s_e, speed, now)
-        yield_c = self._yield_constraint(geo, priv, actors, s_e, speed, now)
-        if yield_c is not None:
-            constraints.append(yield_c)
-        constraints += self._corridor_constraints(geo, offsets, actors, s_e, speed, now)
-
+        constraints = self._stopping_constraints(geo, priv, actors, offsets, s_e, speed, now)
         creeping = self._stand_since is not None and now - self._stand_since > cfg.creep_after
         if creeping:
-            kept = []
-            for d, v_there, reason, physical in constraints:
-                rule = reason.startswith(("red", "stop_sign"))
-                if rule or (physical and d < cfg.creep_clearance):
-                    kept.append((d, v_there, reason, physical))
-            constraints = kept
+            constraints = self._creep_constraints(constraints)
             v_target = min(v_target, cfg.creep_speed)
-
-        a_cap = math.inf  # an upper bound on acceleration from stopping constraints
-        reason, reason_distance = stop_reason, None
-        for d, v_there, why, _ in constraints:
-            v_allow = math.sqrt(max(v_there, 0.0) ** 2 + 2 * cfg.stop_decel * max(d, 0.0))
-            if d <= 0.0 and v_there <= 0.0:
-                v_allow = 0.0
-            if v_allow < v_target:
-                v_target, reason, reason_distance = v_allow, why, d
-            if speed > v_there:
-                need = (speed**2 - v_there**2) / (2 * max(d, 0.05))
-                if need > cfg.stop_decel:
-                    a_cap = min(a_cap, -need)
+        v_target, reason, reason_distance, a_cap = self._bind(constraints, v_target, stop_reason, speed)
         accel = self._speed_control(v_target, speed, a_cap)
-
-        # deadlock bookkeeping: standing still for a reason that is not a red light or a physical block
-        if speed < 0.1:
-            if self._stand_since is None:
-                self._stand_since = now
-            if reason.startswith("red") or reason.startswith("stop_sign"):
-                self._stand_since = now
-        else:
-            self._stand_since = None
-
-        if accel >= 0:
-            throttle, brake = min(accel / MAX_ACCELERATION, 1.0), 0.0
-        else:
-            throttle, brake = 0.0, min(-accel / MAX_DECELERATION, 1.0)
-        if v_target <= 0.0 and speed < cfg.hold_speed:
-            throttle, brake = 0.0, 1.0
+        self._track_standstill(speed, reason, now)
+        throttle, brake = self._pedals(accel, v_target, speed)
         self.debug = {
             "s": s_e,
             "lat": lat_e,
@@ -251,6 +214,81 @@ class RuleBasedExpert:
         control = np.array([throttle, brake, steer], dtype=np.float32)
         self.last_outputs = synthetic_beta(control, cfg.beta_concentration)
         return control
+
+    # ---------------------------------------------------------------- act's steps
+    def _stopping_constraints(
+        self,
+        geo: _RouteGeometry,
+        priv: dict[str, Any],
+        actors: list[Any],
+        offsets: np.ndarray,
+        s_e: float,
+        speed: float,
+        now: float,
+    ) -> list[tuple[float, float, str, bool]]:
+        """Every stopping constraint: (distance of the front bumper, speed there, reason, physical)."""
+        constraints: list[tuple[float, float, str, bool]] = []
+        constraints += self._light_and_stop_constraints(geo, priv, s_e, speed, now)
+        yield_c = self._yield_constraint(geo, priv, actors, s_e, speed, now)
+        if yield_c is not None:
+            constraints.append(yield_c)
+        constraints += self._corridor_constraints(geo, offsets, actors, s_e, speed, now)
+        return constraints
+
+    def _creep_constraints(
+        self, constraints: list[tuple[float, float, str, bool]]
+    ) -> list[tuple[float, float, str, bool]]:
+        """While creeping: only traffic rules and physical blocks closer than ``creep_clearance`` count."""
+        kept = []
+        for d, v_there, reason, physical in constraints:
+            rule = reason.startswith(("red", "stop_sign"))
+            if rule or (physical and d < self.config.creep_clearance):
+                kept.append((d, v_there, reason, physical))
+        return kept
+
+    def _bind(
+        self,
+        constraints: list[tuple[float, float, str, bool]],
+        v_target: float,
+        reason: str,
+        speed: float,
+    ) -> tuple[float, str, float | None, float]:
+        """(target speed, its reason, distance of the binding constraint, acceleration cap) after every
+        constraint: the speed that still stops in time at ``stop_decel``, braking harder when needed."""
+        cfg = self.config
+        a_cap = math.inf  # an upper bound on acceleration from stopping constraints
+        reason_distance = None
+        for d, v_there, why, _ in constraints:
+            v_allow = math.sqrt(max(v_there, 0.0) ** 2 + 2 * cfg.stop_decel * max(d, 0.0))
+            if d <= 0.0 and v_there <= 0.0:
+                v_allow = 0.0
+            if v_allow < v_target:
+                v_target, reason, reason_distance = v_allow, why, d
+            if speed > v_there:
+                need = (speed**2 - v_there**2) / (2 * max(d, 0.05))
+                if need > cfg.stop_decel:
+                    a_cap = min(a_cap, -need)
+        return v_target, reason, reason_distance, a_cap
+
+    def _track_standstill(self, speed: float, reason: str, now: float) -> None:
+        """Deadlock bookkeeping: standing still for a reason that is not a red light or a stop sign."""
+        if speed < 0.1:
+            if self._stand_since is None:
+                self._stand_since = now
+            if reason.startswith("red") or reason.startswith("stop_sign"):
+                self._stand_since = now
+        else:
+            self._stand_since = None
+
+    def _pedals(self, accel: float, v_target: float, speed: float) -> tuple[float, float]:
+        """(throttle, brake) of an acceleration [m/s²]; held with the brake at a standstill target."""
+        if accel >= 0:
+            throttle, brake = min(accel / MAX_ACCELERATION, 1.0), 0.0
+        else:
+            throttle, brake = 0.0, min(-accel / MAX_DECELERATION, 1.0)
+        if v_target <= 0.0 and speed < self.config.hold_speed:
+            throttle, brake = 0.0, 1.0
+        return throttle, brake
 
     # ---------------------------------------------------------------- geometry
     def _build_geometry(self, route: Any, town: Any) -> _RouteGeometry:
