@@ -13,7 +13,7 @@ import itertools
 import math
 from dataclasses import dataclass
 from functools import cached_property
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -433,58 +433,90 @@ def static_layers(town: Town, pixels_per_metre: float = STATIC_PIXELS_PER_METRE)
     return _STATIC_CACHE[key]
 
 
-def render_static_layers(town: Town, pixels_per_metre: float = STATIC_PIXELS_PER_METRE) -> StaticLayers:
-    """Rasterise the town's ground: grass, sidewalks, asphalt, lane lines, crosswalks and stop lines."""
-    from highway_env.road.lane import LineType
+class _Canvas:
+    """The three town-sized layers being painted (RGB, semantic class, flags) and their world → pixel map."""
 
-    xmin, ymin, xmax, ymax = town.bounds
-    ppm = float(pixels_per_metre)
-    width = math.ceil((xmax - xmin) * ppm) + 2
-    height = math.ceil((ymax - ymin) * ppm) + 2
-    origin = (xmin - 1.0 / ppm, ymin - 1.0 / ppm)  # one background pixel of border all round
-    rgb = np.empty((height, width, 3), dtype=np.uint8)
-    rgb[:] = GRASS
-    sem = np.full((height, width), SemanticClass.OTHER, dtype=np.uint8)
-    flags = np.zeros((height, width), dtype=np.uint8)
+    def __init__(self, town: Town, pixels_per_metre: float) -> None:
+        xmin, ymin, xmax, ymax = town.bounds
+        self.ppm = ppm = float(pixels_per_metre)
+        self.width = math.ceil((xmax - xmin) * ppm) + 2
+        self.height = math.ceil((ymax - ymin) * ppm) + 2
+        self.origin = (xmin - 1.0 / ppm, ymin - 1.0 / ppm)  # one background pixel of border all round
+        self.rgb = np.empty((self.height, self.width, 3), dtype=np.uint8)
+        self.rgb[:] = GRASS
+        self.sem = np.full((self.height, self.width), SemanticClass.OTHER, dtype=np.uint8)
+        self.flags = np.zeros((self.height, self.width), dtype=np.uint8)
 
-    def px(points: np.ndarray) -> np.ndarray:
-        return (np.asarray(points, dtype=np.float64) - np.array(origin)) * ppm
+    def px(self, points: np.ndarray) -> np.ndarray:
+        return (np.asarray(points, dtype=np.float64) - np.array(self.origin)) * self.ppm
+
+    def convex(self, polygon: np.ndarray) -> Footprint | None:
+        """The footprint of a convex world polygon."""
+        return convex_footprint(self.px(polygon), self.height, self.width)
+
+    def polyline(self, points: np.ndarray, half_width_px: float) -> Footprint | None:
+        """The footprint of a world polyline of half-width ``half_width_px`` pixels."""
+        return polyline_footprint(self.px(points), half_width_px, self.height, self.width)
 
     def fill(
-        fp: Footprint | None, colour: tuple[int, int, int] | None, cls: int | None, flag: int = 0
+        self, fp: Footprint | None, colour: tuple[int, int, int] | None, cls: int | None, flag: int = 0
     ) -> None:
         if fp is None:
             return
         if colour is not None:
-            paint(rgb, fp, colour)
+            paint(self.rgb, fp, colour)
         if cls is not None:
-            paint(sem, fp, cls)
+            paint(self.sem, fp, cls)
         if flag:
-            flags[fp.rows, fp.cols] |= (fp.mask * flag).astype(np.uint8)
+            self.flags[fp.rows, fp.cols] |= (fp.mask * flag).astype(np.uint8)
 
+
+def render_static_layers(town: Town, pixels_per_metre: float = STATIC_PIXELS_PER_METRE) -> StaticLayers:
+    """Rasterise the town's ground: grass, sidewalks, asphalt, lane lines, crosswalks and stop lines."""
+    canvas = _Canvas(town, pixels_per_metre)
     for sw in town.sidewalks:
-        fill(convex_footprint(px(sw.polygon), height, width), SIDEWALK_GREY, SemanticClass.SIDEWALK)
-
-    # asphalt: road rectangles, junction boxes, then every lane of every edge (ring annulus, entry/exit arcs)
-    for poly in town.road_polygons:
-        fill(convex_footprint(px(poly), height, width), ASPHALT, SemanticClass.ROAD, FLAG_ROAD)
-    for j in town.junctions.values():
-        if j.kind in (JunctionKind.SIGNALISED, JunctionKind.STOP, JunctionKind.UNCONTROLLED):
-            fill(convex_footprint(px(j.box), height, width), ASPHALT, SemanticClass.ROAD, FLAG_ROAD)
+        canvas.fill(canvas.convex(sw.polygon), SIDEWALK_GREY, SemanticClass.SIDEWALK)
     graph = town.network.graph  # type: ignore[attr-defined]
     lanes = [(a, b, lane) for a in graph for b in graph[a] for lane in graph[a][b]]
+    _paint_asphalt(canvas, town, lanes)
+    _paint_lane_markings(canvas, town, lanes)
+    _paint_crosswalks(canvas, town)
+    # stop lines: stop-controlled approaches are STOP_MARKING, signalised ones ROADLINE (the camera colours)
+    for k, appr in enumerate(town.approaches):
+        cls = SemanticClass.STOP_MARKING if appr.kind == JunctionKind.STOP else SemanticClass.ROADLINE
+        fp = canvas.convex(stop_line_quad(town, k, STOP_LINE_WIDTH))
+        canvas.fill(fp, LINE_WHITE, cls)
+        paint(canvas.flags, fp, FLAG_ROAD)
+    # keep a background border: samples outside the town are clipped onto it
+    for edge in ((0, slice(None)), (-1, slice(None)), (slice(None), 0), (slice(None), -1)):
+        canvas.rgb[edge] = GRASS
+        canvas.sem[edge] = SemanticClass.OTHER
+        canvas.flags[edge] = 0
+    return StaticLayers(town.name, canvas.ppm, canvas.origin, canvas.rgb, canvas.sem, canvas.flags)
+
+
+def _paint_asphalt(canvas: _Canvas, town: Town, lanes: list[tuple[str, str, Any]]) -> None:
+    """Asphalt: road rectangles, junction boxes, then every lane of every edge (ring annulus, entry/exit
+    arcs)."""
+    for poly in town.road_polygons:
+        canvas.fill(canvas.convex(poly), ASPHALT, SemanticClass.ROAD, FLAG_ROAD)
+    for j in town.junctions.values():
+        if j.kind in (JunctionKind.SIGNALISED, JunctionKind.STOP, JunctionKind.UNCONTROLLED):
+            canvas.fill(canvas.convex(j.box), ASPHALT, SemanticClass.ROAD, FLAG_ROAD)
     for _, _, lane in lanes:
         half = float(lane.width_at(0.0)) / 2
-        fill(
-            polyline_footprint(px(lane_centre_line(lane)), half * ppm, height, width),
-            ASPHALT,
-            SemanticClass.ROAD,
-            FLAG_ROAD,
-        )
+        fp = canvas.polyline(lane_centre_line(lane), half * canvas.ppm)
+        canvas.fill(fp, ASPHALT, SemanticClass.ROAD, FLAG_ROAD)
 
-    # lane markings from highway-env's line types
+
+def _paint_lane_markings(canvas: _Canvas, town: Town, lanes: list[tuple[str, str, Any]]) -> None:
+    """Lane markings from highway-env's line types: the first lane's left line of a road is the yellow
+    centre line, every other line white; striped lines dashed."""
+    from highway_env.road.lane import LineType
+
+    graph = town.network.graph  # type: ignore[attr-defined]
     road_edges = {k for k, e in town.edges.items() if e.kind == "road"}
-    hw = MARKING_WIDTH / 2 * ppm
+    hw = MARKING_WIDTH / 2 * canvas.ppm
     for a, b, lane in lanes:
         half = float(lane.width_at(0.0)) / 2
         for side, lateral in ((0, -half), (1, half)):
@@ -499,18 +531,17 @@ def render_static_layers(town: Town, pixels_per_metre: float = STATIC_PIXELS_PER
             else:
                 pieces = [lane_offset_line(lane, lateral)]
             for piece in pieces:
-                fill(
-                    polyline_footprint(px(piece), hw, height, width),
-                    colour,
-                    SemanticClass.ROADLINE,
-                    FLAG_ROAD | FLAG_LANE_MARKING,
-                )
+                fp = canvas.polyline(piece, hw)
+                canvas.fill(fp, colour, SemanticClass.ROADLINE, FLAG_ROAD | FLAG_LANE_MARKING)
 
-    # crosswalks: the whole band is CROSSWALK; zebra stripes along the traffic, spaced along the walking line
+
+def _paint_crosswalks(canvas: _Canvas, town: Town) -> None:
+    """Crosswalks: the whole band is CROSSWALK; zebra stripes along the traffic, spaced along the walking
+    line."""
     for cw in town.crosswalks:
-        fp = convex_footprint(px(cw.polygon), height, width)
-        fill(fp, ASPHALT, SemanticClass.CROSSWALK)
-        paint(flags, fp, FLAG_ROAD)  # lane lines stop at the crosswalk
+        fp = canvas.convex(cw.polygon)
+        canvas.fill(fp, ASPHALT, SemanticClass.CROSSWALK)
+        paint(canvas.flags, fp, FLAG_ROAD)  # lane lines stop at the crosswalk
         walk = (cw.end - cw.start) / np.linalg.norm(cw.end - cw.start)
         poly = cw.polygon
         extents = (poly - poly.mean(axis=0)) @ walk
@@ -523,21 +554,7 @@ def render_static_layers(town: Town, pixels_per_metre: float = STATIC_PIXELS_PER
         ):
             c = centre + walk * (t + ZEBRA_STRIPE / 2)
             stripe = segment_quad(c - across * depth, c + across * depth, ZEBRA_STRIPE / 2)
-            fill(convex_footprint(px(stripe), height, width), LINE_WHITE, None)
-
-    # stop lines: stop-controlled approaches are STOP_MARKING, signalised ones ROADLINE (the camera colours)
-    for k, appr in enumerate(town.approaches):
-        cls = SemanticClass.STOP_MARKING if appr.kind == JunctionKind.STOP else SemanticClass.ROADLINE
-        fp = convex_footprint(px(stop_line_quad(town, k, STOP_LINE_WIDTH)), height, width)
-        fill(fp, LINE_WHITE, cls)
-        paint(flags, fp, FLAG_ROAD)
-
-    # keep a background border: samples outside the town are clipped onto it
-    for edge in ((0, slice(None)), (-1, slice(None)), (slice(None), 0), (slice(None), -1)):
-        rgb[edge] = GRASS
-        sem[edge] = SemanticClass.OTHER
-        flags[edge] = 0
-    return StaticLayers(town.name, ppm, origin, rgb, sem, flags)
+            canvas.fill(canvas.convex(stripe), LINE_WHITE, None)
 
 
 # ------------------------------------------------------------------------------------------------------------
