@@ -129,42 +129,33 @@ class TCP(nn.Module):
         policy = self.policy_head(feature)
         return self.dist_alpha(policy), self.dist_beta(policy)
 
-    def forward(
-        self,
-        image: torch.Tensor,  # (B, 3, H, W) normalised
-        speed: torch.Tensor,  # (B,) [m/s]
-        target_point: torch.Tensor,  # (B, 2) [m] ego frame
-        command: torch.Tensor,  # (B, num_commands) one-hot
-        future: bool = True,
-    ) -> TCPOutputs:
-        """All outputs; ``future=False`` skips the control branch's future steps (training signal only: the
-        agent acts on step 0), so ``future_*`` come back with 0 steps. Step-0 outputs are the same."""
-        batch = image.shape[0]
-        embedding, feature_map = self.perception(image)
-        if tuple(feature_map.shape[2:]) != self.map_size:
-            raise ValueError(
-                f"image {tuple(image.shape[2:])} gives a {tuple(feature_map.shape[2:])} feature map; "
-                f"this TCP was built for image_size={self.config.image_size} (map {self.map_size})"
-            )
-        m = self.measurements(self.state(speed, target_point, command))
-
-        # trajectory branch: GRU over waypoints, the target point fed at every step
-        j_traj = self.join_traj(torch.cat([embedding, m], dim=1))
-        h_traj, position = j_traj, j_traj.new_zeros(batch, 2)
+    def _trajectory(
+        self, j_traj: torch.Tensor, target_point: torch.Tensor
+    ) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """The trajectory branch: a GRU over waypoints, the target point fed at every step. Returns the
+        waypoints (B, pred_len, 2) and the hidden state of each step (the future attention reads them)."""
+        h_traj, position = j_traj, j_traj.new_zeros(j_traj.shape[0], 2)
         waypoints, traj_hidden = [], []
         for _ in range(self.config.pred_len):
             h_traj = self.decoder_traj(torch.cat([position, target_point], dim=1), h_traj)
             position = position + self.output_traj(h_traj)
             waypoints.append(position)
             traj_hidden.append(h_traj)
+        return torch.stack(waypoints, dim=1), traj_hidden
 
-        # control branch, current step: attention from the measurements
-        attention = self.init_att(m).view(batch, 1, *self.map_size)
-        weighted_map = feature_map * attention
-        j_ctrl = self.join_ctrl(torch.cat([weighted_map.sum(dim=(2, 3)), m], dim=1))
-        alpha, beta = self._dist(j_ctrl)
-
-        # control branch, future steps: attention from control + trajectory GRU hidden states
+    def _future_control(
+        self,
+        j_ctrl: torch.Tensor,
+        alpha: torch.Tensor,
+        beta: torch.Tensor,
+        traj_hidden: list[torch.Tensor],
+        feature_map: torch.Tensor,
+        future: bool,
+    ) -> dict[str, torch.Tensor]:
+        """The control branch's future steps, attention from the control and trajectory GRU hidden states:
+        feature, alpha, beta, attention and weighted map per step, stacked on dim 1 (0 steps unless
+        ``future``)."""
+        batch = j_ctrl.shape[0]
         x, step_alpha, step_beta = j_ctrl, alpha, beta
         h_ctrl = j_ctrl.new_zeros(batch, self.config.feature_dim)
         future_out: dict[str, list[torch.Tensor]] = {
@@ -185,19 +176,47 @@ class TCP(nn.Module):
                 future_out, (x, step_alpha, step_beta, att_t[:, 0], weighted_t), strict=True
             ):
                 future_out[key].append(value)
+        if future:
+            return {k: torch.stack(v, dim=1) for k, v in future_out.items()}
+        steps = j_ctrl.new_zeros(batch, 0)
+        return {
+            "feature": steps[:, :, None].expand(batch, 0, self.config.feature_dim),
+            "alpha": steps[:, :, None].expand(batch, 0, self.config.action_dim),
+            "beta": steps[:, :, None].expand(batch, 0, self.config.action_dim),
+            "attention": steps[:, :, None, None].expand(batch, 0, *self.map_size),
+            "weighted": steps[:, :, None, None, None].expand(batch, 0, *feature_map.shape[1:]),
+        }
 
-        if not future:
-            steps = j_ctrl.new_zeros(batch, 0)
-            empty = {
-                "feature": steps[:, :, None].expand(batch, 0, self.config.feature_dim),
-                "alpha": steps[:, :, None].expand(batch, 0, self.config.action_dim),
-                "beta": steps[:, :, None].expand(batch, 0, self.config.action_dim),
-                "attention": steps[:, :, None, None].expand(batch, 0, *self.map_size),
-                "weighted": steps[:, :, None, None, None].expand(batch, 0, *feature_map.shape[1:]),
-            }
-        stack = {k: torch.stack(v, dim=1) if v else empty[k] for k, v in future_out.items()}
+    def forward(
+        self,
+        image: torch.Tensor,  # (B, 3, H, W) normalised
+        speed: torch.Tensor,  # (B,) [m/s]
+        target_point: torch.Tensor,  # (B, 2) [m] ego frame
+        command: torch.Tensor,  # (B, num_commands) one-hot
+        future: bool = True,
+    ) -> TCPOutputs:
+        """All outputs; ``future=False`` skips the control branch's future steps (training signal only: the
+        agent acts on step 0), so ``future_*`` come back with 0 steps. Step-0 outputs are the same."""
+        batch = image.shape[0]
+        embedding, feature_map = self.perception(image)
+        if tuple(feature_map.shape[2:]) != self.map_size:
+            raise ValueError(
+                f"image {tuple(image.shape[2:])} gives a {tuple(feature_map.shape[2:])} feature map; "
+                f"this TCP was built for image_size={self.config.image_size} (map {self.map_size})"
+            )
+        m = self.measurements(self.state(speed, target_point, command))
+
+        j_traj = self.join_traj(torch.cat([embedding, m], dim=1))
+        waypoints, traj_hidden = self._trajectory(j_traj, target_point)
+
+        # control branch, current step: attention from the measurements
+        attention = self.init_att(m).view(batch, 1, *self.map_size)
+        weighted_map = feature_map * attention
+        j_ctrl = self.join_ctrl(torch.cat([weighted_map.sum(dim=(2, 3)), m], dim=1))
+        alpha, beta = self._dist(j_ctrl)
+        stack = self._future_control(j_ctrl, alpha, beta, traj_hidden, feature_map, future)
         return TCPOutputs(
-            waypoints=torch.stack(waypoints, dim=1),
+            waypoints=waypoints,
             alpha=alpha,
             beta=beta,
             future_alpha=stack["alpha"],
