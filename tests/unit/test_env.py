@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 
 import gymnasium as gym
@@ -9,6 +11,7 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
+from dtcp_bench.errors import ConfigError
 from dtcp_bench.sensors.camera import ACTOR_REACH
 from dtcp_bench.types import ActorKind, JunctionKind, LightState, RoadOption
 from dtcp_bench.world.actors import Pedestrian, StaticObstacle, TownVehicle, actor_kind
@@ -82,6 +85,45 @@ def test_malformed_actions_are_refused():
 def test_unknown_config_key_is_refused_with_suggestion():
     with pytest.raises(Exception, match='Did you mean "vehicles"'):
         resolve_config({"vehicle": 3})
+
+
+# sha256 of json.dumps(resolve_config(...)) before the config became pydantic models: results manifests hash
+# this dict, so its key order, its values and their int/float types must never change by accident
+RESOLVED_CONFIG_SHA256 = {
+    "default": "af9e3c13fb2874c7bdd60dc8929bf9c99879ef44b31ff7d9f5b3ffb8627468c9",
+    "lite": "7bf42c00005ec9465a84e3c95b34c6c7e68549977acfaddd5789c44f5774f4fd",
+}
+
+
+@pytest.mark.parametrize("preset", sorted(RESOLVED_CONFIG_SHA256))
+def test_resolved_config_is_the_same_dict_as_ever(preset):
+    resolved = json.dumps(resolve_config({"preset": preset}), sort_keys=False)
+    assert hashlib.sha256(resolved.encode()).hexdigest() == RESOLVED_CONFIG_SHA256[preset]
+
+
+def test_config_values_are_kept_as_given_and_nested_tables_merge():
+    resolved = resolve_config({"start_offset": 5, "route_length": (100, 200), "camera": {"width": 96}})
+    assert resolved["start_offset"] == 5 and type(resolved["start_offset"]) is int
+    assert resolved["route_length"] == (100, 200)
+    camera = {"width": 96, "height": 128, "pixels_per_metre": 3.0, "ego_row_fraction": 0.8}
+    assert resolved["camera"] == camera
+    assert list(resolved) == list(resolve_config(None))
+
+
+@pytest.mark.parametrize(
+    ("overrides", "key", "words"),
+    [
+        ({"camera": {"widht": 96}}, "camera.widht", 'Did you mean "width"'),
+        ({"vehicles": "3"}, "vehicles", "expected an integer"),
+        ({"bev": {"size": 2.5}}, "bev.size", "expected an integer"),
+        ({"render_camera": "yes"}, "render_camera", "expected true or false"),
+        ({"simulation_frequency": 15}, "simulation_frequency", "a multiple of policy_frequency"),
+    ],
+)
+def test_bad_config_values_are_refused_naming_the_key(overrides, key, words):
+    with pytest.raises(ConfigError, match=words) as info:
+        resolve_config(overrides)
+    assert info.value.key == key
 
 
 def _rollout(seed: int, steps: int, **config):
