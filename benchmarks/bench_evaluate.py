@@ -101,7 +101,7 @@ def main() -> None:
         tn, sn = timed(agent, suite, seeds, root / "wn", args.workers)
         ray_figures: dict[str, float | bool] = {}
         if args.ray:
-            from dtcp_bench.evaluate.ray_backend import ensure_ray
+            from dtcp_bench.rollout.workers import ensure_ray
 
             t0 = time.perf_counter()
             ensure_ray(args.workers)

@@ -84,7 +84,7 @@ def checkpoint(folder: Path) -> Path:
 
 def drive(agent: Any, requests: list[Any], steps: int, lockstep: bool) -> tuple[int, float]:
     """(ticks stepped over all routes, seconds): each route for ``steps`` ticks or until it ends."""
-    from dtcp_bench.evaluate.scorer import RouteScorer
+    from dtcp_bench.rollout.scorer import RouteScorer
     from dtcp_bench.world.env import RouteDriveEnv
 
     envs = [RouteDriveEnv() for _ in requests]

@@ -172,7 +172,7 @@ def check_profile(profile: Any) -> None:
             raise ConfigError(
                 None, "--set diversity_weights", "numbers >= 0", list(profile.diversity_weights)
             )
-    from dtcp_bench.evaluate.agent_spec import load_agent_spec
+    from dtcp_bench.rollout.agent_spec import load_agent_spec
     from dtcp_bench.world.suite import load_suite
 
     for key in ("qualify_suite", "collect_suite", "select_suite", "eval_suite"):
@@ -281,8 +281,9 @@ def evaluate_cmd(
     ),
 ) -> None:
     """Evaluate an agent on every route x seed of a suite, scored as CARLA Leaderboard 1.0."""
-    from dtcp_bench.evaluate import evaluate, parse_seeds
+    from dtcp_bench.evaluate import evaluate
     from dtcp_bench.evaluate.tables import render_tables
+    from dtcp_bench.rollout.seeds import parse_seeds
     from dtcp_bench.scoring import get_criteria
 
     try:
@@ -532,7 +533,7 @@ def select_cmd(
     global DS as RUN/selected.pt, with RUN/selection.json (every candidate's DS) and RUN/selected.toml.
 
     Candidate results go to RUN/select/CANDIDATE and resume when re-run."""
-    from dtcp_bench.evaluate import parse_seeds
+    from dtcp_bench.rollout.seeds import parse_seeds
     from dtcp_bench.study import SelectionSetup, select_runs, write_student_spec
 
     try:
@@ -699,9 +700,9 @@ def interpret_cmd(
 ) -> None:
     """EigenCam of every agent on its own runs (or a shared driver's frames): Shared Interest (Table 3),
     concept IoU, saliency-steering correlation with Fisher's z (Table 4) and a figure."""
-    from dtcp_bench.evaluate import parse_seeds
     from dtcp_bench.evaluate.interpret_run import TABLES_MD, interpret
     from dtcp_bench.report.interpret import InterpretConfig
+    from dtcp_bench.rollout.seeds import parse_seeds
 
     try:
         check_out_dir(out)
@@ -731,7 +732,7 @@ def interpret_cmd(
 
 
 def _mount_expert() -> None:
-    from dtcp_bench.experts.roach.cli import app as expert_app
+    from dtcp_bench.expert_cli import app as expert_app
 
     app.add_typer(expert_app, name="expert", help="The Roach-style RL expert: train, qualify.")
 

@@ -373,7 +373,7 @@ def _step(
 
 
 def _spec_identity(spec_path: str) -> dict[str, Any]:
-    from dtcp_bench.evaluate.agent_spec import load_agent_spec
+    from dtcp_bench.rollout.agent_spec import load_agent_spec
 
     spec = load_agent_spec(spec_path)
     return {"name": spec.name, "spec_hash": spec.spec_hash}
@@ -383,8 +383,8 @@ def qualify_expert(profile: StudyProfile, out: Path) -> dict[str, Any]:
     """The expert's qualification verdict: reused from its stored verdict (beside its checkpoint, or from
     an earlier run of this study) when it covers this spec (same spec hash), suite and threshold; otherwise
     evaluated now."""
-    from dtcp_bench.evaluate.agent_spec import load_agent_spec
-    from dtcp_bench.experts.roach.qualify import qualify, verdict_path
+    from dtcp_bench.evaluate.qualify import qualify, verdict_path
+    from dtcp_bench.rollout.agent_spec import load_agent_spec
 
     spec = load_agent_spec(profile.expert)
     stored = verdict_path(spec, out / "qualify")
@@ -463,7 +463,7 @@ def train_students(
         jobs.append((config.to_dict(), str(out / "train" / run)))
     workers = max(1, min(profile.workers, len(jobs)))
     if backend == "ray":
-        from dtcp_bench.evaluate.ray_backend import ensure_ray
+        from dtcp_bench.rollout.workers import ensure_ray
 
         ray = ensure_ray(profile.workers)
         gpus = 1 if ray.cluster_resources().get("GPU", 0) >= 1 else 0
@@ -537,7 +537,7 @@ def _evaluate_one(job: dict[str, Any], workers: int = 1, backend: str = "local")
     """One evaluation: in a worker process on one core (its routes in lockstep when the agent allows), or,
     with ``backend="ray"``, from a driver thread with its route runs as Ray tasks on ``workers`` workers."""
     from dtcp_bench.evaluate import evaluate
-    from dtcp_bench.experts.roach.qualify import global_driving_score
+    from dtcp_bench.evaluate.qualify import global_driving_score
 
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
     summary = evaluate(**job, workers=workers, resume=True, progress=False, backend=backend)
@@ -560,7 +560,7 @@ def evaluate_many(
         if backend == "ray" and jobs:
             from concurrent.futures import ThreadPoolExecutor
 
-            from dtcp_bench.evaluate.ray_backend import ensure_ray
+            from dtcp_bench.rollout.workers import ensure_ray
 
             ensure_ray(workers)  # once, before the threads
             # at most `workers` evaluations at once, each on up to `workers` Ray workers
@@ -575,7 +575,7 @@ def evaluate_many(
                 results[name] = _evaluate_one(job)
                 bar.update(1)
             return results
-        from dtcp_bench.evaluate.runner import single_threaded_pool
+        from dtcp_bench.rollout.workers import single_threaded_pool
 
         names = list(jobs)
         pool = single_threaded_pool(min(workers, len(jobs)), None, ())

@@ -47,8 +47,8 @@ GEOMETRIES = (
 
 def main(argv: list[str] | None = None) -> int:
     from dtcp_bench.data.collect import plan
-    from dtcp_bench.evaluate.scorer import RouteScorer
     from dtcp_bench.experts.rule_based import RuleBasedExpert
+    from dtcp_bench.rollout.scorer import RouteScorer
     from dtcp_bench.sensors.camera import LIGHT_CLASS, Camera, CameraConfig
     from dtcp_bench.types import LightState, SemanticClass
     from dtcp_bench.world.env import RouteDriveEnv

@@ -28,8 +28,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from dtcp_bench.evaluate.qualify import QUALIFICATION_SUFFIX, global_driving_score
 from dtcp_bench.experts.roach.agent import load_policy
-from dtcp_bench.experts.roach.qualify import QUALIFICATION_SUFFIX, global_driving_score
 from dtcp_bench.experts.roach.train import FINAL_NAME, write_agent_spec
 
 NAME = "roach"

@@ -9,7 +9,7 @@ same (seed, k) always replays the same episode, and two collection seeds never s
 command skips the episodes already finished (``DatasetRoot.finished_episode_ids``), after removing what a
 killed run left half-written (``DatasetRoot.cleanup``): a kill -9 loses at most the episodes in flight.
 
-Episodes end when the leaderboard scorer (:class:`~dtcp_bench.evaluate.scorer.RouteScorer`) says the route
+Episodes end when the leaderboard scorer (:class:`~dtcp_bench.rollout.scorer.RouteScorer`) says the route
 is over (completed, deviated, blocked, timed out); the outcome status and DS go into each episode's metadata.
 The manifest's provenance (agent spec hash, suite hash, seed, env config hash, git SHA, package versions)
 must match for a re-run to write into the same root.
@@ -20,8 +20,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
-import subprocess
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
@@ -33,6 +32,16 @@ from dtcp_bench.config import CONFIG, Real, pydantic_dataclass
 from dtcp_bench.data.recorder import RecordingWrapper
 from dtcp_bench.data.writer import DatasetRoot, load_episode
 from dtcp_bench.errors import ConfigError, DtcpBenchError
+from dtcp_bench.provenance import canonical_hash, git_sha, package_versions
+from dtcp_bench.rollout.agent_spec import load_agent, load_agent_spec
+from dtcp_bench.rollout.drive import drive
+from dtcp_bench.rollout.env import for_agent, make_env
+from dtcp_bench.rollout.workers import (
+    check_backend,
+    iter_on_actors,
+    limit_threads,
+    single_threaded_pool,
+)
 
 log = logging.getLogger(__name__)
 
@@ -59,24 +68,6 @@ def collect_episode_seed(seed: int, k: int) -> int:
 def episode_id(route_id: str, episode_seed: int) -> str:
     """Deterministic id of the episode of ``route_id`` driven with ``episode_seed``."""
     return f"{route_id}.s{int(episode_seed)}"
-
-
-def git_sha() -> str | None:
-    """``git rev-parse HEAD`` of the source tree, or None outside a git checkout (or without git)."""
-    try:
-        result = subprocess.run(
-            ["git", "rev-parse", "HEAD"],
-            cwd=Path(__file__).resolve().parent,
-            capture_output=True,
-            text=True,
-            timeout=10,
-            check=False,
-        )
-    except (OSError, subprocess.SubprocessError):
-        return None
-    if result.returncode != 0:
-        return None
-    return result.stdout.strip() or None
 
 
 @pydantic_dataclass(frozen=True, config=CONFIG)
@@ -152,55 +143,54 @@ class Collector:
         semantic: bool | str,
         perturb: PerturbConfig | None = None,
     ) -> None:
-        from dtcp_bench.evaluate.agent_spec import load_agent
-        from dtcp_bench.world.env import RouteDriveEnv
-
         self.spec, self.agent = load_agent(spec_path)
         self.root = root
         self.seed = seed
         self.perturb = perturb
         self.dataset = DatasetRoot(root)  # provenance already written by the parent
-        self.env = RecordingWrapper(
-            RouteDriveEnv(), root, agent=self.agent, semantic=semantic, agent_name=self.spec.name
+        self.recorder = RecordingWrapper(
+            make_env(), root, agent=self.agent, semantic=semantic, agent_name=self.spec.name
         )
+        self.env = for_agent(self.recorder, self.spec.privileged, self.spec.bev)  # privileges unrecorded
 
     def close(self) -> None:
         self.env.close()
 
     def run(self, task: EpisodeTask) -> dict[str, Any]:
-        from dtcp_bench.evaluate.runner import check_action
-        from dtcp_bench.evaluate.scorer import RouteScorer
-
-        env, unwrapped = self.env, self.env.unwrapped
+        """Drive and record one episode. An agent that raises or returns a malformed action stops the
+        collection (a dataset must not hold a half-driven episode); the episode is discarded."""
+        recorder = self.recorder
         seeds = {"env": task.episode_seed, "agent": task.episode_seed, "collect": self.seed, "k": task.k}
-        env.begin(task.episode_id, task.route_id, seeds, extra={"route_index": task.route_index})
+        recorder.begin(task.episode_id, task.route_id, seeds, extra={"route_index": task.route_index})
         try:
-            obs, _ = env.reset(seed=task.episode_seed, options={"route": task.request})
-            scorer = RouteScorer(unwrapped)
-            self.agent.reset(seed=task.episode_seed)
-            hz = float(unwrapped.config["policy_frequency"])  # type: ignore[attr-defined]
-            max_steps = scorer.max_steps(hz)
-            perturber = None if self.perturb is None else Perturber(self.perturb, task.episode_seed, 1.0 / hz)
-            while not scorer.done and scorer.steps < max_steps:
-                agent_obs = dict(obs)
-                if self.spec.privileged:
-                    agent_obs["privileged"] = unwrapped.privileged(bev=self.spec.bev)  # type: ignore[attr-defined]
-                action = self.agent.act(agent_obs)
-                problem = check_action(action)
-                if problem is not None:
-                    raise CollectionError(f"episode {task.episode_id}, step {scorer.steps}: {problem}")
-                label = np.asarray(action, dtype=np.float64)
-                if perturber is not None:
+            execute = None
+            if self.perturb is not None:
+                hz = float(recorder.unwrapped.config["policy_frequency"])  # type: ignore[attr-defined]
+                perturber = Perturber(self.perturb, task.episode_seed, 1.0 / hz)
+
+                def execute(label: np.ndarray, obs: Any) -> np.ndarray:
                     executed, on = perturber(label, float(np.asarray(obs["speed"]).reshape(-1)[0]))
-                    env.label_next(label, perturbed=on)
-                    obs, _, _, _, info = env.step(executed)
-                else:
-                    obs, _, _, _, info = env.step(label)
-                scorer.update(info.get("events", ()))
-            score = scorer.finish(task.route_id, task.route_index)
-            path = env.end_episode(score.status, score.ds, extra={"route_completion": score.rc})
+                    recorder.label_next(label, perturbed=on)
+                    return executed
+
+            result = drive(
+                self.env,
+                self.agent,
+                route_id=task.route_id,
+                index=task.route_index,
+                seed=task.episode_seed,
+                options={"route": task.request},
+                execute=execute,
+            )
+            if result.error is not None:
+                raise result.error
+            if result.failure is not None:  # a malformed action
+                step, message = result.failure["step"], result.failure["message"]
+                raise CollectionError(f"episode {task.episode_id}, step {step}: {message}")
+            score = result.score
+            path = recorder.end_episode(score.status, score.ds, extra={"route_completion": score.rc})
         except BaseException:
-            env.discard()
+            recorder.discard()
             raise
         self.dataset.update_manifest()
         return _episode_row(load_episode(path).record, written=True)
@@ -254,7 +244,6 @@ def provenance(
     spec: Any, suite: Any, seed: int, semantic: bool | str, perturb: PerturbConfig | None = None
 ) -> dict[str, Any]:
     """What the dataset is, for the manifest; a re-run must produce the same to write into the same root."""
-    from dtcp_bench.evaluate.results import canonical_hash, package_versions
     from dtcp_bench.world.env import resolve_config
     from dtcp_bench.world.suite import suite_hash
 
@@ -329,7 +318,6 @@ def collect(
     """
     from tqdm import tqdm
 
-    from dtcp_bench.evaluate.agent_spec import load_agent_spec
     from dtcp_bench.world.suite import load_suite
 
     if episodes < 1:
@@ -338,8 +326,7 @@ def collect(
         raise ConfigError(None, "seed", "a non-negative integer", seed)
     if workers < 1:
         raise ConfigError(None, "workers", "an integer >= 1", workers)
-    if backend not in ("local", "ray"):
-        raise ConfigError(None, "backend", "'local' or 'ray'", backend)
+    check_backend(backend)
     spec = load_agent_spec(agent_spec)
     loaded = load_suite(suite)
     if not loaded.routes:
@@ -402,8 +389,6 @@ def _run(
     if not todo:
         return
     if backend == "ray":
-        from dtcp_bench.evaluate.ray_backend import collect_on_ray
-
         yield from collect_on_ray(todo, str(spec_path), str(root), seed, semantic, perturb, workers)
         return
     if workers == 1 or len(todo) == 1:
@@ -414,10 +399,47 @@ def _run(
         finally:
             collector.close()
         return
-    from dtcp_bench.evaluate.runner import single_threaded_pool
-
     pool = single_threaded_pool(
         min(workers, len(todo)), _init_worker, (str(spec_path), str(root), seed, semantic, perturb)
     )
     with pool:
         yield from pool.imap_unordered(_run_in_worker, todo, chunksize=1)
+
+
+class _CollectWorker:
+    """One Ray worker of ``collect --backend ray``: the expert loaded once; episodes written where the
+    dataset is (a path every node sees)."""
+
+    def __init__(self, spec_path: str, root: str, seed: int, semantic: Any, perturb: Any) -> None:
+        os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+        self.collector = Collector(spec_path, Path(root), seed, semantic, perturb)
+        limit_threads()
+
+    def run(self, task: Any) -> dict[str, Any]:
+        return self.collector.run(task)
+
+
+def collect_on_ray(
+    todo: Sequence[Any],
+    spec_path: str,
+    root: str,
+    seed: int,
+    semantic: Any,
+    perturb: Any,
+    workers: int,
+) -> Iterator[dict[str, Any]]:
+    """Every collection episode a Ray task, each row yielded as it finishes; an episode whose worker died
+    is left unwritten (its row says so) and ``--resume`` collects it again."""
+
+    def lost(task: Any, exc: BaseException) -> dict[str, Any]:
+        return {
+            "episode_id": task.episode_id,
+            "route_id": task.route_id,
+            "episode_seed": task.episode_seed,
+            "outcome": f"Failed - worker died ({type(exc).__name__})",
+            "driving_score": None,
+            "num_frames": 0,
+            "written": False,
+        }
+
+    yield from iter_on_actors(_CollectWorker, (spec_path, root, seed, semantic, perturb), todo, workers, lost)

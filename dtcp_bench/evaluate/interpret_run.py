@@ -23,11 +23,13 @@ import numpy as np
 import pandas as pd
 
 from dtcp_bench.errors import ConfigError, DtcpBenchError, did_you_mean
-from dtcp_bench.evaluate.agent_spec import AgentSpec, load_agent
-from dtcp_bench.evaluate.results import canonical_hash, episode_seed, package_versions, write_json
-from dtcp_bench.evaluate.runner import check_action
+from dtcp_bench.evaluate.results import episode_seed, write_json
+from dtcp_bench.provenance import canonical_hash, package_versions
 from dtcp_bench.report import interpret as metrics
 from dtcp_bench.report.interpret import InterpretConfig
+from dtcp_bench.rollout.agent_spec import AgentSpec, load_agent
+from dtcp_bench.rollout.drive import drive
+from dtcp_bench.rollout.env import PrivilegedObservation, make_env
 from dtcp_bench.types import Agent
 
 log = logging.getLogger(__name__)
@@ -85,11 +87,11 @@ def resolve_driver(driver: str) -> Path | None:
     raise ConfigError(None, "driver", expected, driver, did_you_mean(driver, DRIVERS))
 
 
-def _agent_obs(obs: dict[str, Any], spec: AgentSpec, unwrapped: Any) -> dict[str, Any]:
-    agent_obs = dict(obs)
+def _agent_obs(obs: dict[str, Any], spec: AgentSpec) -> dict[str, Any]:
+    """What ``spec``'s agent sees of an observation that may carry the privileged entry."""
     if spec.privileged:
-        agent_obs["privileged"] = unwrapped.privileged(bev=spec.bev)
-    return agent_obs
+        return obs
+    return {k: v for k, v in obs.items() if k != "privileged"}
 
 
 def _debug(loaded: _Loaded) -> dict[str, Any]:
@@ -128,22 +130,12 @@ def interpret(
     students trained on 64 x 64 images). Files: interpret.json (every number, per-frame rows included),
     interpret_frames.csv, interpret_tables.md, the table CSVs and eigencam.png.
     """
-    from dtcp_bench.world.env import RouteDriveEnv, resolve_config
+    from dtcp_bench.world.env import resolve_config
     from dtcp_bench.world.suite import load_suite, suite_hash
 
     config = config or InterpretConfig()
     seeds = [int(s) for s in seeds]
-    if not agent_specs:
-        raise ConfigError(None, "agents", "at least one agent spec", list(agent_specs))
-    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
-        raise ConfigError(None, "seeds", "distinct non-negative integers", seeds)
-    for key, value in (("max_steps", max_steps), ("stride", stride)):
-        if int(value) < 1:
-            raise ConfigError(None, key, "an integer >= 1", value)
-    if max_routes is not None and max_routes < 1:
-        raise ConfigError(None, "max_routes", "an integer >= 1", max_routes)
-    if figure_frames < 0:
-        raise ConfigError(None, "figure_frames", "an integer >= 0", figure_frames)
+    _check_options(agent_specs, seeds, max_steps, stride, max_routes, figure_frames)
 
     driver_path = resolve_driver(driver)
     loaded_suite = load_suite(suite)
@@ -163,30 +155,7 @@ def interpret(
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    rows: list[dict[str, Any]] = []
-    figure: list[_FigureFrame] = []
-    from tqdm import tqdm
-
-    env = RouteDriveEnv(config=dict(env_resolved))
-    bar = tqdm(
-        total=len(drives) * len(routes) * len(seeds) * max_steps,
-        unit="step",
-        desc="interpret",
-        disable=not progress,
-    )
-    try:
-        for index, (route_id, request) in enumerate(routes):
-            for seed in seeds:
-                for who, scored in drives:
-                    frames = _drive_route(
-                        env, index, route_id, request, seed, scored, who, max_steps, stride, config, bar
-                    )
-                    for frame_rows, fig in frames:
-                        rows.extend(frame_rows)
-                        figure.append(fig)
-    finally:
-        bar.close()
-        env.close()
+    rows, figure = _drive_all(env_resolved, routes, seeds, drives, max_steps, stride, config, progress)
 
     table = pd.DataFrame.from_records(rows)
     summary = metrics.summarise(table, names)
@@ -231,6 +200,110 @@ def interpret(
     return result
 
 
+def _drive_all(
+    env_config: dict[str, Any],
+    routes: list[tuple[str, Any]],
+    seeds: list[int],
+    drives: list[tuple[_Loaded, list[_Loaded]]],
+    max_steps: int,
+    stride: int,
+    config: InterpretConfig,
+    progress: bool,
+) -> tuple[list[dict[str, Any]], list[_FigureFrame]]:
+    """Every (who drives, who is scored) run of every route x seed: the per-frame rows and figure frames."""
+    from tqdm import tqdm
+
+    rows: list[dict[str, Any]] = []
+    figure: list[_FigureFrame] = []
+    env = make_env(env_config)
+    bar = tqdm(
+        total=len(drives) * len(routes) * len(seeds) * max_steps,
+        unit="step",
+        desc="interpret",
+        disable=not progress,
+    )
+    try:
+        for index, (route_id, request) in enumerate(routes):
+            for seed in seeds:
+                for who, scored in drives:
+                    frames = _drive_route(
+                        env, index, route_id, request, seed, scored, who, max_steps, stride, config, bar
+                    )
+                    for frame_rows, fig in frames:
+                        rows.extend(frame_rows)
+                        figure.append(fig)
+    finally:
+        bar.close()
+        env.close()
+    return rows, figure
+
+
+class _Panel:
+    """The agent a route run of the interpretation drives with: every scored agent ``act``s on every
+    observation (its PID and fusion state evolve as when it drives), every ``stride``-th frame is scored,
+    and the driver's action moves the ego (the driver may be one of the scored agents)."""
+
+    def __init__(
+        self,
+        env: Any,
+        students: list[_Loaded],
+        driving: _Loaded,
+        stride: int,
+        config: InterpretConfig,
+        label: tuple[str, int, str, str],
+        bar: Any,
+    ) -> None:
+        self.env, self.students, self.driving = env, students, driving
+        self.stride, self.config, self.label, self.bar = stride, config, label, bar
+        self.separate_driver = all(driving is not s for s in students)
+        self.frames: list[tuple[list[dict[str, Any]], _FigureFrame]] = []
+        self.steps = 0
+
+    def reset(self, seed: int | None = None) -> None:
+        for loaded in [*self.students, self.driving] if self.separate_driver else self.students:
+            loaded.agent.reset(seed=seed)
+
+    def act(self, obs: dict[str, Any]) -> Any:
+        students, driving = self.students, self.driving
+        actions = {s.spec.name: s.agent.act(_agent_obs(obs, s.spec)) for s in students}
+        if self.steps % self.stride == 0:
+            route_id, seed, town, weather = self.label
+            unwrapped = self.env.unwrapped
+            scored = _score_frame(
+                obs, unwrapped, students, self.config, route_id, seed, self.steps, town, weather
+            )
+            self.frames.append(scored)
+        if self.separate_driver:
+            action = driving.agent.act(_agent_obs(obs, driving.spec))
+        else:
+            action = actions[driving.spec.name]
+        self.steps += 1
+        self.bar.update(1)
+        return action
+
+
+def _check_options(
+    agent_specs: Sequence[str | Path],
+    seeds: list[int],
+    max_steps: int,
+    stride: int,
+    max_routes: int | None,
+    figure_frames: int,
+) -> None:
+    """Refuse options :func:`interpret` cannot run with, naming the option."""
+    if not agent_specs:
+        raise ConfigError(None, "agents", "at least one agent spec", list(agent_specs))
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        raise ConfigError(None, "seeds", "distinct non-negative integers", seeds)
+    for key, value in (("max_steps", max_steps), ("stride", stride)):
+        if int(value) < 1:
+            raise ConfigError(None, key, "an integer >= 1", value)
+    if max_routes is not None and max_routes < 1:
+        raise ConfigError(None, "max_routes", "an integer >= 1", max_routes)
+    if figure_frames < 0:
+        raise ConfigError(None, "figure_frames", "an integer >= 0", figure_frames)
+
+
 def _drive_route(
     env: Any,
     index: int,
@@ -244,36 +317,38 @@ def _drive_route(
     config: InterpretConfig,
     bar: Any,
 ) -> list[tuple[list[dict[str, Any]], _FigureFrame]]:
-    """Drive one route run; per sampled frame, one row per agent and the figure's material."""
-    es = episode_seed(index, seed)
-    obs, _ = env.reset(seed=es, options={"route": request})
-    unwrapped = env.unwrapped
-    separate_driver = all(driving is not s for s in students)
-    for loaded in [*students, driving] if separate_driver else students:
-        loaded.agent.reset(seed=es)
-    town = unwrapped.town.name if unwrapped.town is not None else ""
-    weather = unwrapped.weather.value
-    out: list[tuple[list[dict[str, Any]], _FigureFrame]] = []
-    steps = 0
-    while steps < max_steps:
-        actions = {s.spec.name: s.agent.act(_agent_obs(obs, s.spec, unwrapped)) for s in students}
-        if steps % stride == 0:
-            out.append(_score_frame(obs, unwrapped, students, config, route_id, seed, steps, town, weather))
-        if separate_driver:
-            action = driving.agent.act(_agent_obs(obs, driving.spec, unwrapped))
-        else:
-            action = actions[driving.spec.name]
-        problem = check_action(action)
-        if problem is not None:
-            raise InterpretError(f"driver {driving.spec.name!r} on route {route_id}: {problem}")
-        obs, _, terminated, truncated, _ = env.step(np.asarray(action, dtype=np.float64))
-        steps += 1
-        bar.update(1)
-        if terminated or truncated:
-            break
-    bar.total -= max_steps - steps  # a route that ended early counts only its steps
+    """Drive one route run for ``max_steps`` steps or until the env ends it (the leaderboard's route end
+    does not cut the sample short); per sampled frame, one row per agent and the figure's material."""
+    everyone = [*students, driving]
+    privileged = any(s.spec.privileged for s in everyone)
+    wrapped = PrivilegedObservation(env, bev=any(s.spec.bev for s in everyone)) if privileged else env
+    label = (route_id, seed, "", "")
+    panel = _Panel(wrapped, students, driving, stride, config, label, bar)
+
+    def name_frames(world: Any) -> None:  # town and weather are known once the route is built
+        if panel.steps == 0:
+            town = world.town.name if world.town is not None else ""
+            panel.label = (route_id, seed, town, world.weather.value)
+
+    result = drive(
+        wrapped,
+        panel,
+        route_id=route_id,
+        index=index,
+        seed=episode_seed(index, seed),
+        options={"route": request},
+        on_step=name_frames,
+        until="env",
+        max_steps=max_steps,
+    )
+    if result.error is not None:
+        raise result.error
+    if result.failure is not None:  # the driver's action was malformed
+        message = result.failure["message"]
+        raise InterpretError(f"driver {driving.spec.name!r} on route {route_id}: {message}")
+    bar.total -= max_steps - panel.steps  # a route that ended early counts only its steps
     bar.refresh()
-    return out
+    return panel.frames
 
 
 def _score_frame(

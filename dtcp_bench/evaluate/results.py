@@ -12,17 +12,14 @@ or the summary, so two runs can be compared with :func:`strip_nondeterministic`.
 
 from __future__ import annotations
 
-import hashlib
-import json
 import math
 import os
-import platform
 from collections.abc import Iterable, Mapping, Sequence
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
 from dtcp_bench.fileio import atomic_write_text
+from dtcp_bench.provenance import dumps
 from dtcp_bench.scoring import (
     GLOBAL_LABELS,
     INFRACTION_KEYS,
@@ -65,55 +62,6 @@ def episode_seed(route_index: int, seed: int) -> int:
 EPISODE_SEED_RULE = (
     f"episode_seed = eval_seed * {EPISODE_SEED_STRIDE} + route_index (0-based position in suite)"
 )
-
-
-def package_versions() -> dict[str, str]:
-    """Versions of the packages a result depends on."""
-    out: dict[str, str] = {}
-    for name in ("dtcp-bench", "highway-env", "gymnasium", "numpy"):
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            out[name] = "unknown"
-    out["python"] = platform.python_version()
-    return out
-
-
-def _json_default(obj: Any) -> Any:
-    import numpy as np
-
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, Path):
-        return str(obj)
-    if isinstance(obj, (set, frozenset)):
-        return sorted(obj)
-    if hasattr(obj, "value"):  # enums
-        return obj.value
-    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
-
-
-def _nan_to_none(obj: Any) -> Any:
-    """JSON has no NaN: write None (LB writes the string 'NaN' for a single record's std; we use null)."""
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if isinstance(obj, dict):
-        return {k: _nan_to_none(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_nan_to_none(v) for v in obj]
-    return obj
-
-
-def dumps(obj: Any, indent: int | None = None) -> str:
-    return json.dumps(_nan_to_none(obj), default=_json_default, indent=indent, sort_keys=indent is None)
-
-
-def canonical_hash(obj: Any) -> str:
-    """sha256 of the canonical JSON of ``obj`` (sorted keys, no whitespace)."""
-    text = json.dumps(_nan_to_none(obj), default=_json_default, sort_keys=True, separators=(",", ":"))
-    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def append_jsonl(path: Path, obj: Mapping[str, Any]) -> None:

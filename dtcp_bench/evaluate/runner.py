@@ -12,28 +12,29 @@ server down with it; the env is rebuilt for the next route).
 The criteria decide how often the world is looked at (:attr:`Criteria.tick_frequency`): the env is stepped
 at that rate and the agent is asked at its own rate (the env config's ``policy_frequency``, 10 Hz by
 default), its action repeated on the ticks between.
+
+Backends: a spawn process pool of ``workers`` (``local``), or Ray (``ray``: :func:`run_chunks`, on the
+cluster at ``RAY_ADDRESS`` or a local Ray). Each worker loads the agent once and runs chunks of route runs
+with the same :class:`RouteRunner` (in lockstep when the agent drives several routes at once), so a record
+depends only on (agent, route, seed, env config), whichever backend ran it. Ray records come back to this
+process, which appends them to ``records.jsonl``; a chunk whose Ray worker died is recorded as "Failed -
+Simulation crashed" (re-run by ``--resume``) and a fresh worker takes the next chunk. A cluster's nodes
+must see the agent spec, its checkpoint and the suite at the paths this process uses.
 """
 
 from __future__ import annotations
 
 import logging
-import multiprocessing as mp
 import os
 import shutil
-import sys
 import time
-import traceback
 from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from dtcp_bench.errors import ConfigError, DtcpBenchError, ResultsError, check_out_dir
-from dtcp_bench.evaluate.agent_spec import AgentSpec, instantiate, load_agent_spec
 from dtcp_bench.evaluate.results import (
     EPISODE_SEED_RULE,
     MANIFEST_FILE,
@@ -45,26 +46,23 @@ from dtcp_bench.evaluate.results import (
     VIDEOS_DIR,
     append_jsonl,
     build_summary,
-    canonical_hash,
     episode_seed,
     finished_records,
-    package_versions,
     read_records,
     simulation_crashed,
     write_json,
 )
-from dtcp_bench.scoring import DEFAULT_CRITERIA, Criteria, RouteScore, criteria_table_dict, score_route
+from dtcp_bench.provenance import canonical_hash, package_versions
+from dtcp_bench.rollout.agent_spec import AgentSpec, instantiate, load_agent_spec
+from dtcp_bench.rollout.drive import Drive, DriveResult, StepHook, crashed_score, drive, exception_detail
+from dtcp_bench.rollout.env import for_agent, make_env
+from dtcp_bench.rollout.workers import check_backend, iter_on_actors, limit_threads, single_threaded_pool
+from dtcp_bench.scoring import DEFAULT_CRITERIA, Criteria, criteria_table_dict
 from dtcp_bench.scoring.records_file import set_torn_tail_aside
-from dtcp_bench.scoring.scores import FAILURE_AGENT_CRASHED, FAILURE_SIMULATION_CRASHED
+from dtcp_bench.scoring.scores import FAILURE_SIMULATION_CRASHED
 from dtcp_bench.types import Agent
 
 log = logging.getLogger(__name__)
-
-ACTION_LOW = np.array([0.0, 0.0, -1.0])  # throttle, brake, steer
-ACTION_HIGH = np.array([1.0, 1.0, 1.0])
-ACTION_TOLERANCE = 1e-6  # float32 rounding of a value at a bound is still in range
-TRACEBACK_LINES = 25  # lines of the traceback tail kept in a failed record
-THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")  # one thread each per worker
 
 
 class EvaluationError(DtcpBenchError):
@@ -90,30 +88,6 @@ class RouteTask:
 # ------------------------------------------------------------------------------------------------------------
 
 
-def check_action(action: Any) -> str | None:
-    """Why an agent's action is malformed (wrong shape, NaN/inf, out of range), or None when it is fine."""
-    try:
-        a = np.asarray(action, dtype=float)
-    except (TypeError, ValueError) as exc:
-        return f"action is not numeric: {type(action).__name__} ({exc})"
-    if a.shape != (3,):
-        return f"action has shape {a.shape}; expected (3,) = [throttle, brake, steer]"
-    if not np.all(np.isfinite(a)):
-        return f"action has non-finite values {a.tolist()}"
-    if np.any(a < ACTION_LOW - ACTION_TOLERANCE) or np.any(a > ACTION_HIGH + ACTION_TOLERANCE):
-        return f"action {a.tolist()} out of range [0,1] x [0,1] x [-1,1] (throttle, brake, steer)"
-    return None
-
-
-def _exception_detail(exc: BaseException) -> dict[str, Any]:
-    lines = "".join(traceback.format_exception(type(exc), exc, exc.__traceback__)).splitlines()
-    return {
-        "exception": type(exc).__name__,
-        "message": str(exc),
-        "traceback": "\n".join(lines[-TRACEBACK_LINES:]),
-    }
-
-
 def _now() -> str:
     return datetime.now(UTC).isoformat(timespec="milliseconds")
 
@@ -127,165 +101,6 @@ def _record_base(task: RouteTask, header: dict[str, Any]) -> dict[str, Any]:
         "episode_seed": task.episode_seed,
         **header,
     }
-
-
-def _crashed_score(task: RouteTask, criteria: Criteria) -> RouteScore:
-    """The score of a run the simulator lost before driving anything: "Failed - Simulation crashed"."""
-    return score_route(
-        route_id=task.route_id,
-        index=task.route_index,
-        rc=0.0,
-        completed=False,
-        infractions=[],
-        route_length=0.0,
-        failure=FAILURE_SIMULATION_CRASHED,
-        criteria=criteria,
-    )
-
-
-@contextmanager
-def environ_set(values: dict[str, str]) -> Iterator[None]:
-    """``os.environ`` with ``values`` set for the block (child processes started in it inherit them),
-    restored afterwards."""
-    saved = {key: os.environ.get(key) for key in values}
-    os.environ.update(values)
-    try:
-        yield
-    finally:
-        for key, value in saved.items():
-            if value is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = value
-
-
-StepHook = Callable[[Any], None]
-
-
-class _RouteDrive:
-    """One grid cell driven step by step from outside, so that one agent can drive several at once.
-
-    ``start`` resets the world (a failure there ends the run at once); then, while not ``done``: when
-    ``wants_action``, give the agent ``agent_obs()`` and pass its action to ``step`` (or ``fail`` with why the
-    agent could not act); ``finish`` scores the run. The action holds on the ticks between decisions.
-    """
-
-    def __init__(self, runner: RouteRunner, env: Any, task: RouteTask, on_step: StepHook | None) -> None:
-        self.runner, self.env, self.task, self.on_step = runner, env, task, on_step
-        self.failure: dict[str, Any] | None = None
-        self.crashed_at_reset: tuple[RouteScore, dict[str, Any]] | None = None
-        self.scorer: Any = None
-        self.obs: Any = None
-        self.action: Any = None
-        self.max_steps = 0
-
-    def start(self) -> None:
-        from dtcp_bench.evaluate.scorer import RouteScorer
-
-        task = self.task
-        try:
-            self.obs, _ = self.env.reset(seed=task.episode_seed, options={"route": task.request})
-            self.scorer = RouteScorer(self.env.unwrapped, self.runner.criteria)
-        except Exception as exc:  # the world could not build this route: nothing was driven
-            detail = {"reason": FAILURE_SIMULATION_CRASHED, "where": "reset", **_exception_detail(exc)}
-            log.warning("route %s seed %d: simulation crashed at reset: %s", task.route_id, task.seed, exc)
-            score = _crashed_score(task, self.runner.criteria)
-            self.crashed_at_reset = (
-                score,
-                {"failure": detail, "infraction_events": [], "_meta": {"duration_game": 0.0}},
-            )
-            return
-        if self.on_step is not None:
-            self.on_step(self.env.unwrapped)
-        self.max_steps = self.scorer.max_steps(float(self.env.unwrapped.config["policy_frequency"]))
-
-    @property
-    def done(self) -> bool:
-        return (
-            self.crashed_at_reset is not None
-            or self.failure is not None
-            or self.scorer.done
-            or self.scorer.steps >= self.max_steps
-        )
-
-    @property
-    def wants_action(self) -> bool:
-        """Whether this tick is one of the agent's decisions (its own rate)."""
-        return bool(self.scorer.steps % self.runner.agent_period == 0)
-
-    def agent_obs(self) -> dict[str, Any]:
-        agent_obs = dict(self.obs)
-        if self.runner.spec.privileged:
-            agent_obs["privileged"] = self.env.unwrapped.privileged(bev=self.runner.spec.bev)
-        return agent_obs
-
-    def fail(self, where: str, exc: BaseException) -> None:
-        """The agent raised ("reset" or "act"): the run ends as "Agent crashed"."""
-        self.failure = {"reason": FAILURE_AGENT_CRASHED, "where": where, **_exception_detail(exc)}
-
-    def step(self, action: Any) -> None:
-        """Tick the world once with ``action`` (the new decision, or None to hold the last one)."""
-        if action is not None:
-            problem = check_action(action)
-            if problem is not None:
-                self.failure = {
-                    "reason": FAILURE_AGENT_CRASHED,
-                    "where": "action",
-                    "exception": "MalformedAction",
-                    "message": problem,
-                    "traceback": "",
-                }
-                return
-            self.action = action
-        try:
-            self.obs, _, _, _, info = self.env.step(np.asarray(self.action, dtype=np.float64))
-        except Exception as exc:
-            self.failure = {"reason": FAILURE_SIMULATION_CRASHED, "where": "step", **_exception_detail(exc)}
-            return
-        self.scorer.update(info.get("events", ()))
-        if self.on_step is not None:
-            self.on_step(self.env.unwrapped)
-
-    def finish(self) -> tuple[RouteScore, dict[str, Any]]:
-        if self.crashed_at_reset is not None:
-            return self.crashed_at_reset
-        task, scorer, failure = self.task, self.scorer, self.failure
-        if failure is not None:
-            failure = {**failure, "step": scorer.steps, "time": scorer.time}
-            log.warning(
-                "route %s seed %d: %s (%s: %s)",
-                task.route_id,
-                task.seed,
-                failure["reason"],
-                failure.get("exception"),
-                failure.get("message"),
-            )
-        score = scorer.finish(task.route_id, task.route_index, failure["reason"] if failure else "")
-        unwrapped = self.env.unwrapped
-        extra = {
-            "failure": failure,
-            "infraction_events": [inf.to_dict() for inf in scorer.infractions],
-            "route": {
-                "town": unwrapped.town.name if unwrapped.town is not None else None,
-                "weather": unwrapped.weather.value,
-                "dense_length": scorer.dense.length,
-                "keypoint_length": scorer.keypoint_length,
-            },
-            "_meta": {
-                "duration_game": scorer.time,
-                "total_steps": scorer.steps,
-                "dense_length": scorer.dense.length,
-                "timeout_limit": scorer.timeout.limit,
-            },
-        }
-        return score, extra
-
-    @property
-    def world_failed(self) -> bool:
-        """A world that failed is not reused: the next route builds a fresh one."""
-        if self.crashed_at_reset is not None:
-            return True
-        return self.failure is not None and self.failure["reason"] == FAILURE_SIMULATION_CRASHED
 
 
 class RouteRunner:
@@ -324,9 +139,8 @@ class RouteRunner:
 
     def _env(self, lane: int = 0) -> Any:
         if lane not in self._envs:
-            from dtcp_bench.world.env import RouteDriveEnv
-
-            self._envs[lane] = RouteDriveEnv(config=dict(self.env_config), render_mode=self.render_mode)
+            env = make_env(self.env_config, render_mode=self.render_mode)
+            self._envs[lane] = for_agent(env, self.spec.privileged, self.spec.bev, self.agent_period)
         return self._envs[lane]
 
     @property
@@ -355,11 +169,11 @@ class RouteRunner:
             )
         return started_at, time.perf_counter()
 
-    def _record(self, task: RouteTask, drive: _RouteDrive, started: tuple[str, float]) -> dict[str, Any]:
-        """Score a finished drive and write its full record (when writing)."""
-        score, extra = drive.finish()
-        meta_extra = extra.pop("_meta", {})
-        record = {**self._base(task), **score.to_dict(), **extra}
+    def _record(self, task: RouteTask, result: DriveResult, started: tuple[str, float]) -> dict[str, Any]:
+        """The full record of a finished drive, written (when writing)."""
+        extra = dict(result.extra)
+        meta_extra = extra.pop("meta", {})
+        record = {**self._base(task), **result.score.to_dict(), **extra}
         record["meta"] = {**record["meta"], **meta_extra}
         record["wallclock"] = {
             "duration_system": time.perf_counter() - started[1],
@@ -373,24 +187,19 @@ class RouteRunner:
     def run(self, task: RouteTask, on_step: StepHook | None = None) -> dict[str, Any]:
         """Run one cell; writes the "Started" line before and the full record after (when writing)."""
         started = self._started(task)
-        drive = _RouteDrive(self, self.env, task, on_step)
-        drive.start()
-        if drive.crashed_at_reset is None:
-            try:
-                self.agent.reset(seed=task.episode_seed)
-            except Exception as exc:
-                drive.fail("reset", exc)
-        while not drive.done:
-            action = None
-            if drive.wants_action:
-                try:
-                    action = self.agent.act(drive.agent_obs())
-                except Exception as exc:
-                    drive.fail("act", exc)
-                    break
-            drive.step(action)
-        record = self._record(task, drive, started)
-        if drive.world_failed:
+        result = drive(
+            self.env,
+            self.agent,
+            route_id=task.route_id,
+            index=task.route_index,
+            seed=task.episode_seed,
+            options={"route": task.request},
+            criteria=self.criteria,
+            agent_period=self.agent_period,
+            on_step=on_step,
+        )
+        record = self._record(task, result, started)
+        if result.world_failed:  # a world that failed is not reused: the next route builds a fresh one
             self._close_lane(0)
         return record
 
@@ -399,45 +208,47 @@ class RouteRunner:
         An exception from the batched ``act_batch`` fails every cell that was in it ("Agent crashed")."""
         agent: Any = self.agent
         queue = list(tasks)
-        lanes: dict[int, tuple[RouteTask, _RouteDrive, tuple[str, float]]] = {}
+        lanes: dict[int, tuple[RouteTask, Drive, tuple[str, float]]] = {}
 
         def load(lane: int) -> None:
             while queue:
                 task = queue.pop(0)
                 started = self._started(task)
-                drive = _RouteDrive(self, self._env(lane), task, None)
-                drive.start()
-                if drive.crashed_at_reset is None:
+                run = Drive(
+                    self._env(lane), task.route_id, task.route_index, self.criteria, self.agent_period
+                )
+                if run.start(task.episode_seed, {"route": task.request}):
                     try:
                         agent.reset_slot(lane, seed=task.episode_seed)
                     except Exception as exc:
-                        drive.fail("reset", exc)
-                lanes[lane] = (task, drive, started)
+                        run.fail("reset", exc)
+                lanes[lane] = (task, run, started)
                 return
 
         for lane in range(self.lanes):
             load(lane)
         while lanes:
-            for lane in [k for k, (_, drive, _) in lanes.items() if drive.done]:
-                task, drive, started = lanes.pop(lane)
-                yield self._record(task, drive, started)
-                if drive.world_failed:
+            for lane in [k for k, (_, run, _) in lanes.items() if run.done]:
+                task, run, started = lanes.pop(lane)
+                result = run.finish()
+                yield self._record(task, result, started)
+                if result.world_failed:
                     self._close_lane(lane)
                 load(lane)
             if not lanes:
                 break
-            deciding = sorted(k for k, (_, drive, _) in lanes.items() if drive.wants_action)
+            deciding = sorted(k for k, (_, run, _) in lanes.items() if run.wants_action)
             actions: dict[int, Any] = {}
             if deciding:
                 try:
-                    chosen = agent.act_batch([lanes[k][1].agent_obs() for k in deciding], deciding)
+                    chosen = agent.act_batch([lanes[k][1].obs for k in deciding], deciding)
                     actions = dict(zip(deciding, chosen, strict=True))
                 except Exception as exc:
                     for k in deciding:
                         lanes[k][1].fail("act", exc)
                     continue
-            for k, (_, drive, _) in lanes.items():
-                drive.step(actions.get(k))
+            for k, (_, run, _) in lanes.items():
+                run.step(actions.get(k))
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -446,13 +257,6 @@ class RouteRunner:
 
 _WORKER: RouteRunner | None = None
 _WORKER_ERROR: Exception | None = None
-
-
-def _limit_threads() -> None:
-    """One thread per worker for numeric libraries; torch only if the agent already imported it."""
-    torch = sys.modules.get("torch")
-    if torch is not None:
-        torch.set_num_threads(1)
 
 
 def _init_worker(
@@ -471,7 +275,7 @@ def _init_worker(
     except Exception as exc:  # raised from the first task instead: a failing initializer respawns forever
         _WORKER_ERROR = exc
         return
-    _limit_threads()
+    limit_threads()
     _WORKER = RouteRunner(
         spec, agent, env_config, header, Path(records_path), criteria, agent_period=agent_period
     )
@@ -485,6 +289,54 @@ def _run_in_worker(tasks: list[RouteTask]) -> list[dict[str, Any]]:
     if _WORKER.lanes > 1:
         return list(_WORKER.run_many(tasks))
     return [_WORKER.run(task) for task in tasks]
+
+
+class _RouteWorker:
+    """One Ray worker: the agent loaded once, route runs in turn or in lockstep (never writes files)."""
+
+    def __init__(
+        self,
+        spec_path: str,
+        env_config: dict[str, Any],
+        header: dict[str, Any],
+        criteria: Any,
+        agent_period: int,
+    ) -> None:
+        os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+        spec = load_agent_spec(spec_path)
+        agent = instantiate(spec)
+        limit_threads()
+        self.runner = RouteRunner(spec, agent, env_config, header, None, criteria, agent_period=agent_period)
+
+    def run(self, tasks: Sequence[Any]) -> list[dict[str, Any]]:
+        if self.runner.lanes > 1:
+            return list(self.runner.run_many(tasks))
+        return [self.runner.run(task) for task in tasks]
+
+
+def run_chunks(
+    chunks: Sequence[Sequence[Any]],
+    spec_path: str,
+    env_config: dict[str, Any],
+    header: dict[str, Any],
+    criteria: Any,
+    agent_period: int,
+    workers: int,
+    on_record: Callable[[dict[str, Any]], None],
+    lost: Callable[[Any, BaseException], dict[str, Any]],
+) -> None:
+    """Every chunk of route runs on Ray workers; ``on_record`` gets each record as its chunk finishes; a
+    chunk whose worker died gets ``lost(task, error)`` records instead."""
+
+    for records in iter_on_actors(
+        _RouteWorker,
+        (spec_path, env_config, header, criteria, agent_period),
+        chunks,
+        workers,
+        lambda chunk, exc: [lost(task, exc) for task in chunk],
+    ):
+        for record in records:
+            on_record(record)
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -590,31 +442,6 @@ def ticked_env_config(env_config: dict[str, Any], criteria: Criteria) -> tuple[d
     return ticked, round(period)
 
 
-def parse_seeds(text: str) -> list[int]:
-    """ "0-4" -> [0..4], "0,2,5" -> [0, 2, 5], "3" -> [3]; ranges and lists mix ("0-2,7"). Sorted, unique."""
-    seeds: set[int] = set()
-    for part in str(text).split(","):
-        part = part.strip()
-        if not part:
-            continue
-        try:
-            if "-" in part:
-                lo_s, hi_s = part.split("-", 1)
-                lo, hi = int(lo_s), int(hi_s)
-                if hi < lo:
-                    raise ValueError
-                seeds.update(range(lo, hi + 1))
-            else:
-                seeds.add(int(part))
-        except ValueError:
-            raise ConfigError(
-                None, "--seeds", "'A-B', 'a,b,c' or 'n' with non-negative integers", text
-            ) from None
-    if not seeds or min(seeds) < 0:
-        raise ConfigError(None, "--seeds", "at least one non-negative integer seed", text)
-    return sorted(seeds)
-
-
 def evaluate(
     agent_spec_path: str | Path,
     suite_path: Any,
@@ -635,7 +462,7 @@ def evaluate(
     """Evaluate one agent on every route x seed of a suite; returns the summary written to summary.json.
 
     ``backend``: "local" (a process pool of ``workers``) or "ray" (route runs as Ray tasks on ``workers``
-    Ray workers, :mod:`dtcp_bench.evaluate.ray_backend`); the records are the same either way.
+    Ray workers, :func:`run_chunks`); the records are the same either way.
 
     ``tags`` are free labels stored in the manifest and summary (the study writes ``method`` and
     ``train_seed``; the report groups by them).
@@ -646,17 +473,7 @@ def evaluate(
     from dtcp_bench.world.env import resolve_config
 
     seeds = [int(s) for s in seeds]
-    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
-        raise ConfigError(None, "seeds", "distinct non-negative integers", seeds)
-    if workers < 1:
-        raise ConfigError(None, "workers", "an integer >= 1", workers)
-    if backend not in ("local", "ray"):
-        raise ConfigError(None, "backend", "'local' or 'ray'", backend)
-    if record_worst < 0:
-        raise ConfigError(None, "record_worst", "an integer >= 0", record_worst)
-    if resume and overwrite:
-        raise ConfigError(None, "resume/overwrite", "at most one of --resume and --overwrite", "both")
-
+    _check_options(seeds, workers, backend, record_worst, resume, overwrite)
     spec = load_agent_spec(agent_spec_path)
     agent = instantiate(spec)  # fail fast, in this process, with the spec's own error message
     suite_name, suite_digest, routes, suite_file = _load_suite(suite_path)
@@ -665,41 +482,21 @@ def evaluate(
             raise ConfigError(None, "max_routes", "an integer >= 1", max_routes)
         routes = routes[:max_routes]
     env_resolved, agent_period = ticked_env_config(resolve_config(dict(env_config or {})), criteria)
-    env_hash = canonical_hash(env_resolved)
-    versions = package_versions()
+    suite_info = {"name": suite_name, "hash": suite_digest, "path": suite_file, "n_routes": len(routes)}
+    manifest = _manifest(spec, suite_info, seeds, env_resolved, agent_period, criteria, tags)
 
     out = Path(out_dir)
     check_out_dir(out, "out_dir")
     out.mkdir(parents=True, exist_ok=True)
-    manifest = {
-        "format": RESULTS_FORMAT,
-        "agent": spec.identity(),
-        "suite": {"name": suite_name, "hash": suite_digest, "path": suite_file, "n_routes": len(routes)},
-        "seeds": seeds,
-        "episode_seed_rule": EPISODE_SEED_RULE,
-        "env_config": env_resolved,
-        "env_config_hash": env_hash,
-        "agent_period": agent_period,
-        "criteria_version": criteria.version,
-        "criteria": criteria_table_dict(criteria),
-        "versions": versions,
-        "tags": dict(tags or {}),
-    }
-    _prepare_out_dir(out, manifest, resume, overwrite)
+    done = _open_run(out, manifest, resume, overwrite)
     records_path = out / RECORDS_FILE
-    done: dict[tuple[str, int], dict[str, Any]] = {}
-    if resume:
-        set_torn_tail_aside(records_path)  # else the next append would continue a torn last line
-        # a run ended by a simulation crash is not a result: LB re-runs it on resume
-        done = {k: r for k, r in finished_records(records_path).items() if not simulation_crashed(r)}
-    write_json(out / MANIFEST_FILE, {**manifest, "wallclock": {"written_at": _now()}})
 
-    header = {
+    header = {  # the identity fields copied into every record
         "agent": {"name": spec.name, "spec_hash": spec.spec_hash},
         "suite": {"name": suite_name, "hash": suite_digest},
-        "env_config_hash": env_hash,
+        "env_config_hash": manifest["env_config_hash"],
         "criteria_version": criteria.version,
-        "versions": versions,
+        "versions": manifest["versions"],
     }
     grid = [RouteTask(i, rid, req, s) for i, (rid, req) in enumerate(routes) for s in seeds]
     todo = [t for t in grid if (t.route_id, t.seed) not in done]
@@ -720,12 +517,7 @@ def evaluate(
         backend,
     )
 
-    latest = read_records(records_path)
-    records = [
-        latest[(t.route_id, t.seed)]
-        for t in grid
-        if (t.route_id, t.seed) in latest and latest[(t.route_id, t.seed)].get("status") != STATUS_STARTED
-    ]
+    records = _grid_records(read_records(records_path), grid)
     summary = build_summary(records, total=len(grid), manifest=manifest, criteria=criteria)
     write_json(out / SUMMARY_FILE, summary)
     from dtcp_bench.evaluate.tables import render_tables
@@ -742,6 +534,70 @@ def evaluate(
         )
         write_json(out / SUMMARY_FILE, summary)
     return summary
+
+
+def _manifest(
+    spec: AgentSpec,
+    suite: dict[str, Any],
+    seeds: list[int],
+    env_resolved: dict[str, Any],
+    agent_period: int,
+    criteria: Criteria,
+    tags: dict[str, Any] | None,
+) -> dict[str, Any]:
+    """What the run is: a resume must match its hashes (see :func:`_prepare_out_dir`)."""
+    return {
+        "format": RESULTS_FORMAT,
+        "agent": spec.identity(),
+        "suite": suite,
+        "seeds": seeds,
+        "episode_seed_rule": EPISODE_SEED_RULE,
+        "env_config": env_resolved,
+        "env_config_hash": canonical_hash(env_resolved),
+        "agent_period": agent_period,
+        "criteria_version": criteria.version,
+        "criteria": criteria_table_dict(criteria),
+        "versions": package_versions(),
+        "tags": dict(tags or {}),
+    }
+
+
+def _open_run(
+    out: Path, manifest: dict[str, Any], resume: bool, overwrite: bool
+) -> dict[tuple[str, int], dict[str, Any]]:
+    """Make ``out`` ready for this run and write its manifest; the finished records a resume keeps."""
+    _prepare_out_dir(out, manifest, resume, overwrite)
+    records_path = out / RECORDS_FILE
+    done: dict[tuple[str, int], dict[str, Any]] = {}
+    if resume:
+        set_torn_tail_aside(records_path)  # else the next append would continue a torn last line
+        # a run ended by a simulation crash is not a result: LB re-runs it on resume
+        done = {k: r for k, r in finished_records(records_path).items() if not simulation_crashed(r)}
+    write_json(out / MANIFEST_FILE, {**manifest, "wallclock": {"written_at": _now()}})
+    return done
+
+
+def _check_options(
+    seeds: list[int], workers: int, backend: str, record_worst: int, resume: bool, overwrite: bool
+) -> None:
+    """Refuse options :func:`evaluate` cannot run with, naming the option."""
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        raise ConfigError(None, "seeds", "distinct non-negative integers", seeds)
+    if workers < 1:
+        raise ConfigError(None, "workers", "an integer >= 1", workers)
+    check_backend(backend)
+    if record_worst < 0:
+        raise ConfigError(None, "record_worst", "an integer >= 0", record_worst)
+    if resume and overwrite:
+        raise ConfigError(None, "resume/overwrite", "at most one of --resume and --overwrite", "both")
+
+
+def _grid_records(
+    latest: dict[tuple[str, int], dict[str, Any]], grid: list[RouteTask]
+) -> list[dict[str, Any]]:
+    """The finished record of every grid cell that has one, in grid order."""
+    found = (latest.get((t.route_id, t.seed)) for t in grid)
+    return [r for r in found if r is not None and r.get("status") != STATUS_STARTED]
 
 
 def _run_grid(
@@ -764,7 +620,6 @@ def _run_grid(
     lanes = runner.lanes
     try:
         if backend == "ray" and todo:
-            from dtcp_bench.evaluate.ray_backend import run_chunks
 
             def keep(record: dict[str, Any]) -> None:
                 append_jsonl(records_path, record)
@@ -803,22 +658,12 @@ def _lost_record(
 ) -> dict[str, Any]:
     """The record of a route run whose worker died under it: "Failed - Simulation crashed", so the entry
     is "Crashed" and ``--resume`` runs it again, as LB 1.0 does with a run its simulator lost."""
-    detail = {"reason": FAILURE_SIMULATION_CRASHED, "where": "worker", **_exception_detail(exc)}
-    score = _crashed_score(task, criteria).to_dict()
+    detail = {"reason": FAILURE_SIMULATION_CRASHED, "where": "worker", **exception_detail(exc)}
+    score = crashed_score(task.route_id, task.route_index, criteria).to_dict()
     record = {**_record_base(task, header), **score, "failure": detail, "infraction_events": []}
     record["meta"] = {**record.get("meta", {}), "duration_game": 0.0}
     record["wallclock"] = {"duration_system": 0.0, "started_at": _now(), "finished_at": _now()}
     return record
-
-
-def single_threaded_pool(processes: int, initializer: Any, initargs: tuple[Any, ...]) -> Any:
-    """A spawn-context ``multiprocessing.Pool`` whose workers use one numeric thread per library.
-
-    Spawned children import numpy (and maybe torch) before the initializer runs, so the limit goes through
-    the environment they inherit (``THREAD_VARS``), which is restored in this process afterwards.
-    """
-    with environ_set(dict.fromkeys(THREAD_VARS, "1")):
-        return mp.get_context("spawn").Pool(processes, initializer=initializer, initargs=initargs)
 
 
 def _report(record: dict[str, Any], bar: Any) -> None:

@@ -15,7 +15,9 @@ from typing import Any
 
 import numpy as np
 
-from dtcp_bench.evaluate.agent_spec import AgentSpec
+from dtcp_bench.rollout.agent_spec import AgentSpec
+from dtcp_bench.rollout.drive import drive
+from dtcp_bench.rollout.env import for_agent, make_env
 from dtcp_bench.scoring import DEFAULT_CRITERIA, Criteria
 from dtcp_bench.types import Agent
 
@@ -80,16 +82,15 @@ def record_worst_routes(
     ``agent_period`` is the evaluation's env ticks per agent decision; frames are taken every ``stride``
     agent decisions, so a GIF plays at the same pace whatever the criteria's tick rate.
     """
-    from dtcp_bench.evaluate.runner import RouteRunner
-
     config = {**env_config, "screen_width": VIDEO_VIEW_SIZE, "screen_height": VIDEO_VIEW_SIZE}
-    runner = RouteRunner(
-        spec, agent, config, {}, None, criteria, render_mode="rgb_array", agent_period=agent_period
-    )
     stride = stride * agent_period
     index: list[dict[str, Any]] = []
+    env: Any = None
     try:
         for rec in worst_records(records, k):
+            if env is None:
+                env = make_env(config, render_mode="rgb_array")
+                env = for_agent(env, spec.privileged, spec.bev, agent_period)
             task = tasks[(str(rec["route_id"]), int(rec["seed"]))]
             frames: list[np.ndarray] = []
             count = [0]
@@ -99,7 +100,21 @@ def record_worst_routes(
                     frames.append(side_by_side(env.camera_frame().rgb, env.render()))
                 count[0] += 1
 
-            rerun = runner.run(task, on_step=capture)
+            result = drive(
+                env,
+                agent,
+                route_id=task.route_id,
+                index=task.route_index,
+                seed=task.episode_seed,
+                options={"route": task.request},
+                criteria=criteria,
+                agent_period=agent_period,
+                on_step=capture,
+            )
+            if result.world_failed:  # not reused: the next re-run builds a fresh world
+                env.close()
+                env = None
+            rerun = result.score.to_dict()
             path = out_dir / f"{task.route_id}_seed{task.seed}.gif"
             write_gif(frames, path)
             matches = rerun["scores"] == rec["scores"] and rerun["status"] == rec["status"]
@@ -119,5 +134,6 @@ def record_worst_routes(
                 }
             )
     finally:
-        runner.close()
+        if env is not None:
+            env.close()
     return index

@@ -22,8 +22,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from dtcp_bench.evaluate.agent_spec import AgentSpec
 from dtcp_bench.evaluate.runner import RouteRunner, RouteTask
+from dtcp_bench.rollout.agent_spec import AgentSpec
 from dtcp_bench.scoring import DEFAULT_CRITERIA, INFRACTION_KEYS
 from dtcp_bench.types import ActorKind, LightState
 from dtcp_bench.world.actors import Pedestrian, TownVehicle

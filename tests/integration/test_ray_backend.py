@@ -20,7 +20,7 @@ REPO = Path(__file__).resolve().parents[2]
 
 @pytest.fixture(scope="module", autouse=True)
 def local_ray() -> Any:
-    from dtcp_bench.evaluate.ray_backend import ensure_ray
+    from dtcp_bench.rollout.workers import ensure_ray
 
     yield ensure_ray(2)
     ray.shutdown()

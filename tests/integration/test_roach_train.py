@@ -102,7 +102,7 @@ def test_train_expert_checkpoints_and_resumes(tmp_path) -> None:
 def test_cli_help() -> None:
     from typer.testing import CliRunner
 
-    from dtcp_bench.experts.roach.cli import app
+    from dtcp_bench.expert_cli import app
 
     runner = CliRunner()
     for command in ("train", "qualify"):

@@ -314,7 +314,7 @@ def test_evaluator_never_imports_models_train_or_experts():
 
 
 def test_scorer_records_collisions_with_time_and_place_and_ends_on_blocked():
-    from dtcp_bench.evaluate.scorer import RouteScorer
+    from dtcp_bench.rollout.scorer import RouteScorer
     from dtcp_bench.world.env import RouteDriveEnv
     from dtcp_bench.world.route import RouteRequest
 
@@ -656,8 +656,8 @@ def test_a_student_in_lockstep_drives_each_route_as_it_does_alone(tmp_path, busy
     padded) give the same records: a route's drive does not depend on the routes sharing its batch."""
     from conftest import tiny_student_checkpoint
 
-    from dtcp_bench.evaluate.agent_spec import instantiate, load_agent_spec
     from dtcp_bench.evaluate.runner import RouteRunner, RouteTask
+    from dtcp_bench.rollout.agent_spec import instantiate, load_agent_spec
     from dtcp_bench.world.env import resolve_config
     from dtcp_bench.world.suite import load_suite
 

@@ -180,7 +180,7 @@ def test_agent_refuses_non_roach_files(tmp_path) -> None:
 
 
 def test_qualification_refuses_untrained_policy(untrained_checkpoint, tmp_path) -> None:
-    from dtcp_bench.experts.roach.qualify import QUALIFICATION_SUFFIX, qualify
+    from dtcp_bench.evaluate.qualify import QUALIFICATION_SUFFIX, qualify
 
     _, path = untrained_checkpoint
     ready, verdict = qualify(

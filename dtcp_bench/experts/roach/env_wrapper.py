@@ -1,6 +1,7 @@
 """The Roach training environment: RouteDrive through the expert's eyes, with Roach's reward and terminals.
 
-``RoachEnv`` wraps a :class:`~dtcp_bench.world.env.RouteDriveEnv` (camera off: the expert never sees it):
+``RoachEnv`` wraps a :class:`~dtcp_bench.world.env.RouteDriveEnv` made by ``gymnasium.make`` (camera off:
+the expert never sees it):
 
 * observation ``Dict(bev=(C, H, W) uint8, measurements=(6,) float32)`` (see :mod:`.control`);
 * action ``Box(-1, 1, (2,))`` = (acc, steer), mapped by :func:`.control.acc_steer_to_control`;
@@ -94,11 +95,11 @@ class RoachEnv(gym.Wrapper):
     """RouteDrive for the Roach expert (see the module docstring)."""
 
     def __init__(self, config: RoachEnvConfig | None = None, seed: int = 0) -> None:
+        from dtcp_bench.rollout.env import make_env
         from dtcp_bench.sensors.bev import BevConfig, bev_channels
-        from dtcp_bench.world.env import RouteDriveEnv
 
         self.config = config or RoachEnvConfig()
-        super().__init__(RouteDriveEnv(config=self.config.env_overrides()))
+        super().__init__(make_env(self.config.env_overrides()))
         bev = BevConfig(**self.env.unwrapped.config["bev"])  # type: ignore[attr-defined]
         self.bev_channels = bev_channels(bev)
         self.observation_space = spaces.Dict(

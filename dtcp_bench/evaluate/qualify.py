@@ -1,5 +1,5 @@
-"""Qualification: is a trained Roach expert good enough to collect TCP's data? Evaluate it on the training
-suite and refuse it below a driving-score threshold; the verdict is written next to its checkpoint.
+"""Qualification: is an expert (a trained Roach) good enough to collect TCP's data? Evaluate it on the
+training suite and refuse it below a driving-score threshold; the verdict is written next to its checkpoint.
 """
 
 from __future__ import annotations
@@ -48,7 +48,8 @@ def qualify(
     ``<checkpoint>.qualification.json`` (a spec without a checkpoint: ``qualification.json`` in the results
     folder, so that qualifying a rule-based expert writes nothing into ``agents/``).
     """
-    from dtcp_bench.evaluate import evaluate, load_agent_spec
+    from dtcp_bench.evaluate.runner import evaluate
+    from dtcp_bench.rollout.agent_spec import load_agent_spec
 
     spec = load_agent_spec(agent_spec_path)
     anchor = spec.checkpoint if spec.checkpoint is not None else spec.path

@@ -1,5 +1,6 @@
 """``dtcp-bench expert ...``: train and qualify the Roach expert. Each command parses options and calls one
-function (:func:`~.train.train_expert`, :func:`~.qualify.qualify`)."""
+function (:func:`~dtcp_bench.experts.roach.train.train_expert`,
+:func:`~dtcp_bench.evaluate.qualify.qualify`)."""
 
 from __future__ import annotations
 
@@ -88,8 +89,8 @@ def qualify_cmd(
     ),
 ) -> None:
     """Evaluate the expert and refuse it (exit code 1) below the driving-score threshold."""
-    from dtcp_bench.evaluate import parse_seeds
-    from dtcp_bench.experts.roach.qualify import qualify
+    from dtcp_bench.evaluate.qualify import qualify
+    from dtcp_bench.rollout.seeds import parse_seeds
 
     try:
         ready, verdict = qualify(
