@@ -677,7 +677,8 @@ def table_correlation(summary: Mapping[str, Any], statistic: str | None = None) 
 
 
 def to_markdown(df: pd.DataFrame, digits: int = 3) -> str:
-    """A GitHub markdown table; floats to ``digits`` places, NaN as 'NaN'; "(no rows)" when empty."""
+    """The report's markdown table with floats to ``digits`` places, NaN as 'NaN'; "(no rows)" when empty."""
+    from dtcp_bench.report.tables import to_markdown as markdown_table
 
     def cell(v: Any) -> str:
         if isinstance(v, (float, np.floating)):
@@ -686,8 +687,4 @@ def to_markdown(df: pd.DataFrame, digits: int = 3) -> str:
 
     if df.empty:
         return "(no rows)"
-    cols = [str(c) for c in df.columns]
-    lines = ["| " + " | ".join(cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
-    for row in df.itertuples(index=False):
-        lines.append("| " + " | ".join(cell(v) for v in row) + " |")
-    return "\n".join(lines)
+    return markdown_table(df, cell).rstrip("\n")

@@ -237,15 +237,17 @@ def _cell(value: Any) -> str:
     return str(value)
 
 
-def to_markdown(table: pd.DataFrame) -> str:
-    """A GitHub-flavoured markdown table ("|" in cells escaped)."""
+def to_markdown(table: pd.DataFrame, cell: Callable[[Any], str] | None = None) -> str:
+    """A GitHub-flavoured markdown table ("|" in cells escaped); ``cell`` formats each value (default:
+    the report's own rounding)."""
     header = [str(c) for c in table.columns]
+    show = _cell if cell is None else cell
 
     def line(cells: Sequence[str]) -> str:
         return "| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |"
 
     rows = [line(header), line(["---"] * len(header))]
-    rows += [line([_cell(v) for v in record]) for record in table.itertuples(index=False)]
+    rows += [line([show(v) for v in record]) for record in table.itertuples(index=False)]
     return "\n".join(rows) + "\n"
 
 
