@@ -275,6 +275,60 @@ def _diagnostics_sections(
     return "\n".join(parts), numbers
 
 
+def _report_tables(
+    frame: pd.DataFrame, analysis: Analysis, runs: Iterable[RunInfo], a: str, b: str
+) -> tuple[dict[str, Any], dict[str, Any], dict[str, str]]:
+    """(numeric tables, the same as shown, captions) by table name; the diversity sweep when there is one."""
+    numeric = {
+        "scores": tables.scores_table(frame),
+        "infractions": tables.infractions_table(frame),
+        "ds_by_town": tables.breakdown_table(frame, "town"),
+        "ds_by_weather": tables.breakdown_table(frame, "weather"),
+        "statistics": tables.statistics_table(analysis),
+        "runs": _runs_table(runs),
+    }
+    sweep = diversity_sweep_table(numeric["scores"])
+    if sweep is not None:
+        numeric["diversity_sweep"] = sweep
+    shown = {
+        "scores": tables.format_scores_table(numeric["scores"]),
+        "infractions": tables.format_infractions_table(numeric["infractions"]),
+        "ds_by_town": tables.format_breakdown_table(numeric["ds_by_town"], "town"),
+        "ds_by_weather": tables.format_breakdown_table(numeric["ds_by_weather"], "weather"),
+        "statistics": numeric["statistics"],
+        "runs": numeric["runs"],
+    }
+    if sweep is not None:
+        shown["diversity_sweep"] = format_diversity_sweep(sweep)
+    captions = {
+        "scores": f"Driving score, route completion, infraction penalty. {tables.SPREAD_NOTE}",
+        "infractions": tables.PER_KM_NOTE,
+        "ds_by_town": f"DS per town. {tables.SPREAD_NOTE}",
+        "ds_by_weather": f"DS per weather. {tables.SPREAD_NOTE}",
+        "statistics": f"Statistics of {display_name(a)} vs {display_name(b)}.",
+        "runs": "Results folders.",
+        "diversity_sweep": "DS, RC and IP against DTCP's diversity weight (TCP is 0).",
+    }
+    return numeric, shown, captions
+
+
+def _report_figures(analysis: Analysis, numeric: dict[str, Any], out: Path) -> dict[str, str]:
+    """Draw the report's figures under ``out/figures``; name -> path relative to ``out``."""
+    fig_dir = out / FIGURES_DIR
+    figures = {
+        "scores": plots.plot_scores(analysis, fig_dir / "scores.png"),
+        "ds_by_town": plots.plot_breakdown(numeric["ds_by_town"], "town", fig_dir / "ds_by_town.png"),
+        "ds_by_weather": plots.plot_breakdown(
+            numeric["ds_by_weather"], "weather", fig_dir / "ds_by_weather.png"
+        ),
+    }
+    if analysis.comparison.available:
+        figures["paired_difference"] = plots.plot_paired_difference(
+            analysis, fig_dir / "paired_difference.png"
+        )
+    return {name: p.relative_to(out).as_posix() for name, p in figures.items()}
+
+
 def build_report(
     folders: Iterable[str | Path],
     out_dir: str | Path,
@@ -310,54 +364,12 @@ def build_report(
         raise ConfigError(folders[0], "records.jsonl", "at least one finished route run", "none finished")
     analysis = analyse(frame, a, b, n_boot, seed, confidence)
 
-    numeric = {
-        "scores": tables.scores_table(frame),
-        "infractions": tables.infractions_table(frame),
-        "ds_by_town": tables.breakdown_table(frame, "town"),
-        "ds_by_weather": tables.breakdown_table(frame, "weather"),
-        "statistics": tables.statistics_table(analysis),
-        "runs": _runs_table(results.runs),
-    }
-    sweep = diversity_sweep_table(numeric["scores"])
-    if sweep is not None:
-        numeric["diversity_sweep"] = sweep
-    shown = {
-        "scores": tables.format_scores_table(numeric["scores"]),
-        "infractions": tables.format_infractions_table(numeric["infractions"]),
-        "ds_by_town": tables.format_breakdown_table(numeric["ds_by_town"], "town"),
-        "ds_by_weather": tables.format_breakdown_table(numeric["ds_by_weather"], "weather"),
-        "statistics": numeric["statistics"],
-        "runs": numeric["runs"],
-    }
-    if sweep is not None:
-        shown["diversity_sweep"] = format_diversity_sweep(sweep)
-    captions = {
-        "scores": f"Driving score, route completion, infraction penalty. {tables.SPREAD_NOTE}",
-        "infractions": tables.PER_KM_NOTE,
-        "ds_by_town": f"DS per town. {tables.SPREAD_NOTE}",
-        "ds_by_weather": f"DS per weather. {tables.SPREAD_NOTE}",
-        "statistics": f"Statistics of {display_name(a)} vs {display_name(b)}.",
-        "runs": "Results folders.",
-        "diversity_sweep": "DS, RC and IP against DTCP's diversity weight (TCP is 0).",
-    }
+    numeric, shown, captions = _report_tables(frame, analysis, results.runs, a, b)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     for name in numeric:
         _write_table(out, name, numeric[name], shown[name], captions[name])
-
-    fig_dir = out / FIGURES_DIR
-    figures = {
-        "scores": plots.plot_scores(analysis, fig_dir / "scores.png"),
-        "ds_by_town": plots.plot_breakdown(numeric["ds_by_town"], "town", fig_dir / "ds_by_town.png"),
-        "ds_by_weather": plots.plot_breakdown(
-            numeric["ds_by_weather"], "weather", fig_dir / "ds_by_weather.png"
-        ),
-    }
-    if analysis.comparison.available:
-        figures["paired_difference"] = plots.plot_paired_difference(
-            analysis, fig_dir / "paired_difference.png"
-        )
-    rel = {name: p.relative_to(out).as_posix() for name, p in figures.items()}
+    rel = _report_figures(analysis, numeric, out)
 
     diag_text, diag_numbers = _diagnostics_sections(frame, diagnostics_info or {}, out, n_boot, seed)
     payload = {
