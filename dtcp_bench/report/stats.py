@@ -206,6 +206,64 @@ def _nan_difference(
     return PairedDifference((), NAN, empty, NAN, *shape, NAN, NAN, NAN, NAN, note, note)
 
 
+def _paired_interval(
+    xa: np.ndarray,
+    xb: np.ndarray,
+    ya: np.ndarray,
+    yb: np.ndarray,
+    d: np.ndarray,
+    mean: float,
+    n_boot: int,
+    seed: SeedLike,
+    confidence: float,
+) -> tuple[Interval, list[str]]:
+    """The bootstrap interval of :func:`paired_difference` (routes shared, training seeds of each method
+    drawn independently) and its notes; degenerate cases (nothing varies, nothing to resample) named."""
+    (ta, r), tb = ya.shape, yb.shape[0]
+    if bool(np.ptp(np.concatenate([xa.ravel(), xb.ravel()])) == 0):
+        ci = Interval(mean, mean, mean, confidence, n_boot, "every score of both methods is the same")
+        return ci, [ci.note]
+    if r == 1 and ta == 1 and tb == 1:
+        ci = Interval(
+            mean, NAN, NAN, confidence, n_boot, "one route and one training seed each: nothing to resample"
+        )
+        return ci, [ci.note]
+    rng = _rng(seed)
+    cr = _resample_counts(rng, r, n_boot)
+    ca = _resample_counts(rng, ta, n_boot)
+    cb = _resample_counts(rng, tb, n_boot)
+    boots = ((ca @ ya) * cr).sum(axis=1) / (ta * r) - ((cb @ yb) * cr).sum(axis=1) / (tb * r)
+    low, high = _percentile(boots, confidence)
+    sub = []
+    if r == 1:
+        sub.append("one route: the interval reflects training-seed sampling only")
+    if ta == 1 and tb == 1:
+        sub.append("one training seed each: the interval reflects route sampling only")
+    return Interval(mean, low, high, confidence, n_boot, "; ".join(sub)), sub
+
+
+def _paired_tests(d: np.ndarray, sd_route: float) -> tuple[float, float, float, float, list[str]]:
+    """(Wilcoxon statistic, its p, t statistic, its p, notes) of the per-route differences against 0;
+    NaN where a test cannot run (fewer than two routes, no nonzero difference, no spread for the t-test)."""
+    w_stat = w_p = t_stat = t_p = NAN
+    test_notes: list[str] = []
+    if len(d) < 2:
+        test_notes.append("one route: no paired test")
+    elif not np.any(d != 0):
+        test_notes.append("every per-route difference is 0: no paired test")
+    else:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            w = sps.wilcoxon(d)
+            w_stat, w_p = float(w.statistic), float(w.pvalue)
+            if sd_route > 0:
+                t = sps.ttest_1samp(d, 0.0)
+                t_stat, t_p = float(t.statistic), float(t.pvalue)
+            else:
+                test_notes.append("per-route differences all equal: no t-test")
+    return w_stat, w_p, t_stat, t_p, test_notes
+
+
 def paired_difference(
     a: Any,
     b: Any,
@@ -232,49 +290,9 @@ def paired_difference(
     tb = yb.shape[0]
     d = ya.mean(axis=0) - yb.mean(axis=0)
     mean = float(d.mean())
-    notes: list[str] = []
-
-    identical = bool(np.ptp(np.concatenate([xa.ravel(), xb.ravel()])) == 0)
-    if identical:
-        ci = Interval(mean, mean, mean, confidence, n_boot, "every score of both methods is the same")
-        notes.append(ci.note)
-    elif r == 1 and ta == 1 and tb == 1:
-        ci = Interval(
-            mean, NAN, NAN, confidence, n_boot, "one route and one training seed each: nothing to resample"
-        )
-        notes.append(ci.note)
-    else:
-        rng = _rng(seed)
-        cr = _resample_counts(rng, r, n_boot)
-        ca = _resample_counts(rng, ta, n_boot)
-        cb = _resample_counts(rng, tb, n_boot)
-        boots = ((ca @ ya) * cr).sum(axis=1) / (ta * r) - ((cb @ yb) * cr).sum(axis=1) / (tb * r)
-        low, high = _percentile(boots, confidence)
-        sub = []
-        if r == 1:
-            sub.append("one route: the interval reflects training-seed sampling only")
-        if ta == 1 and tb == 1:
-            sub.append("one training seed each: the interval reflects route sampling only")
-        ci = Interval(mean, low, high, confidence, n_boot, "; ".join(sub))
-        notes += sub
-
+    ci, notes = _paired_interval(xa, xb, ya, yb, d, mean, n_boot, seed, confidence)
     sd_route = float(d.std(ddof=1)) if r >= 2 else NAN
-    w_stat = w_p = t_stat = t_p = NAN
-    test_notes: list[str] = []
-    if r < 2:
-        test_notes.append("one route: no paired test")
-    elif not np.any(d != 0):
-        test_notes.append("every per-route difference is 0: no paired test")
-    else:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            w = sps.wilcoxon(d)
-            w_stat, w_p = float(w.statistic), float(w.pvalue)
-            if sd_route > 0:
-                t = sps.ttest_1samp(d, 0.0)
-                t_stat, t_p = float(t.statistic), float(t.pvalue)
-            else:
-                test_notes.append("per-route differences all equal: no t-test")
+    w_stat, w_p, t_stat, t_p, test_notes = _paired_tests(d, sd_route)
     return PairedDifference(
         per_route=tuple(float(v) for v in d),
         mean=mean,
