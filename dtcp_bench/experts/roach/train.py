@@ -338,51 +338,13 @@ def warm_start(
 
     folder = Path(folder)
     state_file = folder / BC_STATE
-    total = bc.steps + bc.dagger_rounds * bc.dagger_steps
-    spaces = env.observation_space
-    assert isinstance(spaces, gym.spaces.Dict)
-    shapes: dict[str, tuple[tuple[int, ...], Any]] = {
-        "bev": (tuple(spaces["bev"].shape or ()), np.uint8),
-        "measurements": (tuple(spaces["measurements"].shape or ()), np.float32),
-        "actions": ((2,), np.float32),
-        "returns": ((), np.float32),
-    }
-    fits, n, stats = 0, 0, {}
     settings = {"bc": dataclasses.asdict(bc), "env": dataclasses.asdict(env.config), "gamma": gamma}
     settings = json.loads(json.dumps({**settings, "seed": seed}))  # as state.json will read back
-    if resume and state_file.is_file():
-        state = json.loads(state_file.read_text())
-        if state["settings"] != settings:
-            raise TrainingError(
-                f"{state_file}: --resume with a different warm start; it has {state['settings']}, "
-                f"now {settings}"
-            )
-        fits, n, stats = int(state["fits"]), int(state["rows"]), state["stats"]
-        env.rng_state = state["env_rng"]
-        policy.load_state_dict(th.load(folder / f"policy_{fits}.pt", weights_only=True), strict=True)
-        buffer = {k: np.lib.format.open_memmap(folder / f"{k}.npy", mode="r+") for k in shapes}
-        log.info("resuming the warm start after fit %d (%d samples)", fits, n)
-    else:
-        folder.mkdir(parents=True, exist_ok=True)
-        buffer = {
-            k: np.lib.format.open_memmap(folder / f"{k}.npy", mode="w+", dtype=dt, shape=(total, *shape))
-            for k, (shape, dt) in shapes.items()
-        }
+    fits, n, stats, buffer = _open_warm_start(policy, env, bc, folder, settings, resume)
     for fit in range(fits, 1 + bc.dagger_rounds):
         if fit == 0 and bc.steps == 0:
             continue  # no cloning fit: DAgger rounds on a policy that already drives (init_policy)
-        if fit == 0:
-            new = collect_demonstrations(env, bc.steps, gamma, progress=progress)
-        else:
-            new = collect_demonstrations(
-                env,
-                bc.dagger_steps,
-                gamma,
-                policy=policy,
-                expert_share=bc.dagger_expert_share,
-                seed=seed + fit,
-                progress=progress,
-            )
+        new = _gather(env, policy, bc, gamma, fit, seed, progress)
         for k, v in new.items():
             buffer[k][n : n + len(v)] = v
             buffer[k].flush()
@@ -398,6 +360,61 @@ def warm_start(
         atomic_write_text(state_file, json.dumps(state, indent=2) + "\n")
         (folder / f"policy_{fit}.pt").unlink(missing_ok=True)
     return {**stats, "bc_dagger_rounds": float(bc.dagger_rounds)}
+
+
+def _open_warm_start(
+    policy: Any, env: RoachEnv, bc: BCConfig, folder: Path, settings: dict[str, Any], resume: bool
+) -> tuple[int, int, dict[str, Any], dict[str, Any]]:
+    """(fits done, rows kept, last fit's stats, the demonstration memmaps) of a warm start: a resumed one
+    (its settings must match; the policy and the env's route generator are restored) or a fresh one."""
+    import torch as th
+
+    state_file = folder / BC_STATE
+    total = bc.steps + bc.dagger_rounds * bc.dagger_steps
+    spaces = env.observation_space
+    assert isinstance(spaces, gym.spaces.Dict)
+    shapes: dict[str, tuple[tuple[int, ...], Any]] = {
+        "bev": (tuple(spaces["bev"].shape or ()), np.uint8),
+        "measurements": (tuple(spaces["measurements"].shape or ()), np.float32),
+        "actions": ((2,), np.float32),
+        "returns": ((), np.float32),
+    }
+    if resume and state_file.is_file():
+        state = json.loads(state_file.read_text())
+        if state["settings"] != settings:
+            raise TrainingError(
+                f"{state_file}: --resume with a different warm start; it has {state['settings']}, "
+                f"now {settings}"
+            )
+        fits, n, stats = int(state["fits"]), int(state["rows"]), state["stats"]
+        env.rng_state = state["env_rng"]
+        policy.load_state_dict(th.load(folder / f"policy_{fits}.pt", weights_only=True), strict=True)
+        buffer = {k: np.lib.format.open_memmap(folder / f"{k}.npy", mode="r+") for k in shapes}
+        log.info("resuming the warm start after fit %d (%d samples)", fits, n)
+        return fits, n, stats, buffer
+    folder.mkdir(parents=True, exist_ok=True)
+    buffer = {
+        k: np.lib.format.open_memmap(folder / f"{k}.npy", mode="w+", dtype=dt, shape=(total, *shape))
+        for k, (shape, dt) in shapes.items()
+    }
+    return 0, 0, {}, buffer
+
+
+def _gather(
+    env: RoachEnv, policy: Any, bc: BCConfig, gamma: float, fit: int, seed: int, progress: bool
+) -> dict[str, np.ndarray]:
+    """Fit 0's expert demonstrations, or DAgger round ``fit``'s states driven by the policy."""
+    if fit == 0:
+        return collect_demonstrations(env, bc.steps, gamma, progress=progress)
+    return collect_demonstrations(
+        env,
+        bc.dagger_steps,
+        gamma,
+        policy=policy,
+        expert_share=bc.dagger_expert_share,
+        seed=seed + fit,
+        progress=progress,
+    )
 
 
 def discard_demonstrations(folder: str | Path) -> None:
@@ -565,14 +582,86 @@ def _comparable(cfg: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in cfg.items() if k not in ("total_timesteps", "progress_bar", "out")}
 
 
+def _resumed_model(
+    start: Path, vec: Any, envs: list[RoachEnv], config: TrainConfig
+) -> tuple[Any, dict[str, Any]]:
+    """(PPO model, roach_meta extras) from the newest checkpoint; its config must match (but for
+    ``total_timesteps``), and the generators continue where it left them."""
+    from stable_baselines3 import PPO
+
+    model = PPO.load(str(start), env=vec, device=config.device)
+    meta = getattr(model, META_KEY, None)
+    if not isinstance(meta, dict) or meta.get("format") != ROACH_FORMAT:
+        raise TrainingError(f"{start}: not a Roach training checkpoint (no {META_KEY!r} of {ROACH_FORMAT})")
+    if _comparable(meta["config"]) != _comparable(config.to_dict()):
+        raise TrainingError(
+            f"{start}: --resume with a different config; checkpoint {_comparable(meta['config'])} "
+            f"vs now {_comparable(config.to_dict())}"
+        )
+    _restore_rng(meta["rng"], envs)
+    extra = {k: v for k, v in meta.items() if k.startswith("bc") or k == "parent"}
+    log.info("resuming from %s at %d steps", start, model.num_timesteps)
+    return model, extra
+
+
+def _new_model(
+    vec: Any, envs: list[RoachEnv], config: TrainConfig, resume: bool
+) -> tuple[Any, dict[str, Any]]:
+    """(PPO model, roach_meta extras) of a fresh run: the parent policy loaded, then the warm start
+    (resumable, checkpointed as ``ckpt_000000000.zip`` before PPO starts)."""
+    from stable_baselines3 import PPO
+
+    from dtcp_bench.experts.roach.distributions import BetaActorCriticPolicy
+
+    out, p = Path(config.out), config.ppo
+    extra: dict[str, Any] = {}
+    model = PPO(
+        BetaActorCriticPolicy,
+        vec,
+        learning_rate=p.learning_rate,
+        n_steps=p.n_steps,
+        batch_size=p.batch_size,
+        n_epochs=p.n_epochs,
+        gamma=p.gamma,
+        gae_lambda=p.gae_lambda,
+        clip_range=p.clip_range,
+        ent_coef=p.ent_coef,
+        vf_coef=p.vf_coef,
+        max_grad_norm=p.max_grad_norm,
+        target_kl=p.target_kl,
+        policy_kwargs={**policy_kwargs(), "optimizer_kwargs": {"eps": p.adam_eps}},
+        tensorboard_log=str(out / "tb"),
+        seed=config.seed,
+        device=config.device,
+        verbose=0,
+    )
+    if config.init_policy is not None:
+        extra["parent"] = _load_parent(model.policy, Path(config.init_policy))
+    if config.bc is not None:
+        demo_env = RoachEnv(config.env, seed=config.seed * 1000 + 999)
+        stats = warm_start(
+            model.policy,
+            demo_env,
+            config.bc,
+            p.gamma,
+            config.seed,
+            out / BC_DIR,
+            progress=config.progress_bar,
+            resume=resume,
+        )
+        extra["bc"] = stats
+        demo_env.close()
+        # the warm start is kept even if PPO is interrupted before its first checkpoint
+        save_checkpoint(model, out / CHECKPOINT_DIR / f"ckpt_{0:09d}.zip", config, envs, extra)
+        discard_demonstrations(out / BC_DIR)
+    return model, extra
+
+
 def train_expert(config: TrainConfig, resume: bool = False) -> Path:
     """Train (or resume) a Roach expert; returns the final checkpoint ``OUT/roach_expert.zip``."""
     import torch
-    from stable_baselines3 import PPO
     from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.vec_env import DummyVecEnv
-
-    from dtcp_bench.experts.roach.distributions import BetaActorCriticPolicy
 
     if config.bc is not None and config.bc.steps == 0 and config.init_policy is None:
         raise ConfigError(None, "bc.steps", "> 0 (or an init_policy for DAgger rounds alone)", 0)
@@ -581,7 +670,6 @@ def train_expert(config: TrainConfig, resume: bool = False) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     envs = [RoachEnv(config.env, seed=config.seed * 1000 + i) for i in range(config.n_envs)]
     vec = DummyVecEnv([(lambda e=e: Monitor(e, info_keywords=("termination",))) for e in envs])  # type: ignore[misc]
-    extra: dict[str, Any] = {}
     start = latest_checkpoint(out) if resume else None
     if resume and start is None and not (config.bc is not None and (out / BC_DIR / BC_STATE).is_file()):
         raise TrainingError(
@@ -589,62 +677,10 @@ def train_expert(config: TrainConfig, resume: bool = False) -> Path:
             f"warm start in progress ({out / BC_DIR / BC_STATE})"
         )
     if start is not None:
-        model = PPO.load(str(start), env=vec, device=config.device)
-        meta = getattr(model, META_KEY, None)
-        if not isinstance(meta, dict) or meta.get("format") != ROACH_FORMAT:
-            raise TrainingError(
-                f"{start}: not a Roach training checkpoint (no {META_KEY!r} of {ROACH_FORMAT})"
-            )
-        if _comparable(meta["config"]) != _comparable(config.to_dict()):
-            raise TrainingError(
-                f"{start}: --resume with a different config; checkpoint {_comparable(meta['config'])} "
-                f"vs now {_comparable(config.to_dict())}"
-            )
-        _restore_rng(meta["rng"], envs)
-        extra = {k: v for k, v in meta.items() if k.startswith("bc") or k == "parent"}
-        log.info("resuming from %s at %d steps", start, model.num_timesteps)
+        model, extra = _resumed_model(start, vec, envs, config)
     else:
-        p = config.ppo
-        model = PPO(
-            BetaActorCriticPolicy,
-            vec,
-            learning_rate=p.learning_rate,
-            n_steps=p.n_steps,
-            batch_size=p.batch_size,
-            n_epochs=p.n_epochs,
-            gamma=p.gamma,
-            gae_lambda=p.gae_lambda,
-            clip_range=p.clip_range,
-            ent_coef=p.ent_coef,
-            vf_coef=p.vf_coef,
-            max_grad_norm=p.max_grad_norm,
-            target_kl=p.target_kl,
-            policy_kwargs={**policy_kwargs(), "optimizer_kwargs": {"eps": p.adam_eps}},
-            tensorboard_log=str(out / "tb"),
-            seed=config.seed,
-            device=config.device,
-            verbose=0,
-        )
-        if config.init_policy is not None:
-            extra["parent"] = _load_parent(model.policy, Path(config.init_policy))
-        if config.bc is not None:
-            demo_env = RoachEnv(config.env, seed=config.seed * 1000 + 999)
-            stats = warm_start(
-                model.policy,
-                demo_env,
-                config.bc,
-                p.gamma,
-                config.seed,
-                out / BC_DIR,
-                progress=config.progress_bar,
-                resume=resume,
-            )
-            extra["bc"] = stats
-            demo_env.close()
-            # the warm start is kept even if PPO is interrupted before its first checkpoint
-            save_checkpoint(model, out / CHECKPOINT_DIR / f"ckpt_{0:09d}.zip", config, envs, extra)
-            discard_demonstrations(out / BC_DIR)
-    (out / "config.json").write_text(json.dumps(config.to_dict(), indent=2) + "\n")
+        model, extra = _new_model(vec, envs, config, resume)
+    atomic_write_text(out / "config.json", json.dumps(config.to_dict(), indent=2) + "\n")
     remaining = max(config.total_timesteps - int(model.num_timesteps), 0)
     if remaining:
         model.learn(
