@@ -340,6 +340,8 @@ def _flatten_scenarios(value: object, file: str | None, prefix: str) -> list[dic
 def _parse_route(
     table: object, defaults: dict[str, Any], k: int, file: str | None
 ) -> list[tuple[SuiteRoute, float]]:
+    """The ``[[routes]]`` table ``k`` checked and merged with ``[defaults]``: one (route, planned length [m])
+    per weather it repeats over. Raises RouteError naming the key."""
     prefix = f"routes.{k}"
     if not isinstance(table, dict):
         raise RouteError(file, prefix, "a [[routes]] table", table)
