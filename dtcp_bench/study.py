@@ -231,9 +231,9 @@ def get_profile(name: str, overrides: dict[str, Any] | None = None) -> StudyProf
     build(ControllerConfig, profile.controller, "controller")
     for name in ("select_every_epochs", "curve_every_epochs"):
         value = getattr(profile, name)
-        if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+        if value < 0:  # the types are StudyProfile's own check
             raise ConfigError(None, name, "an integer >= 0 (epochs; 0: off)", value)
-    if not isinstance(profile.eval_batch_width, int) or profile.eval_batch_width < 1:
+    if profile.eval_batch_width < 1:
         raise ConfigError(None, "eval_batch_width", "an integer >= 1", profile.eval_batch_width)
     return profile
 

@@ -117,22 +117,20 @@ class TrainConfig:
     def __post_init__(self) -> None:  # types (model, schedule, val_metric included) are checked already
         for name in ("epochs", "batch_size", "lr_step_epochs", "keep_top_k", "frame_stride"):
             value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            if value < 1:
                 raise ConfigError(None, name, "a positive integer", value)
         for name in ("warmup_steps", "keep_every_epochs"):
             value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+            if value < 0:
                 raise ConfigError(None, name, "an integer >= 0", value)
-        if self.samples_per_epoch is not None and (
-            not isinstance(self.samples_per_epoch, int) or self.samples_per_epoch < 1
-        ):
+        if self.samples_per_epoch is not None and self.samples_per_epoch < 1:
             raise ConfigError(None, "samples_per_epoch", "a positive integer or None", self.samples_per_epoch)
         from dtcp_bench.data.schema import EXPERT_REASONS
 
         for reason, weight in self.reason_weights.items():
             if reason not in EXPERT_REASONS:
                 raise UnknownNameError("expert reason", reason, EXPERT_REASONS, where="reason_weights")
-            if not isinstance(weight, (int, float)) or isinstance(weight, bool) or not weight >= 0:
+            if not weight >= 0:  # NaN too
                 raise ConfigError(None, f"reason_weights.{reason}", "a non-negative number", weight)
         for name in (
             "lr",
@@ -148,7 +146,7 @@ class TrainConfig:
             "augment_noise",
         ):
             value = getattr(self, name)
-            if not isinstance(value, (int, float)) or isinstance(value, bool) or not value >= 0.0:
+            if not value >= 0.0:  # NaN too
                 raise ConfigError(None, name, "a non-negative number", value)
         if self.augment_prob > 1.0:
             raise ConfigError(None, "augment_prob", "a probability in [0, 1]", self.augment_prob)
