@@ -381,3 +381,14 @@ def test_semantic_head_loss_and_reason_weights(tmp_path: Path) -> None:
         loop._Run(replace(config, network=replace(network, semantic_classes=0)), Path("unused"))
     with pytest.raises(UnknownNameError, match="passin"):
         replace(config, reason_weights={"passin": 2.0})
+
+
+def test_a_checkpoint_is_written_in_one_atomic_write_with_torch_saves_bytes(tmp_path: Path) -> None:
+    from dtcp_bench.models.checkpoint import save_atomic
+
+    payload = {"model": {"w": torch.arange(6.0).reshape(2, 3)}, "train_config": {"lr": 1, "size": (64, 64)}}
+    save_atomic(payload, tmp_path / "run" / "last.pt")
+    with open(tmp_path / "handle.pt", "wb") as handle:  # how it was saved before: into an open file
+        torch.save(payload, handle)
+    assert (tmp_path / "run" / "last.pt").read_bytes() == (tmp_path / "handle.pt").read_bytes()
+    assert [p.name for p in (tmp_path / "run").iterdir()] == ["last.pt"]  # no temporary file left
