@@ -15,7 +15,8 @@ from typing import Any, NoReturn
 
 import typer
 
-from dtcp_bench.errors import ConfigError, DtcpBenchError, build_checked, check_out_dir
+from dtcp_bench.config import build
+from dtcp_bench.errors import ConfigError, DtcpBenchError, check_out_dir
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
@@ -352,7 +353,7 @@ def collect_cmd(
                 raise ConfigError(None, "--perturb", "a JSON object", f"{perturb!r} ({exc})") from None
             if not isinstance(values, dict):
                 raise ConfigError(None, "--perturb", "a JSON object", perturb)
-            perturb_config = build_checked(PerturbConfig, values, "--perturb")
+            perturb_config = build(PerturbConfig, values, "--perturb")
         summary = collect(
             agent,
             suite,
@@ -493,11 +494,11 @@ def train_cmd(
             "diversity_weight": diversity_weight,
             **base,
             **extra,
-            "network": build_checked(TCPConfig, network, "--set network"),
+            "network": build(TCPConfig, network, "--set network"),
         }
         if batch_size is not None:
             values["batch_size"] = batch_size
-        config = build_checked(TrainConfig, values, "--set")
+        config = build(TrainConfig, values, "--set")
         best = train(config, out)
     except DtcpBenchError as exc:
         _fail(exc)

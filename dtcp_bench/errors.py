@@ -6,7 +6,6 @@ from __future__ import annotations
 import difflib
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Any
 
 
 class DtcpBenchError(Exception):
@@ -91,11 +90,3 @@ def check_out_dir(out: str | Path, key: str = "--out") -> None:
         raise ConfigError(None, key, "a path under a folder", f"{out} ({parent} is a file, not a folder)")
     if not os.access(parent, os.W_OK | os.X_OK):
         raise ConfigError(None, key, "a path inside a writable folder", f"{out} ({parent} is not writable)")
-
-
-def build_checked(cls: Any, values: dict[str, Any], key: str) -> Any:
-    """:func:`dtcp_bench.config.build` (``cls(**values)`` checked, mistakes named ``key.field``), under the
-    name the CLI imports; new code calls ``config.build`` (``config`` sits above ``errors``)."""
-    from dtcp_bench.config import build
-
-    return build(cls, values, key)

@@ -13,7 +13,7 @@ import pytest
 
 from dtcp_bench.config import build
 from dtcp_bench.data.collect import PerturbConfig
-from dtcp_bench.errors import ConfigError, build_checked
+from dtcp_bench.errors import ConfigError
 from dtcp_bench.experts.roach import train as roach_train
 from dtcp_bench.experts.roach.env_wrapper import RoachEnvConfig
 from dtcp_bench.experts.rule_based import RuleBasedConfig
@@ -81,22 +81,22 @@ CONFIG_MISTAKES: list[tuple[str, Callable[[], Any], str]] = [
     ),
     (
         "student trainer: unknown key",
-        lambda: build_checked(TrainConfig, {"lrr": 1e-3}, "--set"),
+        lambda: build(TrainConfig, {"lrr": 1e-3}, "--set"),
         MEM + "key '--set.lrr': expected a TrainConfig field, got 'lrr'. Did you mean \"lr\"?",
     ),
     (
         "student trainer: wrong type",
-        lambda: build_checked(TrainConfig, {"lr": "fast"}, "--set"),
+        lambda: build(TrainConfig, {"lr": "fast"}, "--set"),
         MEM + "key '--set.lr': expected a number, got 'fast'.",
     ),
     (
         "student trainer: wrong type inside a table",
-        lambda: build_checked(TrainConfig, {"reason_weights": {"passing": "x"}}, "--set"),
+        lambda: build(TrainConfig, {"reason_weights": {"passing": "x"}}, "--set"),
         MEM + "key '--set.reason_weights.passing': expected a number, got 'x'.",
     ),
     (
         "network: unknown key, nested in the trainer",
-        lambda: build_checked(TrainConfig, {"network": {"base_widht": 8}}, "--set"),
+        lambda: build(TrainConfig, {"network": {"base_widht": 8}}, "--set"),
         MEM + "key '--set.network.base_widht': expected a TCPConfig field, got 'base_widht'. "
         'Did you mean "base_width"?',
     ),
@@ -112,12 +112,12 @@ CONFIG_MISTAKES: list[tuple[str, Callable[[], Any], str]] = [
     ),
     (
         "perturbation: unknown key",
-        lambda: build_checked(PerturbConfig, {"rat": 1}, "--perturb"),
+        lambda: build(PerturbConfig, {"rat": 1}, "--perturb"),
         MEM + "key '--perturb.rat': expected a PerturbConfig field, got 'rat'. Did you mean \"rate\"?",
     ),
     (
         "perturbation: wrong type",
-        lambda: build_checked(PerturbConfig, {"rate": True}, "--perturb"),
+        lambda: build(PerturbConfig, {"rate": True}, "--perturb"),
         MEM + "key '--perturb.rate': expected a number, got True.",
     ),
 ]
