@@ -1,4 +1,4 @@
-"""Generate the shipped route suites ``routes/{smoke,train,val,lav,lav-hard,lav-quick}.toml``.
+"""Generate the shipped route suites ``routes/{smoke,train,val,lav,lav-hard,lav-quick,select}.toml``.
 
 The generated TOML is what ships (and what the evaluator hashes); this script only records how it was made.
 Re-run from the repository root after changing a town or the placement rules, then review the diff:
@@ -475,6 +475,36 @@ def make_smoke() -> str:
     return "\n".join(lines) + "\n"
 
 
+SELECT_TOWNS = ["town07_boulevard", "town08_loop"]
+SELECT_BINS: list[tuple[float, float]] = [(500, 750), (750, 1000), (1000, 1300)]
+
+
+def make_select() -> str:
+    """Checkpoint selection on towns neither trained on nor held out: 3 paths per selection town of
+    lav-like length, lav's scenarios and traffic, weathers in rotation (the held-out towns' character:
+    roundabouts, two-lane roads, 13.9-16.7 m/s limits, uncontrolled junctions)."""
+    paths: list[Path_] = []
+    for t in SELECT_TOWNS:
+        paths += pick_paths(t, SELECT_BINS, set(), set(), f"select_{t.split('_')[0]}")
+    built = [build(p) for p in paths]
+    scenarios = [lav_scenarios(b) for b in built]
+    km = sum(b.length for b in built) / 1000.0
+    comment = (
+        f"Selection suite: {len(built)} routes ({km:.1f} km) in the two selection towns (split = select),\n"
+        "neither trained on nor held out, with LB 1.0 Scenarios 1, 3 and 4 and lav's traffic.\n"
+        f"Scenario runs: {summary(count(scenarios))}."
+    )
+    lines = header(
+        "select",
+        "Selection towns only (not trained on, not held out): the closed-loop checkpoint selection suite.",
+        {"vehicles": 20, "cyclists": 2, "pedestrians": 12},
+        comment,
+    )
+    for i, (b, scs) in enumerate(zip(built, scenarios, strict=True)):
+        lines += route_block(b, scs, {"weather": WEATHERS[i % len(WEATHERS)]})
+    return "\n".join(lines) + "\n"
+
+
 TRAIN_TOWNS = ["town01_grid", "town02_stops", "town03_arterial", "town04_suburb"]
 TRAIN_BINS: list[tuple[float, float]] = [
     (300, 400),
@@ -538,6 +568,7 @@ def main(argv: list[str] | None = None) -> int:
         "lav": make_lav(hard=False),
         "lav-hard": make_lav(hard=True),
         "lav-quick": make_lav_quick(),
+        "select": make_select(),
     }
     stale = []
     for name, text in texts.items():

@@ -54,7 +54,7 @@ class TownSpec(BaseModel):
 
     name: str = Field(min_length=1)
     description: str = ""
-    split: Literal["train", "heldout"]
+    split: Literal["train", "select", "heldout"]  # select: for checkpoint selection, never trained on
     lane_width: float = Field(3.5, gt=2, le=5)  # [m]
     sidewalk_width: float = Field(2.5, gt=0, le=6)  # [m]
     default_speed_limit: float = Field(11.1, gt=0, le=40)  # [m/s] (40 km/h)

@@ -21,8 +21,9 @@ from dtcp_bench.world.suite import (
 )
 from dtcp_bench.world.town import load_town
 
-SHIPPED = ["lav", "lav-hard", "smoke", "train", "val"]
+SHIPPED = ["lav", "lav-hard", "smoke", "train", "val", "select"]
 HELDOUT = {"town05_mixed", "town06_ring"}
+SELECTION = {"town07_boulevard", "town08_loop"}
 TRAINING = {"town01_grid", "town02_stops", "town03_arterial", "town04_suburb"}
 WEATHERS = {w.value for w in Weather}
 
@@ -122,6 +123,21 @@ def test_lav_scenarios_are_spread_and_placed_where_they_make_sense(suites: dict[
                 elif sc.kind == "cut_in":
                     lane = planned.lanes[int(planned.edge_index[planned.index_at(sc.at)])]
                     assert len(town.network.graph[lane[0]][lane[1]]) >= 2, (route_id, sc)
+
+
+def test_the_selection_suite_is_in_towns_neither_trained_on_nor_held_out(
+    suites: dict[str, RouteSuite],
+) -> None:
+    select = suites["select"]
+    assert set(select.towns) == SELECTION
+    assert not SELECTION & (TRAINING | HELDOUT)
+    assert {load_town(t).spec.split for t in select.towns} == {"select"}
+    assert len(select) == 6 and all(500.0 <= length <= 1300.0 for length in select.lengths.values())
+    # the held-out towns' character: roundabouts, uncontrolled junctions, two-lane roads above 50 km/h
+    towns = [load_town(t) for t in SELECTION]
+    kinds = {j.kind.value for town in towns for j in town.junctions.values()}
+    assert {"roundabout", "uncontrolled", "signalised", "stop"} <= kinds
+    assert max(r.speed_limit or 0.0 for town in towns for r in town.spec.roads if r.lanes == 2) >= 16.7
 
 
 def test_training_suites_use_training_towns_only(suites: dict[str, RouteSuite]) -> None:

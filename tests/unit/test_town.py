@@ -93,7 +93,7 @@ def route_length(town: Town, nodes: list[str]) -> float:
 
 def test_split_counts() -> None:
     splits = Counter(load_town(name).spec.split for name in SHIPPED_TOWNS)
-    assert splits == {"train": 4, "heldout": 2}
+    assert splits == {"train": 4, "select": 2, "heldout": 2}
 
 
 def test_every_junction_kind_is_used() -> None:
