@@ -16,7 +16,7 @@ from typing import Any, NoReturn
 import typer
 
 from dtcp_bench.config import build
-from dtcp_bench.errors import ConfigError, DtcpBenchError, check_out_dir
+from dtcp_bench.errors import ConfigError, DtcpBenchError, check_out_dir, did_you_mean
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
@@ -27,6 +27,7 @@ app = typer.Typer(
     add_completion=False,
 )
 log = logging.getLogger("dtcp_bench")
+STUDENTS = ("tcp", "dtcp")  # the --model choices
 
 
 def _fail(exc: DtcpBenchError) -> NoReturn:
@@ -191,8 +192,6 @@ def check_profile(profile: Any) -> None:
     known = {f.name for f in dataclasses.fields(TCPConfig)}
     for key in profile.network:
         if key not in known:
-            from dtcp_bench.errors import did_you_mean
-
             raise ConfigError(
                 None,
                 f"--set network.{key}",
@@ -470,6 +469,8 @@ def train_cmd(
         check_device(device)
         _at_least(seed, 0, "--seed")
         _at_least(workers, 0, "--workers")
+        if model not in STUDENTS:  # named by its own option, not as a --set key
+            raise ConfigError(None, "--model", "'tcp' or 'dtcp'", model, did_you_mean(model, STUDENTS))
         from dtcp_bench.models.config import TCPConfig
 
         base, network = named_recipe(recipe)

@@ -244,7 +244,8 @@ def test_cli_builds_the_config(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) 
     result = CliRunner().invoke(app, [*args, "--set", "restart_wieght=6"])
     assert result.exit_code == 2 and "restart_weight" in result.output  # the nearest field is suggested
     result = CliRunner().invoke(app, ["train", "--model", "dtpc", "--data", "d", "--out", str(tmp_path)])
-    assert result.exit_code == 2 and "Did you mean" in result.output
+    assert result.exit_code == 2 and "key '--model'" in result.output
+    assert 'Did you mean "dtcp"' in result.output
 
 
 def test_diversity_weight_overrides_the_dtcp_preset(data_root: Path) -> None:
