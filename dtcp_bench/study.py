@@ -273,6 +273,8 @@ def train_config(profile: StudyProfile, out: Path, run: str, model: str, seed: i
 
 
 def _hash(obj: Any) -> str:
+    """A short id of a step's inputs for the ledger. Not :func:`~dtcp_bench.provenance.canonical_hash`:
+    finished studies resume by these ids, which hash another JSON text (``default=str``, default spacing)."""
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 

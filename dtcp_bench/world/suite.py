@@ -41,8 +41,6 @@ Rules beyond RouteRequest's own:
 
 from __future__ import annotations
 
-import hashlib
-import json
 import re
 import tomllib
 from collections.abc import Iterator
@@ -54,6 +52,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from dtcp_bench.errors import RouteError, UnknownNameError, did_you_mean
+from dtcp_bench.provenance import canonical_hash
 from dtcp_bench.types import EdgeKey, JunctionKind, RoadOption, Weather
 from dtcp_bench.world.route import (
     PlannedRoute,
@@ -165,8 +164,7 @@ def suite_hash(suite: RouteSuite) -> str:
         "version": suite.version,
         "routes": [[r.id, r.request.model_dump(mode="json")] for r in suite.routes],
     }
-    text = json.dumps(canonical, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
-    return hashlib.sha256(text.encode()).hexdigest()
+    return canonical_hash(canonical)
 
 
 @dataclass(frozen=True)
