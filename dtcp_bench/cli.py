@@ -512,8 +512,9 @@ def select_cmd(
         ..., help="Training run folders (runs/train/NAME), each with checkpoints/."
     ),
     suite: str = typer.Option(
-        "val",
-        help="Select suite: routes/NAME.toml, or a suite name (val: training towns, paths not in train).",
+        "select",
+        help="Select suite: routes/NAME.toml, or a suite name (select: the selection towns, never trained "
+        "on, not held out; val: training towns, paths not in train).",
     ),
     seeds: str = typer.Option("0", help="Evaluation seeds of the select suite: '0-2', '0,2' or '0'."),
     max_routes: int | None = typer.Option(None, help="Only the first N routes of the suite."),

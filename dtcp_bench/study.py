@@ -16,7 +16,7 @@ Layout::
     OUT/study.json                    profile, seeds, steps (hash, wall time, outputs)
     OUT/data/                         the demonstrations (a dataset root)
     OUT/train/{method}_s{seed}/       training runs (checkpoints/, tensorboard/, selected.pt, selection.json)
-    OUT/select/{method}_s{seed}/...   closed-loop evaluation of each run's top-k checkpoints on the val suite
+    OUT/select/{method}_s{seed}/...   closed-loop runs of each run's top-k checkpoints on the select suite
     OUT/agents/{method}_s{seed}.toml  the selected student as an agent spec
     OUT/eval/{name}/                  evaluation results on the held-out suite (students and experts)
     OUT/report/                       tables (md, tex, csv), figures, stats.json
@@ -89,7 +89,8 @@ class StudyProfile:
     curve_every_epochs: int = 0  # > 0: the first method's first seed keeps a checkpoint this often, and
     # each is driven on the eval suite: the learning curve (DS against optimiser steps and frames seen)
     # --- closed-loop checkpoint selection (the paper keeps the best of the top-3 on a validation suite)
-    select_suite: str = "val"
+    select_suite: str = "select"  # the selection towns (neither trained on nor held out); "val" is in the
+    # training towns, where every checkpoint drives well and the ranking said nothing of the held-out towns
     select_max_routes: int | None = None
     select_seeds: tuple[int, ...] = (0,)
     select_every_epochs: int = 0  # > 0: every run also keeps a checkpoint this often, and those join the
@@ -164,10 +165,10 @@ PROFILES: dict[str, StudyProfile] = {
         name="quick",
         description=(
             "The README's main command: the whole design (5 training seeds per method, closed-loop "
-            "selection on 4 val routes, held-out towns, a blind ablation and a learning curve) at a budget "
-            "that runs on 2 CPU cores in about 75 minutes (measured), with the recipe that makes the "
-            "students use their camera (recovery data, an auxiliary semantic loss, rare-event and standstill "
-            "weights, bf16)."
+            "selection on 4 routes of the selection towns, held-out towns, a blind ablation and a "
+            "learning curve) at a budget that runs on 2 CPU cores in about 75 minutes (measured with "
+            "val selection), with the recipe that makes the students use their camera (recovery data, "
+            "an auxiliary semantic loss, rare-event and standstill weights, bf16)."
         ),
         qualify_max_routes=None,
         collect_episodes=56,
@@ -191,7 +192,7 @@ PROFILES: dict[str, StudyProfile] = {
         name="paper",
         description=(
             "Full scale (a GPU or a cluster): every training route, TCP's 60 epochs, selection among "
-            "the top-3 and every 10th epoch on the whole val suite, lav × 3 evaluation seeds."
+            "the top-3 and every 10th epoch on the whole select suite, lav × 3 evaluation seeds."
         ),
         collect_episodes=112,
         blind_seeds=2,
@@ -626,7 +627,7 @@ class SelectionSetup:
     """How a run's candidates are driven: the select suite, its seeds and route cap, which periodic
     checkpoints join the top-k, and the students' evaluation settings (lockstep width, controller)."""
 
-    suite: str = "val"
+    suite: str = "select"
     seeds: tuple[int, ...] = (0,)
     max_routes: int | None = None
     every_epochs: int = 0
