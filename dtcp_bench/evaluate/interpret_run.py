@@ -131,7 +131,7 @@ def interpret(
     interpret_frames.csv, interpret_tables.md, the table CSVs and eigencam.png.
     """
     from dtcp_bench.world.env import resolve_config
-    from dtcp_bench.world.suite import load_suite, suite_hash
+    from dtcp_bench.world.suite import load_suite
 
     config = config or InterpretConfig()
     seeds = [int(s) for s in seeds]
@@ -164,33 +164,13 @@ def interpret(
         "concepts": metrics.table_concepts(summary),
         "correlation": metrics.table_correlation(summary, config.statistic),
     }
-    result: dict[str, Any] = {
-        "format": INTERPRET_FORMAT,
-        "config": config.to_dict(),
-        "definitions": metrics.DEFINITIONS,
-        "agents": [s.spec.identity() for s in students],
-        "driver": (
-            {"mode": "own"}
-            if driver == "own"
-            else {"mode": "first" if driver_path is None else driver, **driving.spec.identity()}
-        ),
-        "suite": {
-            "name": loaded_suite.name,
-            "hash": suite_hash(loaded_suite),
-            "path": str(loaded_suite.path) if loaded_suite.path is not None else None,
-            "n_routes": len(routes),
-        },
-        "seeds": seeds,
-        "max_steps": max_steps,
-        "stride": stride,
-        "env_config": env_resolved,
-        "env_config_hash": canonical_hash(env_resolved),
-        "versions": package_versions(),
-        "n_frames": len(table) // max(len(names), 1),  # per agent (its own runs' frames under driver=own)
-        "n_frames_by_agent": {n: int((table["agent"] == n).sum()) if len(table) else 0 for n in names},
-        **summary,
-        "frames": rows,
-    }
+    driver_info = (
+        {"mode": "own"}
+        if driver == "own"
+        else {"mode": "first" if driver_path is None else driver, **driving.spec.identity()}
+    )
+    run = {"seeds": seeds, "max_steps": max_steps, "stride": stride, "env_config": env_resolved}
+    result = _result(config, students, driver_info, loaded_suite, len(routes), run, table, summary, rows)
     write_json(out / INTERPRET_FILE, result)
     table.to_csv(out / FRAMES_FILE, index=False)
     for key, df in tables.items():
@@ -280,6 +260,46 @@ class _Panel:
         self.steps += 1
         self.bar.update(1)
         return action
+
+
+def _result(
+    config: InterpretConfig,
+    students: list[_Loaded],
+    driver: dict[str, Any],
+    suite: Any,
+    n_routes: int,
+    run: dict[str, Any],
+    table: pd.DataFrame,
+    summary: dict[str, Any],
+    rows: list[dict[str, Any]],
+) -> dict[str, Any]:
+    """What ``interpret.json`` holds: the run's identity, every number and every frame's row."""
+    from dtcp_bench.world.suite import suite_hash
+
+    names = [s.spec.name for s in students]
+    return {
+        "format": INTERPRET_FORMAT,
+        "config": config.to_dict(),
+        "definitions": metrics.DEFINITIONS,
+        "agents": [s.spec.identity() for s in students],
+        "driver": driver,
+        "suite": {
+            "name": suite.name,
+            "hash": suite_hash(suite),
+            "path": str(suite.path) if suite.path is not None else None,
+            "n_routes": n_routes,
+        },
+        "seeds": run["seeds"],
+        "max_steps": run["max_steps"],
+        "stride": run["stride"],
+        "env_config": run["env_config"],
+        "env_config_hash": canonical_hash(run["env_config"]),
+        "versions": package_versions(),
+        "n_frames": len(table) // max(len(names), 1),  # per agent (its own runs' frames under driver=own)
+        "n_frames_by_agent": {n: int((table["agent"] == n).sum()) if len(table) else 0 for n in names},
+        **summary,
+        "frames": rows,
+    }
 
 
 def _check_options(

@@ -494,28 +494,15 @@ def evaluate(
     header = {  # the identity fields copied into every record
         "agent": {"name": spec.name, "spec_hash": spec.spec_hash},
         "suite": {"name": suite_name, "hash": suite_digest},
-        "env_config_hash": manifest["env_config_hash"],
-        "criteria_version": criteria.version,
-        "versions": manifest["versions"],
+        **{key: manifest[key] for key in ("env_config_hash", "criteria_version", "versions")},
     }
     grid = [RouteTask(i, rid, req, s) for i, (rid, req) in enumerate(routes) for s in seeds]
     todo = [t for t in grid if (t.route_id, t.seed) not in done]
     if done:
         log.info("resume: %d of %d route runs already finished in %s", len(grid) - len(todo), len(grid), out)
 
-    _run_grid(
-        todo,
-        spec,
-        agent,
-        env_resolved,
-        header,
-        records_path,
-        criteria,
-        workers,
-        progress,
-        agent_period,
-        backend,
-    )
+    grid_args = (env_resolved, header, records_path, criteria, workers, progress, agent_period, backend)
+    _run_grid(todo, spec, agent, *grid_args)
 
     records = _grid_records(read_records(records_path), grid)
     summary = build_summary(records, total=len(grid), manifest=manifest, criteria=criteria)
@@ -529,9 +516,9 @@ def evaluate(
         from dtcp_bench.evaluate.video import record_worst_routes
 
         by_key = {(t.route_id, t.seed): t for t in grid}
-        summary["videos"] = record_worst_routes(
-            results, by_key, spec, agent, env_resolved, out / VIDEOS_DIR, record_worst, criteria, agent_period
-        )
+        videos = out / VIDEOS_DIR
+        args = (spec, agent, env_resolved, videos, record_worst, criteria, agent_period)
+        summary["videos"] = record_worst_routes(results, by_key, *args)
         write_json(out / SUMMARY_FILE, summary)
     return summary
 
