@@ -8,14 +8,13 @@ from typing import Any
 
 import gymnasium as gym
 
-ENV_ID = "dtcp_bench/RouteDrive-v0"
+from dtcp_bench.world.registration import ROUTE_DRIVE_ID as ENV_ID
+from dtcp_bench.world.registration import register_envs
 
 
 def make_env(config: Mapping[str, Any] | None = None, render_mode: str | None = None) -> gym.Env:
     """A RouteDrive env from ``gymnasium.make`` with ``config`` (overrides of its defaults)."""
-    import dtcp_bench.world.registration as registration
-
-    registration.register_envs()
+    register_envs()
     return gym.make(ENV_ID, config=dict(config or {}), render_mode=render_mode)
 
 

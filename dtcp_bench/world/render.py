@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -92,13 +93,16 @@ def render_town_views(
     town: str, seed: int, weather: str, out: Path, steps: int = 20, size: int = 256
 ) -> list[Path]:
     """Drive an idle ego for ``steps`` policy steps on a random route, then write the pictures."""
+    import gymnasium as gym
     from PIL import Image
 
-    from dtcp_bench.world.env import RouteDriveEnv
+    from dtcp_bench.world.registration import ROUTE_DRIVE_ID, register_envs
 
     out.mkdir(parents=True, exist_ok=True)
     ppm = 3.0 * size / 128
-    env = RouteDriveEnv(
+    register_envs()
+    made = gym.make(
+        ROUTE_DRIVE_ID,
         config={
             "town": town,
             "weather": weather,
@@ -110,15 +114,16 @@ def render_town_views(
                 "history": 4,
                 "history_stride": 2,
             },
-        }
+        },
     )
-    env.reset(seed=seed)
+    env: Any = made.unwrapped
+    made.reset(seed=seed)
     for _ in range(steps):
-        env.step(np.array([0.0, 1.0, 0.0]))
+        made.step(np.array([0.0, 1.0, 0.0]))
         env.bev()  # keep the history filled
     frame = env.camera_frame()
     bev = env.bev()
-    stem = f"{env.town.name}_seed{seed}_{env.weather.value}"  # type: ignore[union-attr]
+    stem = f"{env.town.name}_seed{seed}_{env.weather.value}"
     paths = [
         out / f"{stem}_camera.png",
         out / f"{stem}_semantic.png",
@@ -128,7 +133,7 @@ def render_town_views(
     Image.fromarray(frame.rgb).save(paths[0])
     Image.fromarray(colourise_semantic(frame.semantic)).save(paths[1])
     Image.fromarray(colourise_instance(frame.instance)).save(paths[2])
-    channels = env._bev.channels  # type: ignore[union-attr]
+    channels = env._bev.channels
     Image.fromarray(colourise_bev(bev, channels)).resize((384, 384), Image.Resampling.NEAREST).save(paths[3])
-    env.close()
+    made.close()
     return paths
