@@ -108,6 +108,9 @@ def work(profile: Any, frames: float | None = None, costs: UnitCosts = MEASURED)
     from the collection's km and ``costs.frames_per_km``)."""
     n_runs = len(profile.runs())
     qualify_km, qualify_routes = _km(profile.qualify_suite, profile.qualify_max_routes)
+    if getattr(profile, "qualify_heldout_suite", None) is not None:  # the held-out gate drives its suite too
+        heldout_km, heldout_routes = _km(profile.qualify_heldout_suite, None)
+        qualify_km, qualify_routes = qualify_km + heldout_km, qualify_routes + heldout_routes
     collect_km = _collect_km(profile)
     frames = collect_km * costs.frames_per_km if frames is None else frames
     select_km, select_routes = _km(profile.select_suite, profile.select_max_routes)
@@ -222,6 +225,7 @@ def calibrate(study_dir: str | Path) -> UnitCosts:
     fields = {f.name for f in dataclasses.fields(StudyProfile)}
     raw = {k: v for k, v in ledger["profile"].items() if k in fields}
     kwargs: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in raw.items()}
+    kwargs.setdefault("qualify_heldout_suite", None)  # a study from before the held-out gate drove no gate
     profile = StudyProfile(**kwargs)
     frames = float(steps["collect"].get("outputs", {}).get("frames") or 0) or None
     counted = {w.step: w for w in work(profile, frames=frames)}

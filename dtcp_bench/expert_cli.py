@@ -84,11 +84,16 @@ def qualify_cmd(
     threshold_ds: float = typer.Option(80.0, help="Global driving score needed to qualify."),
     workers: int = typer.Option(1, help="Evaluation worker processes."),
     max_routes: int | None = typer.Option(None, help="Only the first N routes of the suite (quick checks)."),
+    heldout_suite: str = typer.Option(
+        "val", help="The held-out gate: a suite of routes the expert did not train on ('none': no gate)."
+    ),
+    heldout_threshold_ds: float = typer.Option(80.0, help="Global driving score needed on the gate."),
     out: Path | None = typer.Option(
         None, help="Evaluation results folder (default: next to the checkpoint)."
     ),
 ) -> None:
-    """Evaluate the expert and refuse it (exit code 1) below the driving-score threshold."""
+    """Evaluate the expert on the suite and the held-out gate; refuse it (exit code 1) below either
+    driving-score threshold."""
     from dtcp_bench.evaluate.qualify import qualify
     from dtcp_bench.rollout.seeds import parse_seeds
 
@@ -101,6 +106,8 @@ def qualify_cmd(
             out_dir=out,
             workers=workers,
             max_routes=max_routes,
+            heldout_suite=None if heldout_suite.lower() == "none" else heldout_suite,
+            heldout_threshold_ds=heldout_threshold_ds,
         )
     except DtcpBenchError as exc:
         typer.echo(f"error: {exc}", err=True)

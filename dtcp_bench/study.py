@@ -67,6 +67,8 @@ class StudyProfile:
     qualify_suite: str = "train"
     qualify_max_routes: int | None = None  # None: the whole suite
     qualify_threshold: Real = 80.0  # [DS]
+    qualify_heldout_suite: str | None = "val"  # the held-out gate (routes not trained on); None: none
+    qualify_heldout_threshold: Real = 80.0  # [DS]
     # --- collection
     collect_suite: str = "train"
     collect_episodes: int = 28
@@ -141,6 +143,7 @@ PROFILES: dict[str, StudyProfile] = {
         qualify_suite="smoke",
         qualify_max_routes=1,
         qualify_threshold=0.0,
+        qualify_heldout_suite=None,
         collect_suite="smoke",
         collect_episodes=2,
         train_seeds=(0, 1),
@@ -393,11 +396,20 @@ def qualify_expert(profile: StudyProfile, out: Path) -> dict[str, Any]:
     stored = verdict_path(spec, out / "qualify")
     if stored.exists():
         verdict = json.loads(stored.read_text())
+        heldout = verdict.get("heldout") or {}
+        gate = profile.qualify_heldout_suite
         covers = (
             verdict.get("agent", {}).get("spec_hash") == spec.spec_hash
             and Path(str(verdict.get("suite"))).stem == Path(profile.qualify_suite).stem
             and float(verdict.get("threshold_ds", -1)) >= profile.qualify_threshold
             and (verdict.get("max_routes") is None or verdict.get("max_routes") == profile.qualify_max_routes)
+            and (
+                gate is None
+                or (
+                    Path(str(heldout.get("suite"))).stem == Path(gate).stem
+                    and float(heldout.get("threshold_ds", -1)) >= profile.qualify_heldout_threshold
+                )
+            )
         )
         if covers:
             if not verdict.get("ready"):
@@ -411,6 +423,8 @@ def qualify_expert(profile: StudyProfile, out: Path) -> dict[str, Any]:
         out_dir=out / "qualify",
         workers=profile.workers,
         max_routes=profile.qualify_max_routes,
+        heldout_suite=profile.qualify_heldout_suite,
+        heldout_threshold_ds=profile.qualify_heldout_threshold,
     )
     if not ready:
         raise StudyError(f"{profile.expert}: {verdict['message']}")
@@ -962,8 +976,10 @@ def run_study(
     start = time.perf_counter()
     p = profile.to_dict()
     expert_id = _spec_identity(profile.expert)
-    _step(ledger, "qualify", [p["expert"], expert_id, p["qualify_suite"], p["qualify_threshold"]],
-          lambda: qualify_expert(profile, out), echo)  # fmt: skip
+    qualify_inputs = [p["expert"], expert_id, p["qualify_suite"], p["qualify_threshold"]]
+    if profile.qualify_heldout_suite is not None:  # a study without the gate keeps its step id
+        qualify_inputs += [p["qualify_heldout_suite"], p["qualify_heldout_threshold"]]
+    _step(ledger, "qualify", qualify_inputs, lambda: qualify_expert(profile, out), echo)
     collect_inputs = [expert_id, p["collect_suite"], p["collect_episodes"], p["collect_seed"]]
     collect_inputs += [p["collect_perturb"]] if p["collect_perturb"] is not None else []
     collect_inputs += ["semantic"] if _needs_semantic(profile) else []

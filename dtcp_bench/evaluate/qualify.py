@@ -1,5 +1,7 @@
 """Qualification: is an expert (a trained Roach) good enough to collect TCP's data? Evaluate it on the
-training suite and refuse it below a driving-score threshold; the verdict is written next to its checkpoint.
+training suite and, by default, on a held-out gate (``val``: paths it was not trained on), and refuse it
+below either driving-score threshold, so an expert that only memorised its training routes is refused. The
+verdict is written next to its checkpoint.
 """
 
 from __future__ import annotations
@@ -16,6 +18,8 @@ from dtcp_bench.fileio import atomic_write_text
 log = logging.getLogger(__name__)
 
 DEFAULT_THRESHOLD_DS = 80.0  # [DS points] global driving score needed to qualify
+DEFAULT_HELDOUT_SUITE = "val"  # the held-out gate: routes the expert did not train on
+HELDOUT_DIR = "heldout"  # its evaluation results, inside the qualification's results folder
 QUALIFICATION_SUFFIX = ".qualification.json"
 
 
@@ -41,8 +45,12 @@ def qualify(
     out_dir: str | Path | None = None,
     workers: int = 1,
     max_routes: int | None = None,
+    *,
+    heldout_suite: str | Path | None = DEFAULT_HELDOUT_SUITE,
+    heldout_threshold_ds: float = DEFAULT_THRESHOLD_DS,
 ) -> tuple[bool, dict[str, Any]]:
-    """Evaluate the agent of ``agent_spec_path`` on ``suite`` × ``seeds``; ready when global DS ≥ threshold.
+    """Evaluate the agent of ``agent_spec_path`` on ``suite`` × ``seeds`` and on ``heldout_suite`` × ``seeds``
+    (None: no held-out gate); ready when both global DS reach their thresholds.
 
     Returns ``(ready, verdict)``; the verdict (with the evaluator's summary) is also written to
     ``<checkpoint>.qualification.json`` (a spec without a checkpoint: ``qualification.json`` in the results
@@ -65,12 +73,38 @@ def qualify(
         progress=False,
     )
     ds = global_driving_score(summary)
-    ready = ds >= threshold_ds
+    gates = [(str(suite), ds, threshold_ds)]
+    heldout: dict[str, Any] | None = None
+    if heldout_suite is not None:
+        held = evaluate(
+            spec.path,
+            heldout_suite,
+            list(seeds),
+            out / HELDOUT_DIR,
+            workers=workers,
+            overwrite=True,
+            progress=False,
+        )
+        held_ds = global_driving_score(held)
+        gates.append((str(heldout_suite), held_ds, heldout_threshold_ds))
+        heldout = {
+            "suite": str(heldout_suite),
+            "threshold_ds": heldout_threshold_ds,
+            "global_ds": held_ds,
+            "ready": held_ds >= heldout_threshold_ds,
+            "results_dir": str(out / HELDOUT_DIR),
+            "summary_values": held.get("values"),
+        }
+    ready = all(got >= need for _, got, need in gates)
+    shown = "; ".join(
+        f"global DS {got:.1f} {'>=' if got >= need else '<'} {need:.1f} on {name}"
+        for name, got, need in gates
+    )
     message = (
-        f"qualified: global DS {ds:.1f} >= {threshold_ds:.1f} on {suite} seeds {list(seeds)}"
+        f"qualified: {shown} (seeds {list(seeds)})"
         if ready
-        else f"refused: global DS {ds:.1f} < {threshold_ds:.1f} on {suite} seeds {list(seeds)}; "
-        "train longer (or warm-start with behaviour cloning) before collecting data with this expert"
+        else f"refused: {shown} (seeds {list(seeds)}); train longer, on more varied routes (or warm-start "
+        "with behaviour cloning) before collecting data with this expert"
     )
     (log.info if ready else log.warning)("%s: %s", spec.name, message)
     verdict = {
@@ -85,6 +119,7 @@ def qualify(
         "results_dir": str(out),
         "written_at": datetime.now(UTC).isoformat(timespec="seconds"),
         "summary_values": summary.get("values"),
+        "heldout": heldout,
     }
     path = verdict_path(spec, out)
     atomic_write_text(path, json.dumps(verdict, indent=2) + "\n")

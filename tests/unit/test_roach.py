@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -184,11 +185,33 @@ def test_qualification_refuses_untrained_policy(untrained_checkpoint, tmp_path) 
 
     _, path = untrained_checkpoint
     ready, verdict = qualify(
-        path.with_suffix(".toml"), "smoke", seeds=[0], threshold_ds=80.0, out_dir=tmp_path / "q", max_routes=1
+        path.with_suffix(".toml"),
+        "smoke",
+        seeds=[0],
+        threshold_ds=80.0,
+        out_dir=tmp_path / "q",
+        max_routes=1,
+        heldout_suite=None,
     )
     assert not ready and "refused" in verdict["message"]
     written = json.loads(path.with_name(path.name + QUALIFICATION_SUFFIX).read_text())
-    assert written["ready"] is False and written["global_ds"] < 80.0
+    assert written["ready"] is False and written["global_ds"] < 80.0 and written["heldout"] is None
+
+
+def test_the_held_out_gate_refuses_an_expert_that_passes_its_training_suite(tmp_path) -> None:
+    """Qualification drives the gate's suite too, and both thresholds must hold."""
+    from dtcp_bench.evaluate.qualify import qualify
+
+    spec = Path(__file__).resolve().parents[2] / "agents" / "rule_based.toml"
+    kwargs = {"seeds": [0], "threshold_ds": 50.0, "max_routes": 1, "heldout_suite": "smoke"}
+    ready, verdict = qualify(spec, "smoke", out_dir=tmp_path / "q", heldout_threshold_ds=100.01, **kwargs)
+    assert verdict["global_ds"] >= 50.0  # the training suite's gate holds ...
+    gate = verdict["heldout"]
+    assert gate["suite"] == "smoke" and gate["global_ds"] <= 100.0 and gate["ready"] is False
+    assert not ready and "refused" in verdict["message"] and "< 100.0 on smoke" in verdict["message"]
+    assert (tmp_path / "q" / "heldout" / "summary.json").is_file()
+    ready, verdict = qualify(spec, "smoke", out_dir=tmp_path / "q2", heldout_threshold_ds=50.0, **kwargs)
+    assert ready and verdict["heldout"]["ready"] and verdict["message"].startswith("qualified:")
 
 
 def test_behaviour_clone_weights_braking_and_fits_the_demonstrations(roach_env) -> None:
