@@ -85,7 +85,7 @@ def qualify_cmd(
     workers: int = typer.Option(1, help="Evaluation worker processes."),
     max_routes: int | None = typer.Option(None, help="Only the first N routes of the suite (quick checks)."),
     heldout_suite: str = typer.Option(
-        "val", help="The held-out gate: a suite of routes the expert did not train on ('none': no gate)."
+        "select", help="The held-out gate: a suite in towns the expert never trained in ('none': no gate)."
     ),
     heldout_threshold_ds: float = typer.Option(80.0, help="Global driving score needed on the gate."),
     out: Path | None = typer.Option(

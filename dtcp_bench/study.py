@@ -67,7 +67,7 @@ class StudyProfile:
     qualify_suite: str = "train"
     qualify_max_routes: int | None = None  # None: the whole suite
     qualify_threshold: Real = 80.0  # [DS]
-    qualify_heldout_suite: str | None = "val"  # the held-out gate (routes not trained on); None: none
+    qualify_heldout_suite: str | None = "select"  # the held-out gate (towns not trained in); None: none
     qualify_heldout_threshold: Real = 80.0  # [DS]
     # --- collection
     collect_suite: str = "train"

@@ -1,5 +1,5 @@
 """Qualification: is an expert (a trained Roach) good enough to collect TCP's data? Evaluate it on the
-training suite and, by default, on a held-out gate (``val``: paths it was not trained on), and refuse it
+training suite and, by default, on a held-out gate (``select``: towns it never trained in), and refuse it
 below either driving-score threshold, so an expert that only memorised its training routes is refused. The
 verdict is written next to its checkpoint.
 """
@@ -18,7 +18,8 @@ from dtcp_bench.fileio import atomic_write_text
 log = logging.getLogger(__name__)
 
 DEFAULT_THRESHOLD_DS = 80.0  # [DS points] global driving score needed to qualify
-DEFAULT_HELDOUT_SUITE = "val"  # the held-out gate: routes the expert did not train on
+DEFAULT_HELDOUT_SUITE = "select"  # the held-out gate: towns the expert never trained in (val, in the
+# training towns, passes the shipped BC clone at 81.0 DS; select refuses it at 37.1, near its lav 35.9)
 HELDOUT_DIR = "heldout"  # its evaluation results, inside the qualification's results folder
 QUALIFICATION_SUFFIX = ".qualification.json"
 
