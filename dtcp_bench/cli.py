@@ -200,8 +200,9 @@ def check_profile(profile: Any) -> None:
                 did_you_mean(key, known),
             )
     network = dict(profile.network)
-    if isinstance(network.get("image_size"), list):
-        network["image_size"] = tuple(network["image_size"])
+    for key in ("image_size", "semantic_size"):  # JSON has lists; the config's sizes are tuples
+        if isinstance(network.get(key), list):
+            network[key] = tuple(network[key])
     try:
         TCPConfig(**network)
     except (DtcpBenchError, TypeError, ValueError) as exc:

@@ -225,7 +225,10 @@ def calibrate(study_dir: str | Path) -> UnitCosts:
     fields = {f.name for f in dataclasses.fields(StudyProfile)}
     raw = {k: v for k, v in ledger["profile"].items() if k in fields}
     kwargs: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in raw.items()}
-    kwargs.setdefault("qualify_heldout_suite", None)  # a study from before the held-out gate drove no gate
+    from dtcp_bench.study import PREDATED
+
+    for key, value in PREDATED.items():  # what a study from before a field did without it
+        kwargs.setdefault(key, value)
     profile = StudyProfile(**kwargs)
     frames = float(steps["collect"].get("outputs", {}).get("frames") or 0) or None
     counted = {w.step: w for w in work(profile, frames=frames)}

@@ -248,8 +248,9 @@ def train_config(profile: StudyProfile, out: Path, run: str, model: str, seed: i
     from dtcp_bench.train import TrainConfig
 
     network = dict(profile.network)
-    if isinstance(network.get("image_size"), list):
-        network["image_size"] = tuple(network["image_size"])
+    for key in ("image_size", "semantic_size"):  # JSON has lists; the config's sizes are tuples
+        if isinstance(network.get(key), list):
+            network[key] = tuple(network[key])
     extra = dict(profile.train)
     for name in ("data", "model", "seed", "epochs", "batch_size", "lr", "keep_top_k", "device", "network"):
         if name in extra:
@@ -284,12 +285,15 @@ def _hash(obj: Any) -> str:
 
 # profile fields that do not change a study's results: a study folder resumes across a change of them
 NOT_IDENTITY = ("description", "workers")
+STUDY_VERDICT = "qualification.json"  # the study's own verdict, in OUT/qualify/
+# what a field meant in ledgers written before it existed, where its default is not that old behaviour
+PREDATED: dict[str, Any] = {"qualify_heldout_suite": None}  # studies before the held-out gate ran none
 
 
 def _identity_hash(profile: dict[str, Any]) -> str:
-    """The hash of what a study's results depend on. A field the stored profile predates counts as its
-    default (fields are added with a default that keeps the old behaviour)."""
-    full = dict(profile)
+    """The hash of what a study's results depend on. A field the stored profile predates counts as what
+    the study did without it: its ``PREDATED`` value, else its default (added to keep the old behaviour)."""
+    full = {**{k: v for k, v in PREDATED.items() if k not in profile}, **profile}
     for f in dataclasses.fields(StudyProfile):
         if f.name not in full and f.default is not dataclasses.MISSING:
             full[f.name] = f.default
@@ -386,35 +390,24 @@ def _spec_identity(spec_path: str) -> dict[str, Any]:
 
 
 def qualify_expert(profile: StudyProfile, out: Path) -> dict[str, Any]:
-    """The expert's qualification verdict: reused from its stored verdict (beside its checkpoint, or from
-    an earlier run of this study) when it covers this spec (same spec hash), suite and threshold; otherwise
-    evaluated now."""
+    """The expert's qualification verdict: reused from a stored verdict (beside its checkpoint, or from an
+    earlier run of this study) that measured this spec (same spec hash) on the same suite and, when the
+    profile has one, the same held-out gate, judged against this profile's thresholds; otherwise evaluated
+    now. The study writes its verdict in its own folder, never over a shipped one."""
     from dtcp_bench.evaluate.qualify import qualify, verdict_path
     from dtcp_bench.rollout.agent_spec import load_agent_spec
 
     spec = load_agent_spec(profile.expert)
-    stored = verdict_path(spec, out / "qualify")
-    if stored.exists():
-        verdict = json.loads(stored.read_text())
-        heldout = verdict.get("heldout") or {}
-        gate = profile.qualify_heldout_suite
-        covers = (
-            verdict.get("agent", {}).get("spec_hash") == spec.spec_hash
-            and Path(str(verdict.get("suite"))).stem == Path(profile.qualify_suite).stem
-            and float(verdict.get("threshold_ds", -1)) >= profile.qualify_threshold
-            and (verdict.get("max_routes") is None or verdict.get("max_routes") == profile.qualify_max_routes)
-            and (
-                gate is None
-                or (
-                    Path(str(heldout.get("suite"))).stem == Path(gate).stem
-                    and float(heldout.get("threshold_ds", -1)) >= profile.qualify_heldout_threshold
-                )
-            )
-        )
-        if covers:
-            if not verdict.get("ready"):
-                raise StudyError(f"{profile.expert}: not qualified ({verdict.get('message')}); see {stored}")
-            return {"ready": True, "global_ds": verdict["global_ds"], "source": str(stored), "reused": True}
+    for stored in dict.fromkeys([verdict_path(spec, out / "qualify"), out / "qualify" / STUDY_VERDICT]):
+        if not stored.exists():
+            continue
+        judged = _judge_stored_verdict(json.loads(stored.read_text()), spec.spec_hash, profile)
+        if judged is None:
+            continue
+        ready, ds, message = judged
+        if not ready:
+            raise StudyError(f"{profile.expert}: not qualified ({message}); see {stored}")
+        return {"ready": True, "global_ds": ds, "source": str(stored), "reused": True}
     ready, verdict = qualify(
         spec.path,
         profile.qualify_suite,
@@ -425,10 +418,37 @@ def qualify_expert(profile: StudyProfile, out: Path) -> dict[str, Any]:
         max_routes=profile.qualify_max_routes,
         heldout_suite=profile.qualify_heldout_suite,
         heldout_threshold_ds=profile.qualify_heldout_threshold,
+        verdict_file=out / "qualify" / STUDY_VERDICT,
     )
     if not ready:
         raise StudyError(f"{profile.expert}: {verdict['message']}")
     return {"ready": True, "global_ds": verdict["global_ds"], "source": str(out / "qualify"), "reused": False}
+
+
+def _judge_stored_verdict(
+    verdict: dict[str, Any], spec_hash: str, profile: StudyProfile
+) -> tuple[bool, float, str] | None:
+    """(ready under this profile's thresholds, DS, why) from a stored verdict that measured what the
+    profile asks for, else None (it must be measured again)."""
+    max_routes = verdict.get("max_routes")
+    if (
+        verdict.get("agent", {}).get("spec_hash") != spec_hash
+        or Path(str(verdict.get("suite"))).stem != Path(profile.qualify_suite).stem
+        or (max_routes is not None and max_routes != profile.qualify_max_routes)
+    ):
+        return None
+    ds = float(verdict.get("global_ds", -1.0))
+    why = [f"global DS {ds:.1f} on {profile.qualify_suite} (needs {profile.qualify_threshold:g})"]
+    ready = ds >= profile.qualify_threshold
+    gate = profile.qualify_heldout_suite
+    if gate is not None:
+        heldout = verdict.get("heldout") or {}
+        if Path(str(heldout.get("suite"))).stem != Path(gate).stem or "global_ds" not in heldout:
+            return None
+        held_ds = float(heldout["global_ds"])
+        why.append(f"{held_ds:.1f} on {gate} (needs {profile.qualify_heldout_threshold:g})")
+        ready = ready and held_ds >= profile.qualify_heldout_threshold
+    return ready, ds, ", ".join(why)
 
 
 def collect_data(profile: StudyProfile, out: Path, progress: bool, backend: str = "local") -> dict[str, Any]:

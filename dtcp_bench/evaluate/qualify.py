@@ -49,13 +49,15 @@ def qualify(
     *,
     heldout_suite: str | Path | None = DEFAULT_HELDOUT_SUITE,
     heldout_threshold_ds: float = DEFAULT_THRESHOLD_DS,
+    verdict_file: str | Path | None = None,
 ) -> tuple[bool, dict[str, Any]]:
     """Evaluate the agent of ``agent_spec_path`` on ``suite`` × ``seeds`` and on ``heldout_suite`` × ``seeds``
     (None: no held-out gate); ready when both global DS reach their thresholds.
 
     Returns ``(ready, verdict)``; the verdict (with the evaluator's summary) is also written to
     ``<checkpoint>.qualification.json`` (a spec without a checkpoint: ``qualification.json`` in the results
-    folder, so that qualifying a rule-based expert writes nothing into ``agents/``).
+    folder, so that qualifying a rule-based expert writes nothing into ``agents/``), or to ``verdict_file``
+    when given (a study keeps its own and never overwrites a shipped one).
     """
     from dtcp_bench.evaluate.runner import evaluate
     from dtcp_bench.rollout.agent_spec import load_agent_spec
@@ -122,6 +124,7 @@ def qualify(
         "summary_values": summary.get("values"),
         "heldout": heldout,
     }
-    path = verdict_path(spec, out)
+    path = verdict_path(spec, out) if verdict_file is None else Path(verdict_file)
+    path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(path, json.dumps(verdict, indent=2) + "\n")
     return ready, verdict

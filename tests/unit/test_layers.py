@@ -16,6 +16,10 @@ The table (also in the README's layout section; the project's DESIGN.md states t
     report                                         a leaf: imports only types, errors, scoring
 
 Within a tier, the pairs in SIDEWAYS may import each other's modules (there is still no cycle).
+
+Not seen: imports made at run time by name (``importlib``, agent specs' entry points), and the edge from a
+submodule import to its package's ``__init__`` (Python runs it first, but counting it would make every
+package that re-exports its modules a cycle).
 """
 
 from __future__ import annotations
@@ -134,7 +138,7 @@ def direction_violations(graph: Mapping[str, Iterable[str]]) -> list[str]:
             if a == REPORT:
                 ok = b in REPORT_MAY_IMPORT
             elif b == REPORT:
-                ok = True
+                ok = TIERS.get(a, 0) > 0  # every stage may read results through report; the base may not
             elif a not in TIERS or b not in TIERS:
                 found.append(f"{module} -> {target}: {a or b!r} is not in the table of tiers")
                 continue
@@ -223,6 +227,7 @@ def test_scoring_and_report_import_neither_torch_nor_gymnasium(leaf: str) -> Non
         ("dtcp_bench.evaluate.runner", "dtcp_bench.models.tcp", "evaluate may not import models"),
         ("dtcp_bench.report.build", "dtcp_bench.evaluate.results", "report may not import evaluate"),
         ("dtcp_bench.policy.agent", "dtcp_bench.train.loop", "policy may not import train"),
+        ("dtcp_bench.types", "dtcp_bench.report.stats", "types may not import report"),
     ],
 )
 def test_a_planted_upward_import_is_caught(importer: str, imported: str, why: str) -> None:
