@@ -30,6 +30,7 @@ from dtcp_bench.report.interpret import InterpretConfig
 from dtcp_bench.rollout.agent_spec import AgentSpec, load_agent
 from dtcp_bench.rollout.drive import drive
 from dtcp_bench.rollout.env import PrivilegedObservation, make_env
+from dtcp_bench.rollout.seeds import check_seeds
 from dtcp_bench.types import Agent
 
 log = logging.getLogger(__name__)
@@ -313,8 +314,7 @@ def _check_options(
     """Refuse options :func:`interpret` cannot run with, naming the option."""
     if not agent_specs:
         raise ConfigError(None, "agents", "at least one agent spec", list(agent_specs))
-    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
-        raise ConfigError(None, "seeds", "distinct non-negative integers", seeds)
+    check_seeds(seeds)
     for key, value in (("max_steps", max_steps), ("stride", stride)):
         if int(value) < 1:
             raise ConfigError(None, key, "an integer >= 1", value)

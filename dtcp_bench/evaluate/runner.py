@@ -56,6 +56,7 @@ from dtcp_bench.provenance import canonical_hash, package_versions
 from dtcp_bench.rollout.agent_spec import AgentSpec, instantiate, load_agent_spec
 from dtcp_bench.rollout.drive import Drive, DriveResult, StepHook, crashed_score, drive, exception_detail
 from dtcp_bench.rollout.env import for_agent, make_env
+from dtcp_bench.rollout.seeds import check_seeds
 from dtcp_bench.rollout.workers import check_backend, iter_on_actors, limit_threads, single_threaded_pool
 from dtcp_bench.scoring import DEFAULT_CRITERIA, Criteria, criteria_table_dict
 from dtcp_bench.scoring.records_file import set_torn_tail_aside
@@ -568,8 +569,7 @@ def _check_options(
     seeds: list[int], workers: int, backend: str, record_worst: int, resume: bool, overwrite: bool
 ) -> None:
     """Refuse options :func:`evaluate` cannot run with, naming the option."""
-    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
-        raise ConfigError(None, "seeds", "distinct non-negative integers", seeds)
+    check_seeds(seeds)
     if workers < 1:
         raise ConfigError(None, "workers", "an integer >= 1", workers)
     check_backend(backend)

@@ -28,3 +28,9 @@ def parse_seeds(text: str) -> list[int]:
     if not seeds or min(seeds) < 0:
         raise ConfigError(None, "--seeds", "at least one non-negative integer seed", text)
     return sorted(seeds)
+
+
+def check_seeds(seeds: list[int], key: str = "seeds") -> None:
+    """Refuse a seed list that is empty, repeats a seed or holds a negative one, naming ``key``."""
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        raise ConfigError(None, key, "distinct non-negative integers", seeds)
