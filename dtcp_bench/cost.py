@@ -252,6 +252,11 @@ def calibrate(study_dir: str | Path) -> UnitCosts:
         for s in student_steps
     )
     student_km = sum(counted[s].units for s in student_steps)
+    if "curve" in student_steps:  # a curve point that reused `evaluate`'s drive of its checkpoint drove nothing
+        points = (steps["curve"].get("outputs") or {}).get("points", {})
+        if points:
+            reused = sum(1 for point in points.values() if point.get("reused"))
+            student_km -= counted["curve"].units * reused / len(points)
     collect_km = counted["collect"].units
     return UnitCosts(
         expert_s_per_km=per_unit(counted["qualify"], core_seconds("qualify")),

@@ -168,10 +168,10 @@ PROFILES: dict[str, StudyProfile] = {
         name="quick",
         description=(
             "The README's main command: the whole design (5 training seeds per method, closed-loop "
-            "selection on 4 routes of the selection towns, held-out towns, a blind ablation and a "
-            "learning curve) at a budget that runs on 2 CPU cores in about 75 minutes (measured with "
-            "val selection), with the recipe that makes the students use their camera (recovery data, "
-            "an auxiliary semantic loss, rare-event and standstill weights, bf16)."
+            "selection on 2 routes, one in each selection town, held-out towns, a blind ablation and a "
+            "learning curve) at a budget for 2 CPU cores (README: its measured wall time), with the "
+            "recipe that makes the students use their camera (recovery data, an auxiliary semantic "
+            "loss, rare-event and standstill weights, bf16)."
         ),
         qualify_max_routes=None,
         collect_episodes=56,
@@ -184,7 +184,7 @@ PROFILES: dict[str, StudyProfile] = {
         train=_study_recipe(samples_per_epoch=15_000, warmup_steps=200),
         blind_seeds=2,
         curve_every_epochs=2,
-        select_max_routes=4,
+        select_max_routes=2,  # select.toml interleaves its towns: one route of each
         eval_suite="lav-quick",
         eval_seeds=(0,),
         controller={"creep_after": 8.0},
@@ -838,12 +838,17 @@ def learning_curve(
     report plots their DS against optimiser steps and frames seen, beside the run's open-loop metrics."""
     run, model, seed, _ = profile.runs()[0]
     run_dir = out / "train" / run
-    jobs, epochs = {}, {}
+    jobs, epochs, reused = {}, {}, {}
+    selected = _evaluated_selection(out, run)
     for ckpt in sorted((run_dir / "checkpoints" / "every").glob("epoch_*.pt")):
         epoch = _checkpoint_epoch(ckpt.name)
         if epoch % profile.curve_every_epochs:  # kept for selection only (select_every_epochs)
             continue
         epochs[ckpt.stem] = epoch
+        if selected is not None and sha256_file(ckpt) == selected["sha256"]:
+            # the selected checkpoint, already driven on this suite and these seeds by `evaluate`
+            reused[ckpt.stem] = {**selected, "reused": True}
+            continue
         spec = _student_spec(
             profile,
             out / "curve" / f"{ckpt.stem}.toml",
@@ -859,9 +864,26 @@ def learning_curve(
             "max_routes": profile.eval_max_routes,
             "tags": {"method": model, "train_seed": seed, "role": "curve", "epoch": epoch},
         }
-    driven = evaluate_many(jobs, profile.workers, progress, "learning curve", backend)
-    points = {name: {"epoch": epochs[name], **driven[name]} for name in jobs}
+    driven = {**reused, **evaluate_many(jobs, profile.workers, progress, "learning curve", backend)}
+    points = {name: {"epoch": epochs[name], **driven[name]} for name in sorted(driven)}
     return {"run": str(run_dir), "points": points}
+
+
+def _evaluated_selection(out: Path, run: str) -> dict[str, Any] | None:
+    """The selected checkpoint of ``run`` (its sha256) and its evaluation (``OUT/eval/run``: results folder,
+    global DS), when both are on disk; else None. The learning curve reuses that evaluation for a kept
+    checkpoint with the same bytes: same weights, suite, seeds, controller and batch width, so the same
+    route runs (the drive is deterministic)."""
+    from dtcp_bench.evaluate.qualify import global_driving_score
+
+    selection, summary = out / "train" / run / "selection.json", out / "eval" / run / "summary.json"
+    if not (selection.is_file() and summary.is_file()):
+        return None
+    return {
+        "results": str(out / "eval" / run),
+        "global_ds": global_driving_score(json.loads(summary.read_text())),
+        "sha256": json.loads(selection.read_text())["sha256"],
+    }
 
 
 def run_interpret(profile: StudyProfile, out: Path) -> dict[str, Any]:
@@ -1017,7 +1039,8 @@ def run_study(
     )
     curve = None
     if profile.curve_every_epochs:
-        curve_inputs = [train_inputs, p["eval_suite"], p["eval_max_routes"], p["eval_seeds"]]
+        # after `evaluate`, whose drive of the selected checkpoint it reuses
+        curve_inputs = [eval_inputs, "reuses-eval"]
         curve = _step(
             ledger, "curve", curve_inputs, lambda: learning_curve(profile, out, progress, backend), echo
         )

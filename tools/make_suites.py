@@ -500,8 +500,17 @@ def make_select() -> str:
         {"vehicles": 20, "cyclists": 2, "pedestrians": 12},
         comment,
     )
-    for i, (b, scs) in enumerate(zip(built, scenarios, strict=True)):
-        lines += route_block(b, scs, {"weather": WEATHERS[i % len(WEATHERS)]})
+    blocks = [
+        route_block(b, scs, {"weather": WEATHERS[i % len(WEATHERS)]})
+        for i, (b, scs) in enumerate(zip(built, scenarios, strict=True))
+    ]
+    # towns interleaved (route k of each town, then k + 1): the first n routes, as `--max-routes n` and the
+    # study's select_max_routes take them, cover both towns; each route keeps its weather
+    per_town = len(SELECT_BINS)
+    assert len(blocks) == per_town * len(SELECT_TOWNS), "one path per length bin and town"
+    for k in range(per_town):
+        for t in range(len(SELECT_TOWNS)):
+            lines += blocks[t * per_town + k]
     return "\n".join(lines) + "\n"
 
 
