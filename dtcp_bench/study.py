@@ -46,7 +46,7 @@ log = logging.getLogger(__name__)
 STUDY_FILE = "study.json"
 STUDY_FORMAT = "dtcp-study-v1"
 STUDENT_ENTRY_POINT = "dtcp_bench.policy.agent:TCPAgent"
-REPORT_VERSION = 2  # bump when the report gains sections, so a finished study writes its report again
+REPORT_VERSION = 3  # bump when the report gains sections, so a finished study writes its report again
 INTERPRET_DRIVER = "own"  # each student is scored on its own runs (Tables 3-4)
 
 

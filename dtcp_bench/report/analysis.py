@@ -27,6 +27,7 @@ DISPLAY_NAMES: dict[str, str] = {
 }
 DEFAULT_TREATMENT = "dtcp"  # A in "A − B"
 DEFAULT_BASELINE = "tcp"
+PLAN_TARGET_DS = 5.0  # [DS] the difference the report's planning section sizes a study for
 
 
 def display_name(method: str) -> str:
@@ -95,6 +96,7 @@ class Comparison:
     improvement: stats.ProbabilityOfImprovement  # P(A > B) of DS over pairs of training runs
     mde: stats.MinimumDetectable  # of DS
     verdict: stats.Verdict
+    plan: stats.DesignPlan  # how large a study must be to detect a target DS difference
     note: str = ""
 
     @property
@@ -111,6 +113,8 @@ class Comparison:
             "mde_ds": self.mde.to_dict(),
             "mde_formula": stats.MDE_FORMULA,
             "verdict": self.verdict.to_dict(),
+            "design_plan_ds": self.plan.to_dict(),
+            "design_plan_formula": stats.PLAN_FORMULA,
             "note": self.note,
         }
 
@@ -206,7 +210,8 @@ def _comparison(frame: pd.DataFrame, a: str, b: str, n_boot: int, seed: int, con
         mde_note=mde.note,
         design_note="" if note else stats.design_too_small(ds.n_routes, ds.n_train_a, ds.n_train_b),
     )
-    return Comparison(a, b, routes, paired, improvement, mde, decision, note)
+    plan = stats.plan_design(xa, xb, target=PLAN_TARGET_DS)
+    return Comparison(a, b, routes, paired, improvement, mde, decision, plan, note)
 
 
 def analyse(

@@ -136,6 +136,19 @@ def _render(
             + method_notes
         )
     parts.append(_section("Statistics", tables.to_markdown(shown["statistics"]) + "\n" + method_notes))
+    if "design_plan" in shown:
+        plan = c.plan
+        parts.append(
+            _section(
+                f"How large a study must be to detect {plan.target:g} DS",
+                f"Planned MDE [DS] of {la} − {lb} (α={plan.alpha:g} two-sided, power {plan.power:g}) "
+                "against training seeds per method (rows) and routes (columns):\n\n"
+                + tables.to_markdown(shown["design_plan"])
+                + "\n"
+                + tables.design_plan_note(plan)
+                + f"\n\n- {stats.PLAN_FORMULA}.\n",
+            )
+        )
     if "diversity_sweep" in shown:
         parts.append(
             _section(
@@ -287,6 +300,9 @@ def _report_tables(
         "statistics": tables.statistics_table(analysis),
         "runs": _runs_table(runs),
     }
+    plan = tables.design_plan_table(analysis.comparison.plan)
+    if not plan.empty:
+        numeric["design_plan"] = plan
     sweep = diversity_sweep_table(numeric["scores"])
     if sweep is not None:
         numeric["diversity_sweep"] = sweep
@@ -298,6 +314,10 @@ def _report_tables(
         "statistics": numeric["statistics"],
         "runs": numeric["runs"],
     }
+    if "design_plan" in numeric:
+        shown["design_plan"] = numeric["design_plan"].map(
+            lambda v: f"{v:.1f}" if isinstance(v, float) else str(v)
+        )
     if sweep is not None:
         shown["diversity_sweep"] = format_diversity_sweep(sweep)
     captions = {
@@ -308,6 +328,8 @@ def _report_tables(
         "statistics": f"Statistics of {display_name(a)} vs {display_name(b)}.",
         "runs": "Results folders.",
         "diversity_sweep": "DS, RC and IP against DTCP's diversity weight (TCP is 0).",
+        "design_plan": "Planned minimum detectable DS difference against training seeds per method (rows) "
+        "and routes (columns), from this study's variance components.",
     }
     return numeric, shown, captions
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -545,6 +545,109 @@ def mde_from_matrices(
 
     return minimum_detectable_difference(
         sd(d), int(d.size), sd(runs_a), int(runs_a.size), sd(runs_b), int(runs_b.size), alpha, power
+    )
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Planning: the design a target difference needs
+# ------------------------------------------------------------------------------------------------------------
+
+PLAN_FORMULA = (
+    "per method, the (T, R) matrix of per-route means over the evaluation seeds, Y_trm = mu_m + rho_rm + "
+    "tau_tm + eps_trm, by method of moments clipped at 0: var_eps = the two-way residual mean square, "
+    "var_tau = var(row means) - var_eps / R; the paired route term var_delta = var(d_r) - var_eps_a / T_a - "
+    "var_eps_b / T_b, d_r = A's route mean - B's; MDE(T, R) = (z_{1-alpha/2} + z_{power}) * sqrt(var_delta "
+    "/ R + (var_tau_a + var_tau_b) / T + (var_eps_a + var_eps_b) / (T R)) for T training seeds per method "
+    "and R routes (new routes and seeds from the same populations)"
+)
+
+
+@dataclass(frozen=True)
+class DesignPlan:
+    """Variance components of a paired comparison (see :data:`PLAN_FORMULA`) [score units²], the MDE they
+    give at the observed design and on a grid of larger ones, and the smallest grid design reaching
+    ``target`` (None when none on the grid does)."""
+
+    var_delta: float
+    var_tau_a: float
+    var_tau_b: float
+    var_eps_a: float
+    var_eps_b: float
+    n_routes: int
+    n_train_a: int
+    n_train_b: int
+    mde_observed: float
+    target: float
+    grid: tuple[tuple[int, int, float], ...]  # (T, R, MDE)
+    smallest: tuple[int, int, float] | None  # fewest route runs (T x R x 2) reaching the target
+    alpha: float
+    power: float
+    note: str = ""
+
+    def mde(self, n_train: int, n_routes: int) -> float:
+        return _plan_mde(self, n_train, n_routes)
+
+    def to_dict(self) -> dict[str, Any]:
+        out = _to_dict(self)
+        out["grid"] = [list(g) for g in self.grid]
+        out["smallest"] = list(self.smallest) if self.smallest is not None else None
+        return out
+
+
+def _plan_mde(plan: DesignPlan, n_train: int, n_routes: int) -> float:
+    z = float(sps.norm.ppf(1.0 - plan.alpha / 2.0) + sps.norm.ppf(plan.power))
+    var = (
+        plan.var_delta / n_routes
+        + (plan.var_tau_a + plan.var_tau_b) / n_train
+        + (plan.var_eps_a + plan.var_eps_b) / (n_train * n_routes)
+    )
+    return z * math.sqrt(var)
+
+
+def _components(y: np.ndarray) -> tuple[float, float]:
+    """(var_tau, var_eps) of one method's (T, R) matrix by two-way ANOVA, one value per cell."""
+    t, r = y.shape
+    grand, rows, cols = y.mean(), y.mean(axis=1), y.mean(axis=0)
+    ms_res = float(((y - rows[:, None] - cols[None, :] + grand) ** 2).sum()) / ((t - 1) * (r - 1))
+    var_tau = float(rows.var(ddof=1)) - ms_res / r
+    return max(var_tau, 0.0), ms_res
+
+
+def plan_design(
+    a: Any,
+    b: Any,
+    target: float = 5.0,
+    train_grid: Sequence[int] = (5, 10, 20, 40),
+    route_factors: Sequence[int] = (1, 2, 4, 8, 16),
+    alpha: float = DEFAULT_ALPHA,
+    power: float = DEFAULT_POWER,
+) -> DesignPlan:
+    """How large a study of this comparison must be to detect ``target`` (see :data:`PLAN_FORMULA`): the
+    components from two (T, E, R) matrices on the same routes, the MDE at T in ``train_grid`` (per method)
+    and R = the observed routes x ``route_factors``. Needs T >= 2 per method and R >= 2 (else NaN, a note).
+    """
+    xa, xb = _matrix(a), _matrix(b)
+    empty = DesignPlan(NAN, NAN, NAN, NAN, NAN, 0, 0, 0, NAN, target, (), None, alpha, power)
+    if xa is None or xb is None:
+        return replace(empty, note="no results for one method")
+    ya, yb = xa.mean(axis=1), xb.mean(axis=1)  # (T, R): the evaluation seeds averaged
+    (ta, r), tb = ya.shape, yb.shape[0]
+    if min(ta, tb, r) < 2:
+        note = "needs at least two routes and two training seeds per method"
+        return replace(empty, n_routes=r, n_train_a=ta, n_train_b=tb, note=note)
+    tau_a, eps_a = _components(ya)
+    tau_b, eps_b = _components(yb)
+    d = ya.mean(axis=0) - yb.mean(axis=0)
+    delta = max(float(d.var(ddof=1)) - eps_a / ta - eps_b / tb, 0.0)
+    plan = DesignPlan(delta, tau_a, tau_b, eps_a, eps_b, r, ta, tb, NAN, target, (), None, alpha, power)
+    z = float(sps.norm.ppf(1.0 - alpha / 2.0) + sps.norm.ppf(power))
+    observed = z * math.sqrt(delta / r + tau_a / ta + tau_b / tb + eps_a / (ta * r) + eps_b / (tb * r))
+    grid = tuple((t, r * f, _plan_mde(plan, t, r * f)) for t in train_grid for f in route_factors)
+    reaching = [g for g in grid if g[2] <= target]
+    smallest = min(reaching, key=lambda g: (g[0] * g[1], g[0])) if reaching else None
+    note = "" if delta + tau_a + tau_b + eps_a + eps_b > 0 else "no variability in the scores"
+    return DesignPlan(
+        delta, tau_a, tau_b, eps_a, eps_b, r, ta, tb, observed, target, grid, smallest, alpha, power, note
     )
 
 

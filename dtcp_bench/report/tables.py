@@ -14,6 +14,7 @@ from typing import Any
 import pandas as pd
 
 from dtcp_bench.report.analysis import METRIC_LABELS, METRICS, Analysis, display_name, method_order
+from dtcp_bench.report.stats import DesignPlan
 from dtcp_bench.scoring import INFRACTION_KEYS
 
 INFRACTION_SHORT: dict[str, str] = {
@@ -224,6 +225,47 @@ def statistics_table(analysis: Analysis) -> pd.DataFrame:
     )
     add("Verdict", c.verdict.sentence)
     return pd.DataFrame(rows)
+
+
+def design_plan_table(plan: DesignPlan) -> pd.DataFrame:
+    """The planned MDE [DS]: one row per training-seed count T (per method), one column per route count R."""
+    if not plan.grid:
+        return pd.DataFrame()
+    table = pd.DataFrame(plan.grid, columns=["T", "R", "MDE"]).pivot(index="T", columns="R", values="MDE")
+    table.columns = [f"R = {r}" for r in table.columns]
+    return table.reset_index().rename(columns={"T": "training seeds per method"})
+
+
+def design_plan_note(plan: DesignPlan, unit: str = "DS") -> str:
+    """One paragraph: the components, the MDE they give at this design, and the design a target needs."""
+    if plan.note:
+        return f"No plan: {plan.note}."
+    sd = {
+        k: math.sqrt(v)
+        for k, v in (
+            ("delta", plan.var_delta),
+            ("eps_a", plan.var_eps_a),
+            ("eps_b", plan.var_eps_b),
+            ("tau_a", plan.var_tau_a),
+            ("tau_b", plan.var_tau_b),
+        )
+    }
+    where = (
+        f"MDE <= {plan.target:g} {unit} first at T = {plan.smallest[0]}, R = {plan.smallest[1]} "
+        f"({plan.smallest[0] * plan.smallest[1]} route runs per method)"
+        if plan.smallest is not None
+        else f"no design on this grid reaches MDE <= {plan.target:g} {unit}"
+    )
+    return (
+        f"Variance components from this study ({plan.n_train_a} and {plan.n_train_b} training seeds, "
+        f"{plan.n_routes} routes): SD of a route-run beyond its route and seed {_fmt(sd['eps_a'], 1)} / "
+        f"{_fmt(sd['eps_b'], 1)}, of the training seed {_fmt(sd['tau_a'], 1)} / {_fmt(sd['tau_b'], 1)}, of "
+        f"the method x route interaction {_fmt(sd['delta'], 1)} {unit}. They give an MDE of "
+        f"{_fmt(plan.mde_observed, 1)} {unit} at this design (the Statistics table's MDE counts the route "
+        f"x seed noise twice, so it errs larger); {where}. R counts routes; repeating the same routes under "
+        "more evaluation seeds shrinks only the episode-noise part of the route-run SD. Estimated from few "
+        "routes and seeds, the plan is a first guide, not a guarantee."
+    )
 
 
 # ------------------------------------------------------------------------------------------------------------

@@ -15,6 +15,7 @@ from dtcp_bench.report.stats import (
     mean_std,
     minimum_detectable_difference,
     paired_difference,
+    plan_design,
     prob_improvement,
     probability_of_improvement,
     variance_split,
@@ -266,6 +267,41 @@ def test_mde_from_matrices_uses_the_observed_sds() -> None:
     se = math.sqrt(100.0 / 3 + 50.0 / 2 + 50.0 / 2)
     assert m.se == pytest.approx(se)
     assert m.value == pytest.approx((Z_975 + Z_80) * se)
+
+
+# A: 2 training seeds x 1 evaluation seed x 2 routes. Grand mean 30, seed means 15 / 45, route means 20 / 40;
+# residuals +5, -5, -5, +5 -> residual mean square 100 / 1; var(seed means) = 450 -> var_tau = 450 - 100 / 2.
+PLAN_A = np.array([[[10.0, 20.0]], [[30.0, 60.0]]])
+# B: seed means 0 / 10, no residual: var_eps = 0, var_tau = 50. d_r = (20 - 5, 40 - 5) = (15, 35): var 200,
+# so var_delta = 200 - 100 / 2 - 0 / 2 = 150.
+PLAN_B = np.array([[[0.0, 0.0]], [[10.0, 10.0]]])
+
+
+def test_plan_design_components_by_hand() -> None:
+    plan = plan_design(PLAN_A, PLAN_B, target=40.0, train_grid=(2, 4), route_factors=(1, 2))
+    assert (plan.var_eps_a, plan.var_tau_a) == pytest.approx((100.0, 400.0))
+    assert (plan.var_eps_b, plan.var_tau_b) == pytest.approx((0.0, 50.0))
+    assert plan.var_delta == pytest.approx(150.0)
+    z = Z_975 + Z_80
+    # at the observed design T = 2, R = 2: 150 / 2 + 450 / 2 + 100 / 4 = 325
+    assert plan.mde_observed == pytest.approx(z * math.sqrt(325.0))
+    # the conservative MDE counts var_eps_a / (T R) = 25 twice: 325 + 25
+    assert mde_from_matrices(PLAN_A, PLAN_B).se ** 2 == pytest.approx(350.0)
+    mdes = {(t, r): m for t, r, m in plan.grid}
+    assert mdes[(2, 4)] == pytest.approx(z * math.sqrt(150 / 4 + 450 / 2 + 100 / 8))  # 46.5
+    assert mdes[(4, 2)] == pytest.approx(z * math.sqrt(150 / 2 + 450 / 4 + 100 / 8))  # 39.6
+    assert mdes[(4, 4)] == pytest.approx(z * 12.5)
+    assert plan.smallest == (4, 2, pytest.approx(mdes[(4, 2)]))  # 8 route runs, fewer than (4, 4)'s 16
+    assert plan.mde(4, 4) == pytest.approx(z * 12.5)
+    assert plan_design(PLAN_A, PLAN_B, target=1.0, train_grid=(2,), route_factors=(1,)).smallest is None
+
+
+def test_plan_design_averages_evaluation_seeds_and_refuses_small_grids() -> None:
+    repeated = np.concatenate([PLAN_A - 1.0, PLAN_A + 1.0], axis=1)  # two eval seeds averaging to PLAN_A
+    assert plan_design(repeated, PLAN_B).var_delta == pytest.approx(150.0)
+    small = plan_design(PLAN_A[:1], PLAN_B)
+    assert math.isnan(small.mde_observed) and "two training seeds" in small.note and small.grid == ()
+    assert plan_design(None, PLAN_B).note == "no results for one method"
 
 
 def test_verdict_in_both_directions_and_unresolved() -> None:

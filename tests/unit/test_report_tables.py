@@ -39,7 +39,7 @@ EXPECTED_FILES = {
     "stats.json",
     *(
         f"tables/{n}.{ext}"
-        for n in ("scores", "infractions", "ds_by_town", "ds_by_weather", "statistics", "runs")
+        for n in ("scores", "infractions", "ds_by_town", "ds_by_weather", "statistics", "runs", "design_plan")
         for ext in ("csv", "tex")
     ),
     *(f"figures/{n}.png" for n in ("scores", "ds_by_town", "ds_by_weather", "paired_difference")),
@@ -102,6 +102,8 @@ def test_report_writes_the_expected_files(report_dir: Path) -> None:
     md = (report_dir / "report.md").read_text()
     for fig in ("scores", "ds_by_town", "ds_by_weather", "paired_difference"):
         assert f"](figures/{fig}.png)" in md
+    assert "## How large a study must be to detect 5 DS" in md  # the fixture is too noisy for any:
+    assert "no design on this grid reaches MDE <= 5 DS" in md
 
 
 def test_table1_mean_std_over_training_seeds_experts_first(report_dir: Path) -> None:
