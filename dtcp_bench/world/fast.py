@@ -39,6 +39,14 @@ LaneIndex = tuple[str, str, int]
 ABS_TOL = 1e-7  # [m] or [rad]
 REL_TOL = 1e-9  # relative to the coordinates, radii and angles that enter a computation
 
+# The closest-lane grid: a query scans only the lanes whose bounding box comes within GRID_MARGIN of its cell.
+# Every lane distance upstream uses (|r| + the overshoot past either end + a heading term >= 0) is at least
+# the Euclidean distance to the lane's centre line, so a lane outside the cell's list is farther than
+# GRID_MARGIN, and when the best lane in the list is nearer than that (minus the tolerances) the answer is
+# the same as over every lane. Otherwise the query scans every lane.
+GRID_CELL = 8.0  # [m]
+GRID_MARGIN = 8.0  # [m] a vehicle on a road is within a few metres (plus at most pi of heading) of a lane
+
 # Below this many entries a pure-Python loop beats numpy's per-call overhead (probe §1: ~10 objects).
 MIN_OBJECTS_FOR_NUMPY = 10  # road objects scanned by neighbour_vehicles
 MIN_PAIRS_FOR_NUMPY = 16  # collision pairs in one step
@@ -101,6 +109,13 @@ class _LaneTable:
     # any other lane class: distances from upstream's own method
     other_rows: list[int]
     scale: float  # largest coordinate, radius or phase magnitude, for the tolerance
+    # axis-aligned bounding boxes (xmin, ymin, xmax, ymax) of every lane's centre line (a circular lane: its
+    # whole circle); None when a lane is not straight or circular or its geometry is not finite (no grid)
+    boxes: np.ndarray | None = None
+    cells: dict[tuple[int, int], _LaneTable | None] | None = None  # grid cell → the lanes near it
+    # the same geometry as Python floats, one tuple per lane in table order (a subset's few lanes are
+    # faster in a Python loop than through numpy's per-call overhead)
+    rows_py: list[tuple[float, ...]] | None = None
 
     @classmethod
     def build(cls, network: RoadNetwork) -> _LaneTable:
@@ -141,7 +156,83 @@ class _LaneTable:
             + table.ci_radius * (1.0 + np.abs(table.ci_phase) + 2 * np.pi),
         ]
         table.scale = float(max((float(m.max()) for m in mags if m.size), default=0.0))
+        table.boxes = _lane_boxes(table)
+        table.cells = {} if table.boxes is not None else None
         return table
+
+    def subset(self, rows: np.ndarray) -> _LaneTable:
+        """The lanes at ``rows`` (ascending: the network's order is kept), with this table's tolerance."""
+        keep = set(rows.tolist())
+        st = [k for k, row in enumerate(self.st_rows.tolist()) if row in keep]
+        ci = [k for k, row in enumerate(self.ci_rows.tolist()) if row in keep]
+        position = {row: k for k, row in enumerate(rows.tolist())}
+        return _LaneTable(
+            indexes=[self.indexes[i] for i in rows.tolist()],
+            lanes=[self.lanes[i] for i in rows.tolist()],
+            graph_size=self.graph_size,
+            st_rows=np.array([position[int(self.st_rows[k])] for k in st], dtype=np.intp),
+            st_start=self.st_start[st].reshape(-1, 2),
+            st_dir=self.st_dir[st].reshape(-1, 2),
+            st_lat=self.st_lat[st].reshape(-1, 2),
+            st_length=self.st_length[st],
+            st_heading=self.st_heading[st],
+            ci_rows=np.array([position[int(self.ci_rows[k])] for k in ci], dtype=np.intp),
+            ci_center=self.ci_center[ci].reshape(-1, 2),
+            ci_radius=self.ci_radius[ci],
+            ci_phase=self.ci_phase[ci],
+            ci_dir=self.ci_dir[ci],
+            ci_length=self.ci_length[ci],
+            other_rows=[],
+            scale=self.scale,
+            rows_py=[self._row_py(i) for i in rows.tolist()],
+        )
+
+    def _row_py(self, row: int) -> tuple[float, ...]:
+        """(0, start x, y, direction x, y, lateral x, y, length, heading) of a straight lane, (1, centre x,
+        y, radius, start phase, direction, length) of a circular one."""
+        k = np.flatnonzero(self.st_rows == row)
+        if k.size:
+            i = int(k[0])
+            return (0.0, *self.st_start[i], *self.st_dir[i], *self.st_lat[i], self.st_length[i],
+                    self.st_heading[i])  # fmt: skip
+        i = int(np.flatnonzero(self.ci_rows == row)[0])
+        return (1.0, *self.ci_center[i], self.ci_radius[i], self.ci_phase[i], self.ci_dir[i],
+                self.ci_length[i])  # fmt: skip
+
+    def approximate_list(self, x: float, y: float, heading: float | None) -> list[float]:
+        """:meth:`approximate_distances` of a subset, in Python floats (same formulas, same bound)."""
+        out = []
+        for row in self.rows_py or ():
+            if row[0] == 0.0:
+                _, sx, sy, ux, uy, nx, ny, length, lane_heading = row
+                dx, dy = x - sx, y - sy
+                s = dx * ux + dy * uy
+                d = abs(dx * nx + dy * ny) + max(s - length, 0.0) + max(-s, 0.0)
+            else:
+                _, cx, cy, radius, phase, direction, length = row
+                dx, dy = x - cx, y - cy
+                phi = phase + ((math.atan2(dy, dx) - phase + math.pi) % _TWO_PI - math.pi)
+                s = direction * (phi - phase) * radius
+                d = abs(direction * (radius - math.hypot(dx, dy))) + max(s - length, 0.0) + max(-s, 0.0)
+                lane_heading = direction * s / radius + phase + math.pi / 2 * direction
+            if heading is not None:
+                d += abs((heading - lane_heading + math.pi) % _TWO_PI - math.pi)
+            out.append(d)
+        return out
+
+    def near(self, x: float, y: float) -> _LaneTable | None:
+        """The lanes whose box comes within GRID_MARGIN of the grid cell holding (x, y); None: no grid, or
+        no lane near that cell."""
+        if self.cells is None or self.boxes is None:
+            return None
+        key = (math.floor(x / GRID_CELL), math.floor(y / GRID_CELL))
+        if key not in self.cells:
+            x0, y0 = key[0] * GRID_CELL - GRID_MARGIN, key[1] * GRID_CELL - GRID_MARGIN
+            x1, y1 = x0 + GRID_CELL + 2 * GRID_MARGIN, y0 + GRID_CELL + 2 * GRID_MARGIN
+            b = self.boxes
+            rows = np.flatnonzero((b[:, 0] <= x1) & (b[:, 2] >= x0) & (b[:, 1] <= y1) & (b[:, 3] >= y0))
+            self.cells[key] = self.subset(rows) if rows.size else None
+        return self.cells[key]
 
     def approximate_distances(self, x: float, y: float, heading: float | None) -> np.ndarray:
         """``lane.distance_with_heading(position, heading)`` for every lane, to within ``tolerance``."""
@@ -175,6 +266,33 @@ class _LaneTable:
     def tolerance(self, x: float, y: float, heading: float | None) -> float:
         magnitude = 1.0 + abs(x) + abs(y) + self.scale + (abs(heading) if heading is not None else 0.0)
         return ABS_TOL + REL_TOL * magnitude
+
+
+def _lane_boxes(table: _LaneTable) -> np.ndarray | None:
+    """(n, 4) boxes of every lane's centre line in table order, or None when the grid cannot be used: a lane
+    of another class (its distance is upstream's own), or geometry that is not finite or a radius <= 0 (a
+    NaN distance there decides upstream's argmin, so every query must see every lane)."""
+    if table.other_rows:
+        return None
+    boxes = np.empty((len(table.lanes), 4))
+    if table.st_rows.size:
+        end = table.st_start + table.st_dir * table.st_length[:, None]
+        boxes[table.st_rows, :2] = np.minimum(table.st_start, end)
+        boxes[table.st_rows, 2:] = np.maximum(table.st_start, end)
+    if table.ci_rows.size:
+        if not np.all(table.ci_radius > 0):
+            return None
+        r = table.ci_radius[:, None]
+        boxes[table.ci_rows, :2] = table.ci_center - r
+        boxes[table.ci_rows, 2:] = table.ci_center + r
+    geometry = (table.st_start, table.st_dir, table.st_lat, table.st_length, table.st_heading, table.ci_phase)
+    if not all(np.all(np.isfinite(g)) for g in geometry) or not np.all(np.isfinite(boxes)):
+        return None
+    # the box of a straight lane from its start, direction and length: widen it by the rounding of that sum
+    pad = ABS_TOL + REL_TOL * (1.0 + table.scale)
+    boxes[:, :2] -= pad
+    boxes[:, 2:] += pad
+    return boxes
 
 
 class FastNetworkMixin(RoadNetwork):
@@ -212,12 +330,27 @@ class FastNetworkMixin(RoadNetwork):
             return super().get_closest_lane_index(position, heading)
         x, y = float(position[0]), float(position[1])
         h = None if heading is None else float(heading)
+        tol = table.tolerance(x, y, h)
+        finite = math.isfinite(x) and math.isfinite(y) and (h is None or math.isfinite(h))
+        near = table.near(x, y) if finite else None
+        if near is not None:
+            near_d = near.approximate_list(x, y, h)
+            best = min(near_d)
+            # every lane not in `near` is farther than GRID_MARGIN: with the best one nearer (tolerances
+            # and the boxes' rounding aside) none of them can be a candidate below
+            if best + 4 * tol + 1e-6 < GRID_MARGIN:
+                limit = best + 2 * tol
+                rows = [k for k, d in enumerate(near_d) if d <= limit]
+                if len(rows) == 1:
+                    return near.indexes[rows[0]]
+                exact = [near.lanes[k].distance_with_heading(position, heading) for k in rows]
+                return near.indexes[rows[int(np.argmin(exact))]]
         approx = table.approximate_distances(x, y, h)
         best = float(approx.min())
         if not math.isfinite(best):  # NaN or inf somewhere: leave it to upstream
             return super().get_closest_lane_index(position, heading)
         # A lane whose exact distance can equal the minimum is within 2 tolerances of the approximate best.
-        candidates = np.flatnonzero(approx <= best + 2 * table.tolerance(x, y, h))
+        candidates = np.flatnonzero(approx <= best + 2 * tol)
         if candidates.size == 1:
             return table.indexes[int(candidates[0])]
         exact = [table.lanes[i].distance_with_heading(position, heading) for i in candidates]

@@ -119,6 +119,46 @@ def test_closest_lane_matches_stock_on_primary_town():
     assert not mismatches, mismatches[:5]
 
 
+def test_closest_lane_grid_scans_few_lanes_and_falls_back_far_from_roads():
+    town = load_town(PRIMARY_TOWN)
+    fast = town_network(town)
+    table = fast.lane_table()
+    assert table.boxes is not None  # straight and circular lanes only: the grid is on
+    sizes = []
+    for lane in town.network.lanes_list():  # type: ignore[attr-defined]
+        p = lane.position(lane.length / 2, 1.0)
+        near = table.near(float(p[0]), float(p[1]))
+        assert near is not None and near.indexes == sorted(near.indexes, key=table.indexes.index)
+        assert fast.get_closest_lane_index(p, None) == stock_closest(fast, p, None)
+        sizes.append(len(near.lanes))
+    assert max(sizes) < len(table.lanes) / 3, (max(sizes), len(table.lanes))  # the point of the grid
+    far = np.array([town.bounds[2] + 500.0, town.bounds[3] + 500.0])
+    assert table.near(float(far[0]), float(far[1])) is None  # no lane near: every lane is scanned
+    assert fast.get_closest_lane_index(far, 0.3) == stock_closest(fast, far, 0.3)
+
+
+def test_closest_lane_grid_leaves_out_only_lanes_beyond_the_margin(monkeypatch):
+    """A lane outside the cell's list is only ever farther than the margin; at the margin it is scanned."""
+    monkeypatch.setattr(fast, "GRID_CELL", 16.0)  # [m] the geometry below is drawn for these
+    monkeypatch.setattr(fast, "GRID_MARGIN", 16.0)
+    net = FastRoadNetwork()
+    net.add_lane("a", "b", StraightLane([0.0, 0.0], [10.0, 0.0]))
+    net.add_lane("c", "d", StraightLane([0.0, 40.0], [10.0, 0.0 + 40.0]))
+    table = net.lane_table()
+    near = table.near(5.0, 15.9)  # cell y in [0, 16), widened to [-16, 32]: the lane at y = 40 is out
+    assert near is not None and near.indexes == [("a", "b", 0)]
+    assert table.near(5.0, 17.0).indexes == table.indexes  # y in [16, 32), widened to [0, 48]: both
+    for y in (15.9, 17.0, 20.0, 24.0, 31.9, -100.0):  # 20: an exact tie, the first lane wins as in stock
+        for heading in (None, math.pi / 2, -math.pi):
+            p = np.array([5.0, y])
+            assert net.get_closest_lane_index(p, heading) == stock_closest(net, p, heading), (y, heading)
+    degenerate = FastRoadNetwork()  # a NaN distance decides stock's argmin: no grid
+    with np.errstate(invalid="ignore"):  # a zero-length lane's direction is 0 / 0
+        degenerate.add_lane("a", "b", StraightLane([0.0, 0.0], [0.0, 0.0]))
+    degenerate.add_lane("c", "d", StraightLane([0.0, 40.0], [10.0, 40.0]))
+    assert degenerate.lane_table().boxes is None
+
+
 @pytest.mark.parametrize("name", [n for n in list_towns() if n != PRIMARY_TOWN])
 def test_closest_lane_matches_stock_on_other_towns(name):
     town = load_town(name)
