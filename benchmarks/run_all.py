@@ -20,7 +20,7 @@ BENCHMARKS = [
     # a student's closed-loop route steps/s: before issue 14, sequential today, 8 routes in lockstep
     ("bench_student_eval.py", ["--json", str(OUT / "student_eval.json")]),
     # PPO env-steps/s of the Roach expert's training, two independent runs on the two cores
-    ("bench_ppo.py", ["--processes", "2", "--json", str(OUT / "ppo.json")]),
+    ("bench_ppo.py", ["--processes", "2", "--envs", "4", "--json", str(OUT / "ppo.json")]),
     # the rule-based expert on val x 2 seeds: real route lengths, so worker start-up (imports, town rasters)
     # is amortised as in real evaluations; on the 200 m smoke routes it is 1.7-1.8x
     (
