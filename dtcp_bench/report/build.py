@@ -50,10 +50,13 @@ def _records(table: pd.DataFrame) -> list[dict[str, Any]]:
 
 
 def _runs_table(runs: Iterable[RunInfo]) -> pd.DataFrame:
+    runs = list(runs)
+    learned = any(r.demonstrator for r in runs)  # the column only where a study recorded it
     rows = [
         {
             "Folder": r.folder,
             "Method": display_name(r.method),
+            **({"Learned from": r.demonstrator or "—"} if learned else {}),
             "Train seed": "expert" if r.train_seed is None else str(r.train_seed),
             "Suite": r.suite,
             "Eval seeds": ",".join(str(s) for s in r.eval_seeds),

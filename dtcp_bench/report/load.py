@@ -35,6 +35,7 @@ COLUMNS: tuple[str, ...] = (
     "route_index",
     "agent",
     "role",
+    "demonstrator",  # the expert a student learned from (its manifest's tags), "" when not recorded
     "town",
     "weather",
     "ds",  # driving score [0, 100]
@@ -67,6 +68,7 @@ class RunInfo:
     eval_seeds: tuple[int, ...]
     n_routes: int  # routes in the evaluated suite (manifest), or those seen when the manifest lacks it
     n_finished: int
+    demonstrator: str = ""  # the expert a student learned from (tags.demonstrator); "" when not recorded
 
     @property
     def n_expected(self) -> int:
@@ -89,6 +91,7 @@ class RunInfo:
             "n_routes": self.n_routes,
             "n_finished": self.n_finished,
             "n_expected": self.n_expected,
+            "demonstrator": self.demonstrator,
             "complete": self.complete,
         }
 
@@ -176,6 +179,7 @@ def _row(
     suite: str,
     agent: str,
     role: str,
+    demonstrator: str = "",
 ) -> dict[str, Any]:
     """One tidy row of a finished record, every field checked: a malformed one names its line and key."""
     route_id, seed = str(rec["route_id"]), int(rec["seed"])
@@ -201,6 +205,7 @@ def _row(
         "route_index": _integer(index, rpath, where + "index"),
         "agent": agent,
         "role": role,
+        "demonstrator": demonstrator,
         "town": str(route.get("town", "")),
         "weather": str(route.get("weather", "")),
         "ds": _number(field("scores.score_composed", "DS"), rpath, where + "scores.score_composed"),
@@ -245,6 +250,7 @@ def read_run(folder: str | Path) -> tuple[RunInfo, list[dict[str, Any]]]:
     method = str(tags.get("method") or agent)
     train_seed = _train_seed(tags, mpath)
     role = str(tags.get("role") or ("expert" if train_seed is None else "student"))
+    demonstrator = str(tags.get("demonstrator") or "")
 
     rpath = folder / RECORDS_FILE
     latest: dict[tuple[str, int], tuple[int, dict[str, Any]]] = {}
@@ -257,7 +263,7 @@ def read_run(folder: str | Path) -> tuple[RunInfo, list[dict[str, Any]]]:
         if FAILURE_SIMULATION_CRASHED in rec["status"]:  # LB: not a result; `evaluate --resume` re-runs it
             log.warning("%s: %s seed %d ended in a simulation crash; counted missing", folder, route_id, seed)
             continue
-        rows.append(_row(rec, lineno, rpath, folder, method, train_seed, suite, agent, role))
+        rows.append(_row(rec, lineno, rpath, folder, method, train_seed, suite, agent, role, demonstrator))
 
     suite_info = manifest.get("suite")
     if not isinstance(suite_info, dict):
@@ -277,6 +283,7 @@ def read_run(folder: str | Path) -> tuple[RunInfo, list[dict[str, Any]]]:
         eval_seeds=tuple(int(s) for s in seeds_raw),
         n_routes=n_routes,
         n_finished=len(rows),
+        demonstrator=demonstrator,
     )
     if not info.complete:
         log.warning(

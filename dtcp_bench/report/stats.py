@@ -583,6 +583,9 @@ class DesignPlan:
     alpha: float
     power: float
     note: str = ""
+    clipped: tuple[
+        str, ...
+    ] = ()  # components whose estimate came out negative, set to 0 ("delta", "tau_a", ...)
 
     def mde(self, n_train: int, n_routes: int) -> float:
         return _plan_mde(self, n_train, n_routes)
@@ -605,12 +608,13 @@ def _plan_mde(plan: DesignPlan, n_train: int, n_routes: int) -> float:
 
 
 def _components(y: np.ndarray) -> tuple[float, float]:
-    """(var_tau, var_eps) of one method's (T, R) matrix by two-way ANOVA, one value per cell."""
+    """(var_tau, var_eps) of one method's (T, R) matrix by two-way ANOVA, one value per cell; var_tau
+    unclipped (negative when the seed means vary less than the residual implies)."""
     t, r = y.shape
     grand, rows, cols = y.mean(), y.mean(axis=1), y.mean(axis=0)
     ms_res = float(((y - rows[:, None] - cols[None, :] + grand) ** 2).sum()) / ((t - 1) * (r - 1))
     var_tau = float(rows.var(ddof=1)) - ms_res / r
-    return max(var_tau, 0.0), ms_res
+    return var_tau, ms_res
 
 
 def plan_design(
@@ -638,7 +642,9 @@ def plan_design(
     tau_a, eps_a = _components(ya)
     tau_b, eps_b = _components(yb)
     d = ya.mean(axis=0) - yb.mean(axis=0)
-    delta = max(float(d.var(ddof=1)) - eps_a / ta - eps_b / tb, 0.0)
+    raw = {"delta": float(d.var(ddof=1)) - eps_a / ta - eps_b / tb, "tau_a": tau_a, "tau_b": tau_b}
+    clipped = tuple(name for name, value in raw.items() if value < 0)  # method of moments: set to 0
+    delta, tau_a, tau_b = (max(raw[k], 0.0) for k in ("delta", "tau_a", "tau_b"))
     plan = DesignPlan(delta, tau_a, tau_b, eps_a, eps_b, r, ta, tb, NAN, target, (), None, alpha, power)
     z = float(sps.norm.ppf(1.0 - alpha / 2.0) + sps.norm.ppf(power))
     observed = z * math.sqrt(delta / r + tau_a / ta + tau_b / tb + eps_a / (ta * r) + eps_b / (tb * r))
@@ -647,7 +653,22 @@ def plan_design(
     smallest = min(reaching, key=lambda g: (g[0] * g[1], g[0])) if reaching else None
     note = "" if delta + tau_a + tau_b + eps_a + eps_b > 0 else "no variability in the scores"
     return DesignPlan(
-        delta, tau_a, tau_b, eps_a, eps_b, r, ta, tb, observed, target, grid, smallest, alpha, power, note
+        delta,
+        tau_a,
+        tau_b,
+        eps_a,
+        eps_b,
+        r,
+        ta,
+        tb,
+        observed,
+        target,
+        grid,
+        smallest,
+        alpha,
+        power,
+        note,
+        clipped,
     )
 
 

@@ -77,6 +77,7 @@ def scores_table(frame: pd.DataFrame) -> pd.DataFrame:
             "label": display_name(method),
             "runs": max(n_train, 1),  # training runs; an expert is one
             "records": len(sub),
+            "demonstrator": ", ".join(sorted({d for d in sub["demonstrator"] if d})),
         }
         for metric in METRICS:
             mean, std, n, over = _spread(sub, metric)
@@ -93,6 +94,8 @@ def format_scores_table(table: pd.DataFrame) -> pd.DataFrame:
         out[METRIC_LABELS[metric]] = [
             _pm(m, s, d) for m, s in zip(table[f"{metric}_mean"], table[f"{metric}_std"], strict=True)
         ]
+    if table["demonstrator"].astype(bool).any():  # which expert each student row learned from
+        out["Learned from"] = [d or "—" for d in table["demonstrator"]]
     out["Runs"] = table["runs"].astype(str)
     out["± std over"] = [f"{n} {over}" for n, over in zip(table["std_n"], table["std_over"], strict=True)]
     return out
@@ -256,15 +259,30 @@ def design_plan_note(plan: DesignPlan, unit: str = "DS") -> str:
         if plan.smallest is not None
         else f"no design on this grid reaches MDE <= {plan.target:g} {unit}"
     )
+    names = {"delta": "method x route", "tau_a": "training seed (A)", "tau_b": "training seed (B)"}
+    clipped = (
+        f" The {', '.join(names[c] for c in plan.clipped)} "
+        + (
+            "estimates came out negative and are"
+            if len(plan.clipped) > 1
+            else "estimate came out negative and is"
+        )
+        + " set to 0: the "
+        "seed means (or route differences) vary less than independent route-run noise of that size would "
+        "make them, so that noise is not independent across routes, and the plan, which assumes it is, "
+        "leans on a model these data do not support; the design to trust is the one re-measured."
+        if plan.clipped
+        else ""
+    )
     return (
         f"Variance components from this study ({plan.n_train_a} and {plan.n_train_b} training seeds, "
         f"{plan.n_routes} routes): SD of a route-run beyond its route and seed {_fmt(sd['eps_a'], 1)} / "
         f"{_fmt(sd['eps_b'], 1)}, of the training seed {_fmt(sd['tau_a'], 1)} / {_fmt(sd['tau_b'], 1)}, of "
-        f"the method x route interaction {_fmt(sd['delta'], 1)} {unit}. They give an MDE of "
-        f"{_fmt(plan.mde_observed, 1)} {unit} at this design (the Statistics table's MDE counts the route "
-        f"x seed noise twice, so it errs larger); {where}. R counts routes; repeating the same routes under "
-        "more evaluation seeds shrinks only the episode-noise part of the route-run SD. Estimated from few "
-        "routes and seeds, the plan is a first guide, not a guarantee."
+        f"the method x route interaction {_fmt(sd['delta'], 1)} {unit}. At this design they give an MDE of "
+        f"{_fmt(plan.mde_observed, 1)} {unit} (the Statistics table's, from the observed spreads without "
+        f"the split, is the verdict's); {where}. R counts routes; repeating the same routes under more "
+        "evaluation seeds shrinks only the episode-noise part of the route-run SD. Estimated from few "
+        f"routes and seeds, the plan is a first guide, not a guarantee.{clipped}"
     )
 
 

@@ -294,6 +294,16 @@ def test_plan_design_components_by_hand() -> None:
     assert plan.smallest == (4, 2, pytest.approx(mdes[(4, 2)]))  # 8 route runs, fewer than (4, 4)'s 16
     assert plan.mde(4, 4) == pytest.approx(z * 12.5)
     assert plan_design(PLAN_A, PLAN_B, target=1.0, train_grid=(2,), route_factors=(1,)).smallest is None
+    assert plan.clipped == ()
+
+
+def test_plan_design_names_the_components_it_sets_to_zero() -> None:
+    # seed means 20 and 20 but residuals -10, +10, +10, -10 (mean square 400): var_tau = 0 - 400 / 2 < 0
+    crossed = np.array([[[10.0, 30.0]], [[30.0, 10.0]]])
+    plan = plan_design(crossed, PLAN_B)
+    assert plan.var_tau_a == 0.0 and plan.var_eps_a == pytest.approx(400.0)
+    # route differences (20 - 5, 20 - 5) do not vary: var_delta = 0 - 400 / 2 - 0 < 0 as well
+    assert plan.clipped == ("delta", "tau_a") and plan.var_delta == 0.0
 
 
 def test_plan_design_averages_evaluation_seeds_and_refuses_small_grids() -> None:

@@ -106,6 +106,24 @@ def test_report_writes_the_expected_files(report_dir: Path) -> None:
     assert "no design on this grid reaches MDE <= 5 DS" in md
 
 
+def test_table1_says_which_expert_each_student_learned_from(tmp_path: Path) -> None:
+    folders = _copy(tmp_path, "rule_based", "tcp_s0", "tcp_s1", "dtcp_s0", "dtcp_s1")
+    for folder in folders[1:]:  # a study tags its students with their demonstrator
+        manifest = json.loads((folder / "manifest.json").read_text())
+        manifest["tags"]["demonstrator"] = "roach" if folder.name.startswith("dtcp") else "rule_based_beta"
+        (folder / "manifest.json").write_text(json.dumps(manifest))
+    build_report(folders, tmp_path / "out", n_boot=100, seed=0)
+    table1 = (tmp_path / "out" / "report.md").read_text().split("## Table 1")[1].split("## Table 2")[0]
+    assert "| Method | DS | RC | IP | Learned from | Runs |" in table1
+    rows = {line.split(" | ")[0].lstrip("| "): line.split(" | ")[4] for line in table1.splitlines()[4:7]}
+    assert rows == {"Rule-based expert": "—", "TCP": "rule_based_beta", "DTCP": "roach"}
+    assert load_results(folders[1:2])["demonstrator"].unique().tolist() == ["rule_based_beta"]
+    # without the tag (results from before it), no column
+    plain = tmp_path / "plain"
+    build_report(FOLDERS, plain, n_boot=100, seed=0)
+    assert "Learned from" not in (plain / "report.md").read_text()
+
+
 def test_table1_mean_std_over_training_seeds_experts_first(report_dir: Path) -> None:
     t = pd.read_csv(report_dir / "tables" / "scores.csv").set_index("method")
     assert list(t.index) == ["rule_based", "tcp", "dtcp"]
