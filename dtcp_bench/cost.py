@@ -252,7 +252,7 @@ def calibrate(study_dir: str | Path) -> UnitCosts:
         for s in student_steps
     )
     student_km = sum(counted[s].units for s in student_steps)
-    if "curve" in student_steps:  # a curve point that reused `evaluate`'s drive of its checkpoint drove nothing
+    if "curve" in student_steps:  # a curve point reusing `evaluate`'s drive of its checkpoint drove nothing
         points = (steps["curve"].get("outputs") or {}).get("points", {})
         if points:
             reused = sum(1 for point in points.values() if point.get("reused"))

@@ -767,7 +767,10 @@ def select_checkpoints(
     suite; the best global DS wins (ties: the lower validation loss). Writes ``selected.pt`` and
     ``selection.json`` in the run folder and ``OUT/agents/{run}.toml``."""
     runs = profile.runs()
-    tags = {run: {"method": model, "train_seed": seed} for run, model, seed, _ in runs}
+    learned = _spec_identity(profile.expert)["name"]
+    tags = {
+        run: {"method": model, "train_seed": seed, "demonstrator": learned} for run, model, seed, _ in runs
+    }
     selections = select_runs(
         {run: out / "train" / run for run, *_ in runs},
         {run: out / "select" / run for run, *_ in runs},
@@ -804,17 +807,19 @@ def select_checkpoints(
 def evaluate_all(profile: StudyProfile, out: Path, progress: bool, backend: str = "local") -> dict[str, Any]:
     results: dict[str, Any] = {}
     entries: list[tuple[str, str, dict[str, Any]]] = []
+    learned = _spec_identity(profile.expert)["name"]  # every student's demonstrator, in its tags
     for spec_path in profile.expert_rows:
         ident = _spec_identity(spec_path)
         entries.append((f"expert_{ident['name']}", spec_path, {"method": ident["name"], "role": "expert"}))
     for run, model, seed, lam in profile.runs():
         method = model if lam is None else f"dtcp_l{lam:g}"
-        tags = {"method": method, "train_seed": seed, "role": "student"}
+        tags = {"method": method, "train_seed": seed, "role": "student", "demonstrator": learned}
         if lam is not None:
             tags["diversity_weight"] = lam
         entries.append((run, str(out / "agents" / f"{run}.toml"), tags))
         if lam is None and seed in profile.train_seeds[: profile.blind_seeds]:
             blind_tags = {"method": f"{model}_blind", "train_seed": seed, "role": "ablation", "of": model}
+            blind_tags["demonstrator"] = learned
             entries.append((f"{run}_blind", str(out / "agents" / f"{run}_blind.toml"), blind_tags))
     jobs = {
         name: {
@@ -840,6 +845,7 @@ def learning_curve(
     run_dir = out / "train" / run
     jobs, epochs, reused = {}, {}, {}
     selected = _evaluated_selection(out, run)
+    learned = _spec_identity(profile.expert)["name"]
     for ckpt in sorted((run_dir / "checkpoints" / "every").glob("epoch_*.pt")):
         epoch = _checkpoint_epoch(ckpt.name)
         if epoch % profile.curve_every_epochs:  # kept for selection only (select_every_epochs)
@@ -862,7 +868,13 @@ def learning_curve(
             "seeds": list(profile.eval_seeds),
             "out_dir": out / "curve" / ckpt.stem,
             "max_routes": profile.eval_max_routes,
-            "tags": {"method": model, "train_seed": seed, "role": "curve", "epoch": epoch},
+            "tags": {
+                "method": model,
+                "train_seed": seed,
+                "role": "curve",
+                "epoch": epoch,
+                "demonstrator": learned,
+            },
         }
     driven = {**reused, **evaluate_many(jobs, profile.workers, progress, "learning curve", backend)}
     points = {name: {"epoch": epochs[name], **driven[name]} for name in sorted(driven)}
