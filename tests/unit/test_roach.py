@@ -52,6 +52,11 @@ def test_beta_log_prob_entropy_mode_match_torch() -> None:
     )
 
 
+def test_beta_refuses_parameters_that_are_not_finite() -> None:
+    with pytest.raises(FloatingPointError, match="not finite"):
+        BetaDistribution(2).proba_distribution(torch.tensor([[0.0, float("nan"), 0.0, 0.0]]))
+
+
 def test_beta_log_prob_finite_at_bounds() -> None:
     d = _dist([3.0, 3.0], [3.0, 3.0])
     lp = d.log_prob(torch.tensor([[-1.0, 1.0]]))

@@ -36,10 +36,14 @@ class BetaDistribution(Distribution):
         return nn.Linear(latent_dim, 2 * self.action_dim)
 
     def proba_distribution(self, params: th.Tensor) -> BetaDistribution:  # type: ignore[override]
+        if not bool(th.isfinite(params).all()):  # what torch's argument validation would catch
+            raise FloatingPointError("the Beta policy's parameters are not finite (NaN or inf): it diverged")
         a, b = th.chunk(params, 2, dim=-1)
         self.alpha = F.softplus(a) + CONCENTRATION_OFFSET
         self.beta = F.softplus(b) + CONCENTRATION_OFFSET
-        self.beta_dist = th.distributions.Beta(self.alpha, self.beta)
+        # α, β > 1 by construction and log_prob clamps into the support: torch's validation of the
+        # arguments and of every sample only costs time (same values, same random draws without it)
+        self.beta_dist = th.distributions.Beta(self.alpha, self.beta, validate_args=False)
         self.distribution = self.beta_dist
         return self
 
