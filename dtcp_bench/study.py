@@ -571,8 +571,9 @@ def _student_spec(
 
 
 def _evaluate_one(job: dict[str, Any], workers: int = 1, backend: str = "local") -> dict[str, Any]:
-    """One evaluation: in a worker process on one core (its routes in lockstep when the agent allows), or,
-    with ``backend="ray"``, from a driver thread with its route runs as Ray tasks on ``workers`` workers."""
+    """One evaluation: its route runs on ``workers`` processes (one inside a pool's worker; its routes in
+    lockstep when the agent allows), or, with ``backend="ray"``, from a driver thread with its route runs
+    as Ray tasks on ``workers`` workers."""
     from dtcp_bench.evaluate import evaluate
     from dtcp_bench.evaluate.qualify import global_driving_score
 
@@ -607,9 +608,9 @@ def evaluate_many(
                     results[name] = future.result()
                     bar.update(1)
             return results
-        if workers <= 1 or len(jobs) <= 1:
+        if workers <= 1 or len(jobs) <= 1:  # one evaluation: its route runs spread over the workers
             for name, job in jobs.items():
-                results[name] = _evaluate_one(job)
+                results[name] = _evaluate_one(job, max(1, workers))
                 bar.update(1)
             return results
         from dtcp_bench.rollout.workers import single_threaded_pool

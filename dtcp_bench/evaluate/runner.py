@@ -25,6 +25,7 @@ must see the agent spec, its checkpoint and the suite at the paths this process 
 from __future__ import annotations
 
 import logging
+import math
 import os
 import shutil
 import time
@@ -604,7 +605,9 @@ def _run_grid(
 
     bar = tqdm(total=len(todo), unit="route", desc=f"evaluate {spec.name}", disable=not progress)
     runner = RouteRunner(spec, agent, env_config, header, records_path, criteria, agent_period=agent_period)
-    lanes = runner.lanes
+    # route runs a chunk drives in lockstep: the agent's width, split so that every worker gets a chunk when
+    # there are fewer route runs than workers x width (four routes on two workers: two each, not four on one)
+    lanes = max(1, min(runner.lanes, math.ceil(len(todo) / max(1, workers))))
     try:
         if backend == "ray" and todo:
 
