@@ -93,7 +93,16 @@ def test_smoke_study_end_to_end_and_resume(tmp_path: Path) -> None:
     for method in ("tcp", "dtcp"):
         manifest = json.loads((out / "eval" / f"{method}_s0_blind" / "manifest.json").read_text())
         assert manifest["tags"]["method"] == f"{method}_blind" and manifest["tags"]["train_seed"] == 0
-    assert sorted(steps["curve"]["outputs"]["points"]) == ["epoch_001", "epoch_002"]
+    points = steps["curve"]["outputs"]["points"]
+    assert sorted(points) == ["epoch_001", "epoch_002"]
+    # the point of the selected checkpoint is evaluate's drive of it, not a second one
+    selected = json.loads((out / "train" / "tcp_s0" / "selection.json").read_text())["selected"]
+    reused = points[selected.removesuffix(".pt")]
+    assert reused["reused"] and reused["results"] == str(out / "eval" / "tcp_s0")
+    assert reused["global_ds"] == steps["evaluate"]["outputs"]["tcp_s0"]["global_ds"]
+    other = next(p for name, p in points.items() if name != selected.removesuffix(".pt"))
+    assert "reused" not in other and (out / "curve" / other["results"].rsplit("/", 1)[-1]).is_dir()
+    assert not (out / "curve" / selected.removesuffix(".pt")).exists()
     assert json.loads((out / "data" / "manifest.json").read_text())["provenance"]["perturb"]["rate"] == 0.2
     report = out / "report" / "report.md"
     text = report.read_text()
@@ -110,3 +119,30 @@ def test_smoke_study_end_to_end_and_resume(tmp_path: Path) -> None:
     # a second run finds everything done and redoes nothing
     again = run_study(get_profile("smoke"), out, progress=False, echo=lambda _: None)
     assert {k: v["wall_s"] for k, v in again["steps"].items()} == {k: v["wall_s"] for k, v in steps.items()}
+
+
+@pytest.mark.slow
+def test_smoke_study_distils_roach_with_every_tcp_loss(tmp_path: Path) -> None:
+    """The paper's recipe end to end at the smoke budget: Roach's latent, value and Beta distribution are
+    collected, every TCP loss trains, and the report has both expert rows and says whom the students copied."""
+    overrides = {
+        "expert": "agents/roach.toml",
+        "expert_rows": ["agents/rule_based.toml", "agents/roach.toml"],
+        "train_seeds": [0],
+        "blind_seeds": 0,
+        "curve_every_epochs": 0,
+        "interpret": False,
+    }
+    out = tmp_path / "roach"
+    ledger = run_study(get_profile("smoke", overrides), out, progress=False, echo=lambda _: None)
+    assert all(s["status"] == "done" for s in ledger["steps"].values())
+    for run in ("tcp_s0", "dtcp_s0"):
+        first = json.loads((out / "train" / run / "metrics.jsonl").read_text().splitlines()[0])
+        terms = set(first["train"])
+        assert {"action", "future_action", "feature", "future_feature", "value", "speed", "waypoints"} <= terms
+        assert ("diversity" in terms) == (run == "dtcp_s0")
+        manifest = json.loads((out / "eval" / run / "manifest.json").read_text())
+        assert manifest["tags"]["demonstrator"] == "roach"
+    table1 = (out / "report" / "report.md").read_text().split("## Table 1")[1].split("## Table 2")[0]
+    assert "| Rule-based expert |" in table1 and "| Roach expert |" in table1
+    assert "Learned from" in table1 and "| roach |" in table1
