@@ -285,7 +285,10 @@ def _lane_boxes(table: _LaneTable) -> np.ndarray | None:
         r = table.ci_radius[:, None]
         boxes[table.ci_rows, :2] = table.ci_center - r
         boxes[table.ci_rows, 2:] = table.ci_center + r
-    geometry = (table.st_start, table.st_dir, table.st_lat, table.st_length, table.st_heading, table.ci_phase)
+    geometry = (
+        *(table.st_start, table.st_dir, table.st_lat, table.st_length, table.st_heading),
+        *(table.ci_center, table.ci_radius, table.ci_phase, table.ci_dir, table.ci_length),
+    )
     if not all(np.all(np.isfinite(g)) for g in geometry) or not np.all(np.isfinite(boxes)):
         return None
     # the box of a straight lane from its start, direction and length: widen it by the rounding of that sum
