@@ -46,7 +46,7 @@ log = logging.getLogger(__name__)
 STUDY_FILE = "study.json"
 STUDY_FORMAT = "dtcp-study-v1"
 STUDENT_ENTRY_POINT = "dtcp_bench.policy.agent:TCPAgent"
-REPORT_VERSION = 3  # bump when the report gains sections, so a finished study writes its report again
+REPORT_VERSION = 4  # bump when the report gains sections, so a finished study writes its report again
 INTERPRET_DRIVER = "own"  # each student is scored on its own runs (Tables 3-4)
 
 
@@ -430,10 +430,16 @@ def _judge_stored_verdict(
 ) -> tuple[bool, float, str] | None:
     """(ready under this profile's thresholds, DS, why) from a stored verdict that measured what the
     profile asks for, else None (it must be measured again)."""
+    from dtcp_bench.world.suite import load_suite, suite_hash
+
     max_routes = verdict.get("max_routes")
+    stored_hash = verdict.get(
+        "suite_hash"
+    )  # absent in verdicts from before it was recorded: the name decides
     if (
         verdict.get("agent", {}).get("spec_hash") != spec_hash
         or Path(str(verdict.get("suite"))).stem != Path(profile.qualify_suite).stem
+        or (stored_hash is not None and stored_hash != suite_hash(load_suite(profile.qualify_suite)))
         or (max_routes is not None and max_routes != profile.qualify_max_routes)
     ):
         return None
@@ -443,7 +449,12 @@ def _judge_stored_verdict(
     gate = profile.qualify_heldout_suite
     if gate is not None:
         heldout = verdict.get("heldout") or {}
-        if Path(str(heldout.get("suite"))).stem != Path(gate).stem or "global_ds" not in heldout:
+        if (
+            Path(str(heldout.get("suite"))).stem != Path(gate).stem
+            or "global_ds" not in heldout
+            # the held-out suite must be the same file: a held-out verdict without its hash is measured again
+            or heldout.get("suite_hash") != suite_hash(load_suite(gate))
+        ):
             return None
         held_ds = float(heldout["global_ds"])
         why.append(f"{held_ds:.1f} on {gate} (needs {profile.qualify_heldout_threshold:g})")
@@ -586,7 +597,8 @@ def evaluate_many(
     jobs: dict[str, dict[str, Any]], workers: int, progress: bool, desc: str, backend: str = "local"
 ) -> dict[str, dict[str, Any]]:
     """Run several evaluations (name → ``evaluate`` keyword arguments); returns name → {"results",
-    "global_ds"}. ``backend="local"``: ``workers`` evaluations at a time, each on one core. ``"ray"``:
+    "global_ds"}. ``backend="local"``: ``workers`` evaluations at a time, each on one core (a lone one on
+    all ``workers``). ``"ray"``:
     ``workers`` at a time from driver threads, every route run a Ray task (up to ``workers`` Ray workers
     per evaluation; the cluster schedules them). Each evaluation resumes by itself, so an interrupted batch
     loses only the route runs in flight."""

@@ -95,6 +95,7 @@ def qualify(
             "threshold_ds": heldout_threshold_ds,
             "global_ds": held_ds,
             "ready": held_ds >= heldout_threshold_ds,
+            "suite_hash": (held.get("suite") or {}).get("hash"),
             "results_dir": str(out / HELDOUT_DIR),
             "summary_values": held.get("values"),
         }
@@ -116,6 +117,7 @@ def qualify(
         "global_ds": ds,
         "threshold_ds": threshold_ds,
         "suite": str(suite),
+        "suite_hash": (summary.get("suite") or {}).get("hash"),  # a stored verdict is reused only on it
         "seeds": list(seeds),
         "max_routes": max_routes,
         "agent": spec.identity(),

@@ -605,9 +605,13 @@ def _run_grid(
 
     bar = tqdm(total=len(todo), unit="route", desc=f"evaluate {spec.name}", disable=not progress)
     runner = RouteRunner(spec, agent, env_config, header, records_path, criteria, agent_period=agent_period)
-    # route runs a chunk drives in lockstep: the agent's width, split so that every worker gets a chunk when
-    # there are fewer route runs than workers x width (four routes on two workers: two each, not four on one)
-    lanes = max(1, min(runner.lanes, math.ceil(len(todo) / max(1, workers))))
+    # route runs a chunk drives in lockstep: the agent's width; in the local pool, which this evaluation has
+    # to itself, split so that every worker gets a chunk when there are fewer route runs than workers x
+    # width (four routes on two workers: two each, not four on one). On Ray, where evaluations share the
+    # cluster, chunks keep the full width (a narrower one pays the same padded batch for fewer routes)
+    lanes = runner.lanes
+    if backend != "ray":
+        lanes = max(1, min(lanes, math.ceil(len(todo) / max(1, workers))))
     try:
         if backend == "ray" and todo:
 

@@ -41,8 +41,10 @@ def test_a_stored_verdict_is_judged_by_its_scores_against_this_profile(
     """A reused verdict counts its measured DS against today's thresholds, not the flag it was written
     with."""
     from dtcp_bench.study import StudyError, get_profile, qualify_expert
+    from dtcp_bench.world.suite import load_suite, suite_hash
 
-    _stored_verdict(tmp_path, 90.0, heldout)
+    select_hash = suite_hash(load_suite("select"))
+    _stored_verdict(tmp_path, 90.0, {**heldout, "suite_hash": select_hash})
     profile = get_profile("quick", overrides)
     if ready:
         assert qualify_expert(profile, tmp_path) == {
@@ -54,6 +56,31 @@ def test_a_stored_verdict_is_judged_by_its_scores_against_this_profile(
     else:
         with pytest.raises(StudyError, match=r"50\.0 on select \(needs 80\)"):
             qualify_expert(profile, tmp_path)
+
+
+def test_a_stored_held_out_verdict_on_another_version_of_the_suite_is_not_reused() -> None:
+    from dtcp_bench.study import _judge_stored_verdict, get_profile
+    from dtcp_bench.world.suite import load_suite, suite_hash
+
+    profile = get_profile("quick")
+    verdict = {
+        "global_ds": 90.0,
+        "suite": "train",
+        "max_routes": None,
+        "agent": {"spec_hash": "h"},
+        "heldout": {"suite": "select", "global_ds": 85.0},  # measured before the hash was recorded
+    }
+    assert _judge_stored_verdict(verdict, "h", profile) is None
+    verdict["heldout"]["suite_hash"] = "0" * 64  # select.toml since changed (its routes reordered)
+    assert _judge_stored_verdict(verdict, "h", profile) is None
+    verdict["heldout"]["suite_hash"] = suite_hash(load_suite("select"))
+    assert _judge_stored_verdict(verdict, "h", profile) == (
+        True,
+        90.0,
+        "global DS 90.0 on train (needs 80), 85.0 on select (needs 80)",
+    )
+    verdict["suite_hash"] = "0" * 64  # the main suite's hash, when recorded, must match too
+    assert _judge_stored_verdict(verdict, "h", profile) is None
 
 
 def test_a_ledger_from_before_the_held_out_gate_is_a_study_without_it() -> None:
