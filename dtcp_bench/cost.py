@@ -127,6 +127,10 @@ def work(profile: Any, frames: float | None = None, costs: UnitCosts = MEASURED)
     runs_eval = math.ceil(eval_routes * seeds_eval / width)
     runs_sel = math.ceil(select_routes * seeds_sel / width)
     expert_runs = eval_routes * seeds_eval  # the experts drive one route at a time
+
+    def pieces(evaluations: int, route_runs: int) -> int:  # what the local pool spreads of a student step
+        return _local_jobs(evaluations, route_runs, profile.workers)
+
     out = [
         Work("qualify", qualify_km, "expert km", qualify_routes, qualify_routes),
         Work("collect", collect_km, "collect km", profile.collect_episodes, profile.collect_episodes),
@@ -136,12 +140,22 @@ def work(profile: Any, frames: float | None = None, costs: UnitCosts = MEASURED)
             candidates * select_km * seeds_sel,
             "student km",
             candidates * runs_sel,
-            candidates,
+            pieces(candidates, select_routes * seeds_sel),
         ),
-        Work("evaluate", students * eval_km * seeds_eval, "student km", students * runs_eval, students),
+        Work(
+            "evaluate",
+            students * eval_km * seeds_eval,
+            "student km",
+            students * runs_eval,
+            pieces(students, eval_routes * seeds_eval),
+        ),
         Work("evaluate experts", experts * eval_km * seeds_eval, "expert km", experts * expert_runs, experts),
         Work(
-            "curve", curve_points * eval_km * seeds_eval, "student km", curve_points * runs_eval, curve_points
+            "curve",
+            curve_points * eval_km * seeds_eval,
+            "student km",
+            curve_points * runs_eval,
+            pieces(curve_points, eval_routes * seeds_eval),
         ),
     ]
     if profile.interpret:
@@ -163,6 +177,15 @@ def _unit_cost(w: Work, costs: UnitCosts) -> float:
         "student km": costs.student_s_per_km,
         "samples": costs.train_s_per_sample,
     }[w.unit]
+
+
+def _local_jobs(evaluations: int, route_runs: int, workers: int) -> int:
+    """The pieces the local pool spreads of a student step: its evaluations, one per worker; a lone one is
+    split into chunks of its route runs over the workers (``evaluate`` with fewer route runs than workers x
+    lockstep width)."""
+    if evaluations == 1:
+        return max(1, min(route_runs, workers))
+    return evaluations
 
 
 def _wall(core_s: float, jobs: int, cores: int) -> float:
@@ -233,11 +256,27 @@ def calibrate(study_dir: str | Path) -> UnitCosts:
     frames = float(steps["collect"].get("outputs", {}).get("frames") or 0) or None
     counted = {w.step: w for w in work(profile, frames=frames)}
     cores = profile.workers
+    points = (steps.get("curve", {}).get("outputs") or {}).get("points", {})
+    reused = sum(1 for point in points.values() if point.get("reused"))
+    if (
+        reused and "curve" in counted
+    ):  # a point that reused `evaluate`'s drive of its checkpoint drove nothing
+        w, driven = counted["curve"], len(points) - reused
+        route_runs = _km(profile.eval_suite, profile.eval_max_routes)[1] * len(profile.eval_seeds)
+        counted["curve"] = Work(
+            "curve",
+            w.units * driven / len(points),
+            w.unit,
+            w.jobs * driven // len(points),
+            _local_jobs(driven, route_runs, cores),
+        )
 
     def core_seconds(step: str, wall: float | None = None) -> float:
         """A wall time × the cores it kept busy (the inverse of ``_wall`` over the step's local jobs)."""
         w = counted[step]
         measured = float(steps[step]["wall_s"]) if wall is None else wall
+        if w.local_jobs <= 0:  # nothing ran (a curve whose every point was reused)
+            return 0.0
         return measured * w.local_jobs / math.ceil(w.local_jobs / max(1, cores))
 
     # a student's cost per km depends on how it drives (a weak one times out, a blocked one stands): pool
@@ -252,11 +291,6 @@ def calibrate(study_dir: str | Path) -> UnitCosts:
         for s in student_steps
     )
     student_km = sum(counted[s].units for s in student_steps)
-    if "curve" in student_steps:  # a curve point reusing `evaluate`'s drive of its checkpoint drove nothing
-        points = (steps["curve"].get("outputs") or {}).get("points", {})
-        if points:
-            reused = sum(1 for point in points.values() if point.get("reused"))
-            student_km -= counted["curve"].units * reused / len(points)
     collect_km = counted["collect"].units
     return UnitCosts(
         expert_s_per_km=per_unit(counted["qualify"], core_seconds("qualify")),

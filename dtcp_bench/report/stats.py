@@ -579,13 +579,15 @@ class DesignPlan:
     mde_observed: float
     target: float
     grid: tuple[tuple[int, int, float], ...]  # (T, R, MDE)
-    smallest: tuple[int, int, float] | None  # fewest route runs (T x R x 2) reaching the target
+    smallest: tuple[int, int, float] | None  # (T, R, MDE) of routes_needed with the fewest route runs T x R
     alpha: float
     power: float
     note: str = ""
-    clipped: tuple[
-        str, ...
-    ] = ()  # components whose estimate came out negative, set to 0 ("delta", "tau_a", ...)
+    # components whose estimate came out negative and were set to 0 ("delta", "tau_a", "tau_b")
+    clipped: tuple[str, ...] = ()
+    routes_needed: tuple[
+        tuple[int, int | None], ...
+    ] = ()  # (T, the fewest routes reaching target; None: none)
 
     def mde(self, n_train: int, n_routes: int) -> float:
         return _plan_mde(self, n_train, n_routes)
@@ -594,6 +596,7 @@ class DesignPlan:
         out = _to_dict(self)
         out["grid"] = [list(g) for g in self.grid]
         out["smallest"] = list(self.smallest) if self.smallest is not None else None
+        out["routes_needed"] = [list(n) for n in self.routes_needed]
         return out
 
 
@@ -649,7 +652,17 @@ def plan_design(
     z = float(sps.norm.ppf(1.0 - alpha / 2.0) + sps.norm.ppf(power))
     observed = z * math.sqrt(delta / r + tau_a / ta + tau_b / tb + eps_a / (ta * r) + eps_b / (tb * r))
     grid = tuple((t, r * f, _plan_mde(plan, t, r * f)) for t in train_grid for f in route_factors)
-    reaching = [g for g in grid if g[2] <= target]
+    # per T, the fewest routes R with MDE(T, R) <= target: delta / R + tau / T + eps / (T R) <= (target / z)^2
+    budget = (target / z) ** 2
+    needed: list[tuple[int, int | None]] = []
+    for t in train_grid:
+        room = budget - (tau_a + tau_b) / t
+        need = (delta + (eps_a + eps_b) / t) / room if room > 0 else math.inf
+        routes = max(2, math.ceil(need - 1e-9)) if math.isfinite(need) else None
+        while routes is not None and _plan_mde(plan, t, routes) > target:  # the ceiling's rounding
+            routes += 1
+        needed.append((t, routes))
+    reaching = [(t, rr, _plan_mde(plan, t, rr)) for t, rr in needed if rr is not None]
     smallest = min(reaching, key=lambda g: (g[0] * g[1], g[0])) if reaching else None
     note = "" if delta + tau_a + tau_b + eps_a + eps_b > 0 else "no variability in the scores"
     return DesignPlan(
@@ -669,6 +682,7 @@ def plan_design(
         power,
         note,
         clipped,
+        tuple(needed),
     )
 
 

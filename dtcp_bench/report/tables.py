@@ -253,11 +253,11 @@ def design_plan_note(plan: DesignPlan, unit: str = "DS") -> str:
             ("tau_b", plan.var_tau_b),
         )
     }
+    reach = [f"R >= {r} at T = {t} ({t * r} route runs per method)" for t, r in plan.routes_needed if r]
     where = (
-        f"MDE <= {plan.target:g} {unit} first at T = {plan.smallest[0]}, R = {plan.smallest[1]} "
-        f"({plan.smallest[0] * plan.smallest[1]} route runs per method)"
-        if plan.smallest is not None
-        else f"no design on this grid reaches MDE <= {plan.target:g} {unit}"
+        f"MDE <= {plan.target:g} {unit} needs " + "; ".join(reach)
+        if reach
+        else f"no number of routes reaches MDE <= {plan.target:g} {unit} at these training-seed counts"
     )
     names = {"delta": "method x route", "tau_a": "training seed (A)", "tau_b": "training seed (B)"}
     clipped = (
@@ -269,8 +269,9 @@ def design_plan_note(plan: DesignPlan, unit: str = "DS") -> str:
         )
         + " set to 0: the "
         "seed means (or route differences) vary less than independent route-run noise of that size would "
-        "make them, so that noise is not independent across routes, and the plan, which assumes it is, "
-        "leans on a model these data do not support; the design to trust is the one re-measured."
+        "make them. With this few seeds and routes that happens by chance about half the time when the true "
+        "component is small; it may also mean the route runs are not independent, which the plan assumes. "
+        "Re-measure at the planned size before relying on it."
         if plan.clipped
         else ""
     )

@@ -124,7 +124,7 @@ def test_smoke_study_end_to_end_and_resume(tmp_path: Path) -> None:
 @pytest.mark.slow
 def test_smoke_study_distils_roach_with_every_tcp_loss(tmp_path: Path) -> None:
     """The paper's recipe end to end at the smoke budget: Roach's latent, value and Beta distribution are
-    collected, every TCP loss trains, and the report has both expert rows and says whom the students copied."""
+    collected, every TCP loss trains, and the report has both expert rows and says whom students copied."""
     overrides = {
         "expert": "agents/roach.toml",
         "expert_rows": ["agents/rule_based.toml", "agents/roach.toml"],
@@ -139,7 +139,8 @@ def test_smoke_study_distils_roach_with_every_tcp_loss(tmp_path: Path) -> None:
     for run in ("tcp_s0", "dtcp_s0"):
         first = json.loads((out / "train" / run / "metrics.jsonl").read_text().splitlines()[0])
         terms = set(first["train"])
-        assert {"action", "future_action", "feature", "future_feature", "value", "speed", "waypoints"} <= terms
+        every = {"action", "future_action", "feature", "future_feature", "value", "speed", "waypoints"}
+        assert every <= terms
         assert ("diversity" in terms) == (run == "dtcp_s0")
         manifest = json.loads((out / "eval" / run / "manifest.json").read_text())
         assert manifest["tags"]["demonstrator"] == "roach"

@@ -72,6 +72,13 @@ def test_calibration_inverts_the_estimate(tmp_path: Path, workers: int) -> None:
     assert got.frames_per_km == pytest.approx(1500.0)
     # pooled over select, evaluate (less its expert row, priced at the expert rate) and the curve
     assert got.student_s_per_km == pytest.approx(40.0)
+    # a curve point that reused evaluate's drive cost nothing; the one that drove was alone, so its four
+    # route runs were split over the workers (at most four)
+    km = {w.step: w for w in cost.work(profile, costs=truth)}["curve"].units / 2  # one point's km
+    steps["curve"]["wall_s"] = km * 40.0 / min(4, workers)
+    steps["curve"]["outputs"] = {"points": {"epoch_002": {}, "epoch_004": {"reused": True}}}
+    (tmp_path / "study.json").write_text(json.dumps(ledger))
+    assert cost.calibrate(tmp_path).student_s_per_km == pytest.approx(40.0)
 
 
 def test_calibration_refuses_an_unfinished_or_reused_study(tmp_path: Path) -> None:

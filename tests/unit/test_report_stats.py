@@ -292,6 +292,8 @@ def test_plan_design_components_by_hand() -> None:
     assert mdes[(4, 2)] == pytest.approx(z * math.sqrt(150 / 2 + 450 / 4 + 100 / 8))  # 39.6
     assert mdes[(4, 4)] == pytest.approx(z * 12.5)
     assert plan.smallest == (4, 2, pytest.approx(mdes[(4, 2)]))  # 8 route runs, fewer than (4, 4)'s 16
+    # T = 2: 450 / 2 alone exceeds (40 / z)^2 = 203.9, no R reaches 40; T = 4: R >= (150 + 100/4) / 91.4
+    assert plan.routes_needed == ((2, None), (4, 2))
     assert plan.mde(4, 4) == pytest.approx(z * 12.5)
     assert plan_design(PLAN_A, PLAN_B, target=1.0, train_grid=(2,), route_factors=(1,)).smallest is None
     assert plan.clipped == ()

@@ -102,8 +102,8 @@ def test_report_writes_the_expected_files(report_dir: Path) -> None:
     md = (report_dir / "report.md").read_text()
     for fig in ("scores", "ds_by_town", "ds_by_weather", "paired_difference"):
         assert f"](figures/{fig}.png)" in md
-    assert "## How large a study must be to detect 5 DS" in md  # the fixture is too noisy for any:
-    assert "no design on this grid reaches MDE <= 5 DS" in md
+    assert "## How large a study must be to detect 5 DS" in md
+    assert "MDE <= 5 DS needs R >= " in md
 
 
 def test_table1_says_which_expert_each_student_learned_from(tmp_path: Path) -> None:
