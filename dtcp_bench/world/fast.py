@@ -112,10 +112,7 @@ class _LaneTable:
     # axis-aligned bounding boxes (xmin, ymin, xmax, ymax) of every lane's centre line (a circular lane: its
     # whole circle); None when a lane is not straight or circular or its geometry is not finite (no grid)
     boxes: np.ndarray | None = None
-    cells: dict[tuple[int, int], _LaneTable | None] | None = None  # grid cell → the lanes near it
-    # the same geometry as Python floats, one tuple per lane in table order (a subset's few lanes are
-    # faster in a Python loop than through numpy's per-call overhead)
-    rows_py: list[tuple[float, ...]] | None = None
+    cells: dict[tuple[int, int], _NearLanes | None] | None = None  # grid cell → the lanes near it
 
     @classmethod
     def build(cls, network: RoadNetwork) -> _LaneTable:
@@ -160,31 +157,12 @@ class _LaneTable:
         table.cells = {} if table.boxes is not None else None
         return table
 
-    def subset(self, rows: np.ndarray) -> _LaneTable:
-        """The lanes at ``rows`` (ascending: the network's order is kept), with this table's tolerance."""
-        keep = set(rows.tolist())
-        st = [k for k, row in enumerate(self.st_rows.tolist()) if row in keep]
-        ci = [k for k, row in enumerate(self.ci_rows.tolist()) if row in keep]
-        position = {row: k for k, row in enumerate(rows.tolist())}
-        return _LaneTable(
+    def subset(self, rows: np.ndarray) -> _NearLanes:
+        """The lanes at ``rows`` (ascending: the network's order is kept), their geometry as Python floats."""
+        return _NearLanes(
             indexes=[self.indexes[i] for i in rows.tolist()],
             lanes=[self.lanes[i] for i in rows.tolist()],
-            graph_size=self.graph_size,
-            st_rows=np.array([position[int(self.st_rows[k])] for k in st], dtype=np.intp),
-            st_start=self.st_start[st].reshape(-1, 2),
-            st_dir=self.st_dir[st].reshape(-1, 2),
-            st_lat=self.st_lat[st].reshape(-1, 2),
-            st_length=self.st_length[st],
-            st_heading=self.st_heading[st],
-            ci_rows=np.array([position[int(self.ci_rows[k])] for k in ci], dtype=np.intp),
-            ci_center=self.ci_center[ci].reshape(-1, 2),
-            ci_radius=self.ci_radius[ci],
-            ci_phase=self.ci_phase[ci],
-            ci_dir=self.ci_dir[ci],
-            ci_length=self.ci_length[ci],
-            other_rows=[],
-            scale=self.scale,
-            rows_py=[self._row_py(i) for i in rows.tolist()],
+            rows=[self._row_py(i) for i in rows.tolist()],
         )
 
     def _row_py(self, row: int) -> tuple[float, ...]:
@@ -199,28 +177,7 @@ class _LaneTable:
         return (1.0, *self.ci_center[i], self.ci_radius[i], self.ci_phase[i], self.ci_dir[i],
                 self.ci_length[i])  # fmt: skip
 
-    def approximate_list(self, x: float, y: float, heading: float | None) -> list[float]:
-        """:meth:`approximate_distances` of a subset, in Python floats (same formulas, same bound)."""
-        out = []
-        for row in self.rows_py or ():
-            if row[0] == 0.0:
-                _, sx, sy, ux, uy, nx, ny, length, lane_heading = row
-                dx, dy = x - sx, y - sy
-                s = dx * ux + dy * uy
-                d = abs(dx * nx + dy * ny) + max(s - length, 0.0) + max(-s, 0.0)
-            else:
-                _, cx, cy, radius, phase, direction, length = row
-                dx, dy = x - cx, y - cy
-                phi = phase + ((math.atan2(dy, dx) - phase + math.pi) % _TWO_PI - math.pi)
-                s = direction * (phi - phase) * radius
-                d = abs(direction * (radius - math.hypot(dx, dy))) + max(s - length, 0.0) + max(-s, 0.0)
-                lane_heading = direction * s / radius + phase + math.pi / 2 * direction
-            if heading is not None:
-                d += abs((heading - lane_heading + math.pi) % _TWO_PI - math.pi)
-            out.append(d)
-        return out
-
-    def near(self, x: float, y: float) -> _LaneTable | None:
+    def near(self, x: float, y: float) -> _NearLanes | None:
         """The lanes whose box comes within GRID_MARGIN of the grid cell holding (x, y); None: no grid, or
         no lane near that cell."""
         if self.cells is None or self.boxes is None:
@@ -266,6 +223,38 @@ class _LaneTable:
     def tolerance(self, x: float, y: float, heading: float | None) -> float:
         magnitude = 1.0 + abs(x) + abs(y) + self.scale + (abs(heading) if heading is not None else 0.0)
         return ABS_TOL + REL_TOL * magnitude
+
+
+@dataclass
+class _NearLanes:
+    """The lanes near one grid cell, in the network's order, with their geometry as Python floats (a few
+    lanes are faster in a Python loop than through numpy's per-call overhead)."""
+
+    indexes: list[LaneIndex]
+    lanes: list[AbstractLane]
+    rows: list[tuple[float, ...]]  # see _LaneTable._row_py
+
+    def approximate_list(self, x: float, y: float, heading: float | None) -> list[float]:
+        """:meth:`_LaneTable.approximate_distances` of these lanes, in Python floats (same formulas, same
+        bound)."""
+        out = []
+        for row in self.rows:
+            if row[0] == 0.0:
+                _, sx, sy, ux, uy, nx, ny, length, lane_heading = row
+                dx, dy = x - sx, y - sy
+                s = dx * ux + dy * uy
+                d = abs(dx * nx + dy * ny) + max(s - length, 0.0) + max(-s, 0.0)
+            else:
+                _, cx, cy, radius, phase, direction, length = row
+                dx, dy = x - cx, y - cy
+                phi = phase + ((math.atan2(dy, dx) - phase + math.pi) % _TWO_PI - math.pi)
+                s = direction * (phi - phase) * radius
+                d = abs(direction * (radius - math.hypot(dx, dy))) + max(s - length, 0.0) + max(-s, 0.0)
+                lane_heading = direction * s / radius + phase + math.pi / 2 * direction
+            if heading is not None:
+                d += abs((heading - lane_heading + math.pi) % _TWO_PI - math.pi)
+            out.append(d)
+        return out
 
 
 def _lane_boxes(table: _LaneTable) -> np.ndarray | None:
