@@ -258,9 +258,8 @@ def calibrate(study_dir: str | Path) -> UnitCosts:
     cores = profile.workers
     points = (steps.get("curve", {}).get("outputs") or {}).get("points", {})
     reused = sum(1 for point in points.values() if point.get("reused"))
-    if (
-        reused and "curve" in counted
-    ):  # a point that reused `evaluate`'s drive of its checkpoint drove nothing
+    # a curve point that reused `evaluate`'s drive of its checkpoint drove nothing
+    if reused and "curve" in counted:
         w, driven = counted["curve"], len(points) - reused
         route_runs = _km(profile.eval_suite, profile.eval_max_routes)[1] * len(profile.eval_seeds)
         counted["curve"] = Work(

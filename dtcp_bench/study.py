@@ -389,6 +389,11 @@ def _spec_identity(spec_path: str) -> dict[str, Any]:
     return {"name": spec.name, "spec_hash": spec.spec_hash}
 
 
+def _demonstrator(profile: StudyProfile) -> str:
+    """The expert every student of the study learns from (its spec's name), tagged on their results."""
+    return str(_spec_identity(profile.expert)["name"])
+
+
 def qualify_expert(profile: StudyProfile, out: Path) -> dict[str, Any]:
     """The expert's qualification verdict: reused from a stored verdict (beside its checkpoint, or from an
     earlier run of this study) that measured this spec (same spec hash) on the same suite and, when the
@@ -433,9 +438,8 @@ def _judge_stored_verdict(
     from dtcp_bench.world.suite import load_suite, suite_hash
 
     max_routes = verdict.get("max_routes")
-    stored_hash = verdict.get(
-        "suite_hash"
-    )  # absent in verdicts from before it was recorded: the name decides
+    # absent in verdicts from before it was recorded: the name decides
+    stored_hash = verdict.get("suite_hash")
     if (
         verdict.get("agent", {}).get("spec_hash") != spec_hash
         or Path(str(verdict.get("suite"))).stem != Path(profile.qualify_suite).stem
@@ -780,7 +784,7 @@ def select_checkpoints(
     suite; the best global DS wins (ties: the lower validation loss). Writes ``selected.pt`` and
     ``selection.json`` in the run folder and ``OUT/agents/{run}.toml``."""
     runs = profile.runs()
-    learned = _spec_identity(profile.expert)["name"]
+    learned = _demonstrator(profile)
     tags = {
         run: {"method": model, "train_seed": seed, "demonstrator": learned} for run, model, seed, _ in runs
     }
@@ -820,7 +824,7 @@ def select_checkpoints(
 def evaluate_all(profile: StudyProfile, out: Path, progress: bool, backend: str = "local") -> dict[str, Any]:
     results: dict[str, Any] = {}
     entries: list[tuple[str, str, dict[str, Any]]] = []
-    learned = _spec_identity(profile.expert)["name"]  # every student's demonstrator, in its tags
+    learned = _demonstrator(profile)
     for spec_path in profile.expert_rows:
         ident = _spec_identity(spec_path)
         entries.append((f"expert_{ident['name']}", spec_path, {"method": ident["name"], "role": "expert"}))
@@ -858,7 +862,7 @@ def learning_curve(
     run_dir = out / "train" / run
     jobs, epochs, reused = {}, {}, {}
     selected = _evaluated_selection(out, run)
-    learned = _spec_identity(profile.expert)["name"]
+    learned = _demonstrator(profile)
     for ckpt in sorted((run_dir / "checkpoints" / "every").glob("epoch_*.pt")):
         epoch = _checkpoint_epoch(ckpt.name)
         if epoch % profile.curve_every_epochs:  # kept for selection only (select_every_epochs)
