@@ -190,3 +190,52 @@ def test_dagger_rounds_continue_from_a_trained_policy_and_record_it(tmp_path) ->
 
     with pytest.raises(ConfigError, match=r"bc\.steps"):
         train_expert(TrainConfig(**{**more.__dict__, "init_policy": None}))
+
+
+@pytest.mark.slow
+def test_value_warmup_trains_only_the_critic_then_everything(tmp_path) -> None:
+    import torch
+
+    from dtcp_bench.experts.roach.agent import load_policy
+    from dtcp_bench.experts.roach.env_wrapper import RoachEnvConfig
+    from dtcp_bench.experts.roach.train import (
+        VALUE_PARAMETERS,
+        BCConfig,
+        PPOConfig,
+        TrainConfig,
+        train_expert,
+    )
+
+    parent = train_expert(
+        TrainConfig(
+            out=str(tmp_path / "parent"),
+            total_timesteps=0,
+            progress_bar=False,
+            env=RoachEnvConfig(suite="smoke"),
+            bc=BCConfig(steps=60, epochs=1, batch_size=32),
+        )
+    )
+
+    def fine_tune(name: str, total: int) -> dict[str, torch.Tensor]:
+        child = train_expert(
+            TrainConfig(
+                out=str(tmp_path / name),
+                total_timesteps=total,
+                checkpoint_every=10_000,
+                progress_bar=False,
+                init_policy=str(parent),
+                env=RoachEnvConfig(suite="smoke"),
+                ppo=PPOConfig(n_steps=64, batch_size=32, n_epochs=1, learning_rate=1e-3, value_warmup_steps=64),
+            )
+        )
+        return load_policy(child)[0].state_dict()
+
+    before = load_policy(parent)[0].state_dict()
+    warm = fine_tune("warm", 64)  # one update, inside the warm-up
+    after = fine_tune("after", 128)  # a second update, past it
+    moved = {k for k in before if not torch.equal(before[k], warm[k])}
+    assert moved and all(k.startswith(VALUE_PARAMETERS) for k in moved), sorted(moved)
+    assert not torch.equal(before["action_net.weight"], after["action_net.weight"])
+    assert not torch.equal(
+        before["features_extractor.join.0.weight"], after["features_extractor.join.0.weight"]
+    )

@@ -50,6 +50,7 @@ BC_STATE = "state.json"
 META_KEY = "roach_meta"
 ROACH_FORMAT = "dtcp-roach-v1"
 AGENT_ENTRY_POINT = "dtcp_bench.experts.roach.agent:RoachAgent"
+VALUE_PARAMETERS = ("mlp_extractor.value_net.", "value_net.")  # the critic's own layers in SB3's policy
 
 
 @pydantic_dataclass(frozen=True, config=CONFIG)
@@ -68,6 +69,9 @@ class PPOConfig:
     max_grad_norm: Real = 0.5  # Roach
     target_kl: Real = 0.01  # Roach
     adam_eps: Real = 1e-5  # Roach
+    # [env steps] at first only the value head trains (actor and shared encoder frozen), so a cloned
+    # actor is not updated against a critic that has never seen its returns (not in Roach: from scratch)
+    value_warmup_steps: int = 0
 
 
 @pydantic_dataclass(frozen=True, config=CONFIG)
@@ -553,7 +557,21 @@ def _callbacks(config: TrainConfig, envs: list[RoachEnv], extra: dict[str, Any])
                 self._next += config.checkpoint_every
             return True
 
+    class ValueWarmup(BaseCallback):
+        """Before each update: freeze every parameter outside the value path until the warm-up is over."""
+
+        def _on_rollout_end(self) -> None:
+            warming = self.model.num_timesteps <= config.ppo.value_warmup_steps
+            for name, param in self.model.policy.named_parameters():
+                param.requires_grad_(not warming or name.startswith(VALUE_PARAMETERS))
+            self.logger.record("roach/value_warmup", float(warming))
+
+        def _on_step(self) -> bool:
+            return True
+
     cbs: list[Any] = [RewardParts(), AtomicCheckpoint()]
+    if config.ppo.value_warmup_steps > 0:
+        cbs.append(ValueWarmup())
     if config.progress_bar:
         from stable_baselines3.common.callbacks import ProgressBarCallback
 
