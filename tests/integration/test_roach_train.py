@@ -225,7 +225,9 @@ def test_value_warmup_trains_only_the_critic_then_everything(tmp_path) -> None:
                 progress_bar=False,
                 init_policy=str(parent),
                 env=RoachEnvConfig(suite="smoke"),
-                ppo=PPOConfig(n_steps=64, batch_size=32, n_epochs=1, learning_rate=1e-3, value_warmup_steps=64),
+                ppo=PPOConfig(
+                    n_steps=64, batch_size=32, n_epochs=1, learning_rate=1e-3, value_warmup_steps=64
+                ),
             )
         )
         return load_policy(child)[0].state_dict()
