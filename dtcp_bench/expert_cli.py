@@ -16,9 +16,15 @@ app = typer.Typer(
 )
 
 
+DEFAULT_OUT = Path("runs/roach")
+
+
 @app.command()
 def train(
-    out: Path = typer.Option(Path("runs/roach"), help="Output folder (checkpoints/, tb/, roach_expert.zip)."),
+    out: Path | None = typer.Option(
+        None,
+        help="Output folder (checkpoints/, tb/, roach_expert.zip); default: config's out, else runs/roach.",
+    ),
     total_timesteps: int = typer.Option(200_000, help="Env steps in total (a resumed run continues to it)."),
     seed: int = typer.Option(2021, help="Seed of PPO and of the episode generators (env i: seed·1000 + i)."),
     n_envs: int = typer.Option(1, help="Envs in one DummyVecEnv. For the second core, start a second run."),
@@ -36,7 +42,9 @@ def train(
     init_policy: Path | None = typer.Option(
         None, help="Start from this trained checkpoint's policy (e.g. more DAgger rounds, --bc-steps 0)."
     ),
-    config: Path | None = typer.Option(None, help="A JSON TrainConfig (overrides every option above)."),
+    config: Path | None = typer.Option(
+        None, help="A JSON TrainConfig (overrides every option above but an explicit --out)."
+    ),
     resume: bool = typer.Option(False, "--resume", help="Continue from the newest checkpoint in --out."),
     progress: bool = typer.Option(True, help="Show a progress bar."),
 ) -> None:
@@ -46,10 +54,11 @@ def train(
 
     try:
         if config is not None:
-            cfg = TrainConfig.from_dict({**json.loads(config.read_text()), "out": str(out)})
+            raw = json.loads(config.read_text())
+            cfg = TrainConfig.from_dict(raw if out is None else {**raw, "out": str(out)})
         else:
             cfg = TrainConfig(
-                out=str(out),
+                out=str(out or DEFAULT_OUT),
                 seed=seed,
                 total_timesteps=total_timesteps,
                 n_envs=n_envs,

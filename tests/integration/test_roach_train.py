@@ -111,6 +111,25 @@ def test_cli_help() -> None:
         assert "--" in result.output
 
 
+def test_train_cli_takes_out_from_the_config_unless_given(tmp_path, monkeypatch) -> None:
+    import json
+
+    from typer.testing import CliRunner
+
+    from dtcp_bench.expert_cli import app
+    from dtcp_bench.experts.roach import train as roach_train
+
+    seen: list[str] = []
+    monkeypatch.setattr(roach_train, "train_expert", lambda cfg, resume=False: seen.append(cfg.out) or "x")
+    config = tmp_path / "c.json"
+    config.write_text(json.dumps({"out": "runs/from_config", "seed": 5}))
+    runner = CliRunner()
+    assert runner.invoke(app, ["train", "--config", str(config)]).exit_code == 0
+    assert runner.invoke(app, ["train", "--config", str(config), "--out", "runs/given"]).exit_code == 0
+    assert runner.invoke(app, ["train", "--total-timesteps", "0"]).exit_code == 0
+    assert seen == ["runs/from_config", "runs/given", "runs/roach"]
+
+
 @pytest.mark.slow
 def test_an_interrupted_warm_start_resumes_to_the_uninterrupted_weights(tmp_path, monkeypatch) -> None:
     import torch
