@@ -52,6 +52,31 @@ def test_beta_log_prob_entropy_mode_match_torch() -> None:
     )
 
 
+def test_a_sharp_beta_log_prob_is_stable_to_one_float32_step_of_its_parameters() -> None:
+    # a cloned policy's Betas reach α + β ~ 3e5; the update's batch recomputes α one float32 step away from
+    # the rollout's. In float32, lgamma's cancellation moves log_prob by ~0.1 nats (a PPO ratio of 0.9 for an
+    # unchanged policy); the head computes it in float64, so the two agree to the true difference (~1e-6).
+    x = torch.tensor([[1.0e5, 5.0e4, 2.0e5, 5.0e4]])  # α = x[:2] + 1, β = x[2:] + 1 (softplus(x) = x here)
+    nudged = torch.nextafter(x, torch.full_like(x, math.inf))
+    action = torch.tensor([[-1.0 / 3.0, 0.0]])  # at the modes: (α - 1) / (α + β - 2) = 1/3 and 1/2
+    lp = BetaDistribution(2).proba_distribution(x).log_prob(action)
+    lp_nudged = BetaDistribution(2).proba_distribution(nudged).log_prob(action)
+    assert abs(float(lp - lp_nudged)) < 1e-3
+    # the hand value: a Beta this sharp is nearly normal, log p(mode) ≈ -log(sqrt(2π) σ) per dimension
+    sd = [
+        math.sqrt(a * b / ((a + b) ** 2 * (a + b + 1))) for a, b in ((1e5 + 1, 2e5 + 1), (5e4 + 1, 5e4 + 1))
+    ]
+    assert math.isclose(float(lp), sum(-math.log(math.sqrt(2 * math.pi) * s) for s in sd), abs_tol=1e-2)
+    unit = (action + 1) / 2
+    f32 = [
+        float(
+            torch.distributions.Beta(*(torch.nn.functional.softplus(v) + 1).chunk(2, -1)).log_prob(unit).sum()
+        )
+        for v in (x, nudged)
+    ]
+    assert abs(f32[0] - f32[1]) > 10 * abs(float(lp - lp_nudged))  # what the float64 head avoids
+
+
 def test_beta_refuses_parameters_that_are_not_finite() -> None:
     with pytest.raises(FloatingPointError, match="not finite"):
         BetaDistribution(2).proba_distribution(torch.tensor([[0.0, float("nan"), 0.0, 0.0]]))

@@ -4,6 +4,12 @@
 log-probability of an action is that of ``(a + 1) / 2`` clamped into ``[ε, 1 - ε]`` (finite at the bounds;
 the constant Jacobian of the affine map cancels in PPO's ratio), summed over dimensions. The deterministic
 action is the mode ``(α - 1) / (α + β - 2)``.
+
+Log-probabilities and entropies are computed in float64. A cloned policy's Betas are sharp (α + β up to
+~3e5 for the shipped clone), and torch's float32 ``log B(α, β) = lgamma(α) + lgamma(β) - lgamma(α + β)``
+then cancels terms of ~1e6: the same policy's log-probability of the same action moved by up to 0.5 nats
+between the rollout's batch of 4 and the update's batch of 256, so 11 % of PPO's ratios fell outside its
+clip range with the policy unchanged. In float64 the difference is below 3e-4.
 """
 
 from __future__ import annotations
@@ -30,6 +36,7 @@ class BetaDistribution(Distribution):
         self.alpha: th.Tensor | None = None
         self.beta: th.Tensor | None = None
         self.beta_dist: th.distributions.Beta | None = None
+        self._beta64: th.distributions.Beta | None = None
 
     def proba_distribution_net(self, latent_dim: int) -> nn.Module:  # type: ignore[override]
         """One linear layer giving the 2·action_dim pre-softplus parameters (α first, then β)."""
@@ -45,18 +52,27 @@ class BetaDistribution(Distribution):
         # arguments and of every sample only costs time (same values, same random draws without it)
         self.beta_dist = th.distributions.Beta(self.alpha, self.beta, validate_args=False)
         self.distribution = self.beta_dist
+        self._beta64: th.distributions.Beta | None = None
         return self
+
+    def _dist64(self) -> th.distributions.Beta:
+        """The same Beta in float64, for log_prob and entropy (see the module docstring)."""
+        if self._beta64 is None:
+            assert self.alpha is not None and self.beta is not None, "call proba_distribution() first"
+            self._beta64 = th.distributions.Beta(self.alpha.double(), self.beta.double(), validate_args=False)
+        return self._beta64
 
     def _dist(self) -> th.distributions.Beta:
         assert self.beta_dist is not None, "call proba_distribution() first"
         return self.beta_dist
 
     def log_prob(self, actions: th.Tensor) -> th.Tensor:
-        unit = ((actions + 1.0) / 2.0).clamp(LOG_PROB_EPS, 1.0 - LOG_PROB_EPS)
-        return self._dist().log_prob(unit).sum(dim=-1)
+        unit = ((actions.double() + 1.0) / 2.0).clamp(LOG_PROB_EPS, 1.0 - LOG_PROB_EPS)
+        return self._dist64().log_prob(unit).sum(dim=-1).to(actions.dtype)
 
     def entropy(self) -> th.Tensor:
-        return self._dist().entropy().sum(dim=-1)
+        assert self.alpha is not None, "call proba_distribution() first"
+        return self._dist64().entropy().sum(dim=-1).to(self.alpha.dtype)
 
     def sample(self) -> th.Tensor:
         return self._dist().rsample() * 2.0 - 1.0
