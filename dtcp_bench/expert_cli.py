@@ -124,3 +124,28 @@ def qualify_cmd(
     typer.echo(verdict["message"])
     if not ready:
         raise typer.Exit(1)
+
+
+@app.command("curve")
+def curve_cmd(
+    run: Path = typer.Argument(..., help="A training run folder (checkpoints/, config.json, tb/)."),
+    suite: str = typer.Option("select", help="Suite the checkpoints drive (default: the held-out gate's)."),
+    seeds: str = typer.Option("0", help="Evaluation seeds: '0', '0,1,2' or '0-4'."),
+    every: int = typer.Option(1, help="Drive every N-th checkpoint (the last one always)."),
+    workers: int = typer.Option(1, help="Evaluation worker processes."),
+    max_routes: int | None = typer.Option(None, help="Only the first N routes of the suite."),
+    progress: bool = typer.Option(True, help="Show a progress bar."),
+) -> None:
+    """Drive a run's checkpoints (and the policy it started from) on a suite: DS/RC/IP against PPO steps
+    beside its return, reward parts and episode ends, in RUN/curve/SUITE.csv, .png and TensorBoard."""
+    from dtcp_bench.evaluate.expert_curve import CurvePoint, expert_curve
+    from dtcp_bench.experts.roach.train import curve_points
+    from dtcp_bench.rollout.seeds import parse_seeds
+
+    try:
+        points = [CurvePoint(n, s, spec) for n, s, spec in curve_points(run, every)]
+        table = expert_curve(run, points, suite, parse_seeds(seeds), workers, max_routes, progress)
+    except DtcpBenchError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(table[["point", "ppo_steps", "ds", "rc", "ip"]].to_string(index=False))

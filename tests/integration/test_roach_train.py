@@ -260,3 +260,58 @@ def test_value_warmup_trains_only_the_critic_then_everything(tmp_path) -> None:
     assert not torch.equal(
         before["features_extractor.join.0.weight"], after["features_extractor.join.0.weight"]
     )
+
+
+@pytest.mark.slow
+def test_the_curve_drives_the_parent_and_each_checkpoint_and_plots_them(tmp_path) -> None:
+    import pandas as pd
+    from typer.testing import CliRunner
+
+    from dtcp_bench.evaluate.expert_curve import read_training_scalars
+    from dtcp_bench.expert_cli import app
+    from dtcp_bench.experts.roach.env_wrapper import RoachEnvConfig
+    from dtcp_bench.experts.roach.train import BCConfig, PPOConfig, TrainConfig, train_expert
+
+    parent = train_expert(
+        TrainConfig(
+            out=str(tmp_path / "parent"),
+            total_timesteps=0,
+            progress_bar=False,
+            env=RoachEnvConfig(suite="smoke"),
+            bc=BCConfig(steps=60, epochs=1, batch_size=32),
+        )
+    )
+    run = tmp_path / "ppo"
+    train_expert(
+        TrainConfig(
+            out=str(run),
+            total_timesteps=128,
+            checkpoint_every=64,
+            progress_bar=False,
+            init_policy=str(parent),
+            env=RoachEnvConfig(suite="smoke"),
+            ppo=PPOConfig(n_steps=64, batch_size=32, n_epochs=1),
+        )
+    )
+    args = ["curve", str(run), "--suite", "smoke", "--max-routes", "1", "--every", "2", "--no-progress"]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    table = pd.read_csv(run / "curve" / "smoke.csv")
+    # the parent at 0 steps, then every 2nd checkpoint (64 is skipped) with the last one kept: 128
+    assert table["point"].tolist() == ["parent", "ckpt_000000128"]
+    assert table["ppo_steps"].tolist() == [0, 128]
+    assert table["route_runs"].tolist() == [1, 1] and table["ds"].between(0, 100).all()
+    assert (run / "curve" / "smoke.png").stat().st_size > 10_000
+    assert not (parent.parent / "parent.toml").exists()  # specs go to RUN/curve/specs, not beside the parent
+    scalars = read_training_scalars(run / "tb")
+    assert {"time/fps", "train/value_loss"} <= set(scalars["tag"])  # (128 steps end no episode)
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(run / "tb" / "curve_smoke"))
+    events.Reload()
+    assert [e.step for e in events.Scalars("curve/smoke_ds")] == [0, 128]
+    assert [round(e.value, 4) for e in events.Scalars("curve/smoke_ds")] == table["ds"].round(4).tolist()
+
+    again = CliRunner().invoke(app, args)  # resumable: nothing is driven twice, the same table comes back
+    assert again.exit_code == 0, again.output
+    assert pd.read_csv(run / "curve" / "smoke.csv").equals(table)

@@ -248,18 +248,63 @@ def write_agent_spec(
     checkpoint: Path,
     name: str = "roach",
     description: str = "Roach-style PPO expert (BEV + measurements, Beta policy).",
+    spec: Path | None = None,
 ) -> Path:
-    """An agent spec next to the checkpoint, for the evaluator and :func:`~.qualify.qualify`."""
-    spec = checkpoint.with_suffix(".toml")
-    spec.write_text(
+    """An agent spec for the evaluator and :func:`~.qualify.qualify`: next to the checkpoint, or at ``spec``
+    (then naming the checkpoint by its absolute path)."""
+    where = checkpoint.name if spec is None else str(checkpoint.resolve())
+    spec = checkpoint.with_suffix(".toml") if spec is None else spec
+    spec.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(
+        spec,
         f'name = "{name}"\n'
         f'entry_point = "{AGENT_ENTRY_POINT}"\n'
-        f'checkpoint = "{checkpoint.name}"\n'
+        f'checkpoint = "{where}"\n'
         "privileged = true\n"
         "bev = true\n"
-        f'description = "{description}"\n'
+        f'description = "{description}"\n',
     )
     return spec
+
+
+def curve_points(
+    run_dir: str | Path, every: int = 1, specs_dir: str | Path | None = None
+) -> list[tuple[str, int, Path]]:
+    """The policies of a run's learning curve as ``(name, PPO env steps, agent spec)``, by steps: the parent
+    it started from (``init_policy``, at 0 steps, unless the run has its own ``ckpt_000000000``), every
+    ``every``-th checkpoint (the last always) and the final policy when its step is not among them. Specs
+    are written to ``specs_dir`` (default ``RUN/curve/specs``), never beside a checkpoint."""
+    from dtcp_bench.experts.roach.agent import load_policy
+
+    if every < 1:
+        raise ConfigError(None, "every", "an integer >= 1", every)
+    run = Path(run_dir)
+    specs = Path(specs_dir) if specs_dir is not None else run / "curve" / "specs"
+    found = sorted(
+        (int(m.group(1)), p)
+        for p in (run / CHECKPOINT_DIR).glob("ckpt_*.zip")
+        if (m := CHECKPOINT_PATTERN.match(p.name))
+    )
+    chosen = [c for i, c in enumerate(found) if (i + 1) % every == 0 or i == len(found) - 1]
+    points: list[tuple[str, int, Path]] = [(p.stem, steps, p) for steps, p in chosen]
+    config_file = run / "config.json"
+    if config_file.is_file() and not (found and found[0][0] == 0):
+        parent = json.loads(config_file.read_text()).get("init_policy")
+        if parent:
+            points.insert(0, ("parent", 0, Path(parent)))
+    final = run / f"{FINAL_NAME}.zip"
+    if final.is_file():
+        steps = int(load_policy(final)[1].get("num_timesteps", 0))
+        if steps not in {s for _, s, _ in points}:
+            points.append((FINAL_NAME, steps, final))
+    if not points:
+        raise TrainingError(
+            f"{run}: no checkpoints ({CHECKPOINT_DIR}/ckpt_<steps>.zip) and no {FINAL_NAME}.zip"
+        )
+    return [
+        (name, steps, write_agent_spec(path, name=f"roach_{name}", spec=specs / f"{name}.toml"))
+        for name, steps, path in sorted(points, key=lambda x: x[1])
+    ]
 
 
 # ------------------------------------------------------------------------------------------------------------
