@@ -16,14 +16,11 @@ app = typer.Typer(
 )
 
 
-DEFAULT_OUT = Path("runs/roach")
-
-
 @app.command()
 def train(
     out: Path | None = typer.Option(
         None,
-        help="Output folder (checkpoints/, tb/, roach_expert.zip); default: config's out, else runs/roach.",
+        help="Output folder (checkpoints/, tb/, roach_expert.zip); default: the config's, else runs/roach.",
     ),
     total_timesteps: int = typer.Option(200_000, help="Env steps in total (a resumed run continues to it)."),
     seed: int = typer.Option(2021, help="Seed of PPO and of the episode generators (env i: seed·1000 + i)."),
@@ -58,7 +55,7 @@ def train(
             cfg = TrainConfig.from_dict(raw if out is None else {**raw, "out": str(out)})
         else:
             cfg = TrainConfig(
-                out=str(out or DEFAULT_OUT),
+                out=str(out) if out is not None else TrainConfig().out,
                 seed=seed,
                 total_timesteps=total_timesteps,
                 n_envs=n_envs,

@@ -215,6 +215,7 @@ def test_dagger_rounds_continue_from_a_trained_policy_and_record_it(tmp_path) ->
 def test_value_warmup_trains_only_the_critic_then_everything(tmp_path) -> None:
     import torch
 
+    from dtcp_bench.errors import ConfigError
     from dtcp_bench.experts.roach.agent import load_policy
     from dtcp_bench.experts.roach.env_wrapper import RoachEnvConfig
     from dtcp_bench.experts.roach.train import (
@@ -260,17 +261,29 @@ def test_value_warmup_trains_only_the_critic_then_everything(tmp_path) -> None:
     assert not torch.equal(
         before["features_extractor.join.0.weight"], after["features_extractor.join.0.weight"]
     )
+    with pytest.raises(ConfigError, match="value_warmup_steps"):
+        train_expert(TrainConfig(out=str(tmp_path / "bad"), ppo=PPOConfig(value_warmup_steps=-1)))
 
 
 @pytest.mark.slow
 def test_the_curve_drives_the_parent_and_each_checkpoint_and_plots_them(tmp_path) -> None:
+    import shutil
+
     import pandas as pd
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
     from typer.testing import CliRunner
 
     from dtcp_bench.evaluate.expert_curve import read_training_scalars
     from dtcp_bench.expert_cli import app
     from dtcp_bench.experts.roach.env_wrapper import RoachEnvConfig
-    from dtcp_bench.experts.roach.train import BCConfig, PPOConfig, TrainConfig, train_expert
+    from dtcp_bench.experts.roach.train import (
+        BCConfig,
+        PPOConfig,
+        TrainConfig,
+        TrainingError,
+        curve_points,
+        train_expert,
+    )
 
     parent = train_expert(
         TrainConfig(
@@ -281,6 +294,7 @@ def test_the_curve_drives_the_parent_and_each_checkpoint_and_plots_them(tmp_path
             bc=BCConfig(steps=60, epochs=1, batch_size=32),
         )
     )
+    parent_spec = parent.with_suffix(".toml").read_bytes()
     run = tmp_path / "ppo"
     train_expert(
         TrainConfig(
@@ -293,25 +307,51 @@ def test_the_curve_drives_the_parent_and_each_checkpoint_and_plots_them(tmp_path
             ppo=PPOConfig(n_steps=64, batch_size=32, n_epochs=1),
         )
     )
+    # checkpoints fall between updates: at the second rollout's start (64) and at the end (128), which
+    # holds the final policy's weights, so the final is not a point of its own
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == [
+        "ckpt_000000064.zip",
+        "ckpt_000000128.zip",
+    ]
     args = ["curve", str(run), "--suite", "smoke", "--max-routes", "1", "--every", "2", "--no-progress"]
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     table = pd.read_csv(run / "curve" / "smoke.csv")
-    # the parent at 0 steps, then every 2nd checkpoint (64 is skipped) with the last one kept: 128
-    assert table["point"].tolist() == ["parent", "ckpt_000000128"]
+    assert table["point"].tolist() == ["parent", "ckpt_000000128"]  # every 2nd checkpoint, the last kept
     assert table["ppo_steps"].tolist() == [0, 128]
     assert table["route_runs"].tolist() == [1, 1] and table["ds"].between(0, 100).all()
     assert (run / "curve" / "smoke.png").stat().st_size > 10_000
-    assert not (parent.parent / "parent.toml").exists()  # specs go to RUN/curve/specs, not beside the parent
+    assert parent.with_suffix(".toml").read_bytes() == parent_spec  # specs go to RUN/curve/specs only
+    assert not list((run / "checkpoints").glob("*.toml"))
     scalars = read_training_scalars(run / "tb")
     assert {"time/fps", "train/value_loss"} <= set(scalars["tag"])  # (128 steps end no episode)
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
     events = EventAccumulator(str(run / "tb" / "curve_smoke"))
     events.Reload()
     assert [e.step for e in events.Scalars("curve/smoke_ds")] == [0, 128]
     assert [round(e.value, 4) for e in events.Scalars("curve/smoke_ds")] == table["ds"].round(4).tolist()
 
-    again = CliRunner().invoke(app, args)  # resumable: nothing is driven twice, the same table comes back
+    records = sorted((run / "curve" / "smoke").glob("*/records.jsonl"))
+    stamps = [(p.stat().st_mtime_ns, p.stat().st_size) for p in records]
+    again = CliRunner().invoke(app, args)  # resumable: nothing is driven twice
     assert again.exit_code == 0, again.output
+    assert [(p.stat().st_mtime_ns, p.stat().st_size) for p in records] == stamps
     assert pd.read_csv(run / "curve" / "smoke.csv").equals(table)
+
+    moved = tmp_path / "moved"  # specs name their checkpoints relative to themselves: a moved run resumes
+    shutil.move(run, moved)
+    assert CliRunner().invoke(app, [*args[:1], str(moved), *args[2:]]).exit_code == 0
+
+    # a run with its own step-0 checkpoint and a final that is not its last checkpoint
+    other = tmp_path / "other"
+    (other / "checkpoints").mkdir(parents=True)
+    shutil.copy(parent, other / "checkpoints" / "ckpt_000000000.zip")
+    for steps in (64, 128):
+        shutil.copy(moved / "checkpoints" / f"ckpt_{steps:09d}.zip", other / "checkpoints")
+    shutil.copy(moved / "checkpoints" / "ckpt_000000064.zip", other / "roach_expert.zip")
+    points = [(name, steps) for name, steps, _ in curve_points(other, every=2)]
+    assert points == [("ckpt_000000000", 0), ("roach_expert_64", 64), ("ckpt_000000128", 128)]
+
+    with parent.open("ab") as f:  # the parent's bytes changed since the run started from it: refused
+        f.write(b"\0")
+    with pytest.raises(TrainingError, match="has changed"):
+        curve_points(moved)

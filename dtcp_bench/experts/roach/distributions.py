@@ -9,7 +9,7 @@ Log-probabilities and entropies are computed in float64. A cloned policy's Betas
 ~3e5 for the shipped clone), and torch's float32 ``log B(α, β) = lgamma(α) + lgamma(β) - lgamma(α + β)``
 then cancels terms of ~1e6: the same policy's log-probability of the same action moved by up to 0.5 nats
 between the rollout's batch of 4 and the update's batch of 256, so 11 % of PPO's ratios fell outside its
-clip range with the policy unchanged. In float64 the difference is below 3e-4.
+clip range with the policy unchanged. In float64 it is below 1e-3 (from α's own float32 rounding).
 """
 
 from __future__ import annotations
@@ -52,7 +52,7 @@ class BetaDistribution(Distribution):
         # arguments and of every sample only costs time (same values, same random draws without it)
         self.beta_dist = th.distributions.Beta(self.alpha, self.beta, validate_args=False)
         self.distribution = self.beta_dist
-        self._beta64: th.distributions.Beta | None = None
+        self._beta64 = None
         return self
 
     def _dist64(self) -> th.distributions.Beta:
@@ -68,7 +68,8 @@ class BetaDistribution(Distribution):
 
     def log_prob(self, actions: th.Tensor) -> th.Tensor:
         unit = ((actions.double() + 1.0) / 2.0).clamp(LOG_PROB_EPS, 1.0 - LOG_PROB_EPS)
-        return self._dist64().log_prob(unit).sum(dim=-1).to(actions.dtype)
+        assert self.alpha is not None, "call proba_distribution() first"
+        return self._dist64().log_prob(unit).sum(dim=-1).to(self.alpha.dtype)
 
     def entropy(self) -> th.Tensor:
         assert self.alpha is not None, "call proba_distribution() first"

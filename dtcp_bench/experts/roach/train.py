@@ -69,8 +69,9 @@ class PPOConfig:
     max_grad_norm: Real = 0.5  # Roach
     target_kl: Real = 0.01  # Roach
     adam_eps: Real = 1e-5  # Roach
-    # [env steps] at first only the value head trains (actor and shared encoder frozen), so a cloned
-    # actor is not updated against a critic that has never seen its returns (not in Roach: from scratch)
+    # [env steps] updates whose rollout began before this train the value head alone (actor and shared
+    # encoder frozen), so a cloned actor is not updated against a critic that never saw its returns
+    # (not in Roach, which trains from scratch)
     value_warmup_steps: int = 0
 
 
@@ -252,7 +253,7 @@ def write_agent_spec(
 ) -> Path:
     """An agent spec for the evaluator and :func:`~.qualify.qualify`: next to the checkpoint, or at ``spec``
     (then naming the checkpoint by its absolute path)."""
-    where = checkpoint.name if spec is None else str(checkpoint.resolve())
+    where = checkpoint.name if spec is None else os.path.relpath(checkpoint.resolve(), spec.resolve().parent)
     spec = checkpoint.with_suffix(".toml") if spec is None else spec
     spec.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(
@@ -271,9 +272,13 @@ def curve_points(
     run_dir: str | Path, every: int = 1, specs_dir: str | Path | None = None
 ) -> list[tuple[str, int, Path]]:
     """The policies of a run's learning curve as ``(name, PPO env steps, agent spec)``, by steps: the parent
-    it started from (``init_policy``, at 0 steps, unless the run has its own ``ckpt_000000000``), every
-    ``every``-th checkpoint (the last always) and the final policy when its step is not among them. Specs
-    are written to ``specs_dir`` (default ``RUN/curve/specs``), never beside a checkpoint."""
+    it started from (``init_policy`` as its checkpoints record it, at 0 steps, unless the run has its own
+    ``ckpt_000000000``), the step-0 checkpoint, every ``every``-th later checkpoint (the last always) and
+    the final policy (``roach_expert_<steps>``) unless its weights are the last checkpoint's. Specs are
+    written to ``specs_dir`` (default ``RUN/curve/specs``) naming their checkpoint relative to themselves,
+    never beside a checkpoint."""
+    import torch
+
     from dtcp_bench.experts.roach.agent import load_policy
 
     if every < 1:
@@ -285,26 +290,53 @@ def curve_points(
         for p in (run / CHECKPOINT_DIR).glob("ckpt_*.zip")
         if (m := CHECKPOINT_PATTERN.match(p.name))
     )
-    chosen = [c for i, c in enumerate(found) if (i + 1) % every == 0 or i == len(found) - 1]
+    zero = [c for c in found if c[0] == 0]
+    later = [c for c in found if c[0] > 0]
+    chosen = zero + [c for i, c in enumerate(later) if (i + 1) % every == 0 or i == len(later) - 1]
     points: list[tuple[str, int, Path]] = [(p.stem, steps, p) for steps, p in chosen]
-    config_file = run / "config.json"
-    if config_file.is_file() and not (found and found[0][0] == 0):
-        parent = json.loads(config_file.read_text()).get("init_policy")
-        if parent:
-            points.insert(0, ("parent", 0, Path(parent)))
     final = run / f"{FINAL_NAME}.zip"
     if final.is_file():
-        steps = int(load_policy(final)[1].get("num_timesteps", 0))
-        if steps not in {s for _, s, _ in points}:
-            points.append((FINAL_NAME, steps, final))
+        policy, meta = load_policy(final)
+        last = load_policy(chosen[-1][1])[0].state_dict() if chosen else None
+        same = last is not None and all(torch.equal(v, last[k]) for k, v in policy.state_dict().items())
+        if not same:
+            steps = int(meta.get("num_timesteps", 0))
+            points.append((f"{FINAL_NAME}_{steps}", steps, final))
     if not points:
         raise TrainingError(
             f"{run}: no checkpoints ({CHECKPOINT_DIR}/ckpt_<steps>.zip) and no {FINAL_NAME}.zip"
         )
+    if not zero:
+        parent = _recorded_parent(run, points[0][2])
+        if parent is not None:
+            points.insert(0, ("parent", 0, parent))
     return [
         (name, steps, write_agent_spec(path, name=f"roach_{name}", spec=specs / f"{name}.toml"))
         for name, steps, path in sorted(points, key=lambda x: x[1])
     ]
+
+
+def _recorded_parent(run: Path, checkpoint: Path) -> Path | None:
+    """The ``init_policy`` a checkpoint records (``roach_meta["parent"]``): its path as recorded, else
+    relative to the run folder; refused when the file's bytes are no longer the ones trained from."""
+    from dtcp_bench.experts.roach.agent import load_policy
+
+    record = load_policy(checkpoint)[1].get("parent")
+    if not record:
+        return None
+    recorded = Path(record["checkpoint"])
+    candidates = [recorded] if recorded.is_absolute() else [recorded, run / recorded, run.parent / recorded]
+    for path in candidates:
+        if path.is_file():
+            if sha256_file(path) != record["sha256"]:
+                raise TrainingError(
+                    f"{checkpoint}: its parent {path} has changed since the run started from it (sha256 "
+                    f"{sha256_file(path)[:12]}…, recorded {record['sha256'][:12]}…)"
+                )
+            return path
+    raise TrainingError(
+        f"{checkpoint}: its parent {recorded} is not found (tried {[str(c) for c in candidates]})"
+    )
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -586,27 +618,41 @@ def _callbacks(config: TrainConfig, envs: list[RoachEnv], extra: dict[str, Any])
             self._episodes, self._reasons = [], []
 
     class AtomicCheckpoint(BaseCallback):
+        """A checkpoint at the first rollout start (and at the end of training) past each multiple of
+        ``checkpoint_every``: between updates, so ``ckpt_N`` holds every update on its N steps' data and a
+        resume loses no collected step."""
+
         def __init__(self) -> None:
             super().__init__()
             self._next = 0
 
         def _on_training_start(self) -> None:
-            every = config.checkpoint_every
-            self._next = (self.model.num_timesteps // every + 1) * every
+            self._next = (self.model.num_timesteps // config.checkpoint_every + 1) * config.checkpoint_every
 
-        def _on_step(self) -> bool:
-            if self.model.num_timesteps >= self._next:
-                path = Path(config.out) / CHECKPOINT_DIR / f"ckpt_{self.model.num_timesteps:09d}.zip"
+        def _save_if_due(self) -> None:
+            steps = int(self.model.num_timesteps)
+            if steps >= self._next:
+                path = Path(config.out) / CHECKPOINT_DIR / f"ckpt_{steps:09d}.zip"
                 save_checkpoint(self.model, path, config, envs, extra)
                 log.info("checkpoint %s", path)
-                self._next += config.checkpoint_every
+                self._next = (steps // config.checkpoint_every + 1) * config.checkpoint_every
+
+        def _on_rollout_start(self) -> None:
+            self._save_if_due()
+
+        def _on_training_end(self) -> None:
+            self._save_if_due()
+
+        def _on_step(self) -> bool:
             return True
 
     class ValueWarmup(BaseCallback):
-        """Before each update: freeze every parameter outside the value path until the warm-up is over."""
+        """Before each update: the update is critic-only (every parameter outside the value path frozen)
+        when its rollout began before ``value_warmup_steps``."""
 
         def _on_rollout_end(self) -> None:
-            warming = self.model.num_timesteps <= config.ppo.value_warmup_steps
+            rollout = config.ppo.n_steps * config.n_envs
+            warming = self.model.num_timesteps - rollout < config.ppo.value_warmup_steps
             for name, param in self.model.policy.named_parameters():
                 param.requires_grad_(not warming or name.startswith(VALUE_PARAMETERS))
             self.logger.record("roach/value_warmup", float(warming))
@@ -656,11 +702,10 @@ def _resumed_model(
     meta = getattr(model, META_KEY, None)
     if not isinstance(meta, dict) or meta.get("format") != ROACH_FORMAT:
         raise TrainingError(f"{start}: not a Roach training checkpoint (no {META_KEY!r} of {ROACH_FORMAT})")
-    if _comparable(meta["config"]) != _comparable(config.to_dict()):
-        raise TrainingError(
-            f"{start}: --resume with a different config; checkpoint {_comparable(meta['config'])} "
-            f"vs now {_comparable(config.to_dict())}"
-        )
+    saved = _comparable(TrainConfig.from_dict(meta["config"]).to_dict())  # fields added since: defaults
+    now = _comparable(config.to_dict())
+    if saved != now:
+        raise TrainingError(f"{start}: --resume with a different config; checkpoint {saved} vs now {now}")
     _restore_rng(meta["rng"], envs)
     extra = {k: v for k, v in meta.items() if k.startswith("bc") or k == "parent"}
     log.info("resuming from %s at %d steps", start, model.num_timesteps)
@@ -728,6 +773,10 @@ def train_expert(config: TrainConfig, resume: bool = False) -> Path:
 
     if config.bc is not None and config.bc.steps == 0 and config.init_policy is None:
         raise ConfigError(None, "bc.steps", "> 0 (or an init_policy for DAgger rounds alone)", 0)
+    if config.ppo.value_warmup_steps < 0:
+        raise ConfigError(
+            None, "ppo.value_warmup_steps", "an integer >= 0 (env steps)", config.ppo.value_warmup_steps
+        )
     torch.set_num_threads(config.torch_threads)
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
