@@ -355,3 +355,30 @@ def test_the_curve_drives_the_parent_and_each_checkpoint_and_plots_them(tmp_path
         f.write(b"\0")
     with pytest.raises(TrainingError, match="has changed"):
         curve_points(moved)
+
+
+@pytest.mark.slow
+def test_the_exploration_loss_trains_and_resumes(tmp_path) -> None:
+    from dtcp_bench.evaluate.expert_curve import read_training_scalars
+    from dtcp_bench.experts.roach.env_wrapper import RoachEnvConfig
+    from dtcp_bench.experts.roach.exploration import RoachPPO
+    from dtcp_bench.experts.roach.train import PPOConfig, TrainConfig, _algorithm, train_expert
+
+    config = TrainConfig(
+        out=str(tmp_path / "run"),
+        total_timesteps=192,
+        checkpoint_every=64,
+        progress_bar=False,
+        # 5 cm off the route ends an episode: the untrained policy's episodes end in failures to label
+        env=RoachEnvConfig(suite="smoke", max_lateral_deviation=0.05),
+        ppo=PPOConfig(n_steps=64, batch_size=32, n_epochs=1, exploration_coef=0.05),
+    )
+    assert _algorithm(config) is RoachPPO
+    train_expert(config)
+    resumed = train_expert(TrainConfig(**{**config.__dict__, "total_timesteps": 320}), resume=True)
+    assert resumed.is_file()
+    scalars = read_training_scalars(tmp_path / "run" / "tb")
+    kl = scalars[scalars["tag"] == "train/exploration_kl"]["value"]
+    share = scalars[scalars["tag"] == "roach/exploration_share"]["value"]
+    assert len(kl) >= 2 and (kl >= 0).all()
+    assert share.max() > 0 and kl.max() > 0  # some failure was labelled and pulled on

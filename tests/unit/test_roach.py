@@ -314,3 +314,37 @@ def test_the_shipped_expert_is_the_qualified_one_its_json_describes(roach_env) -
     control = agent.act({"privileged": roach_env.env.unwrapped.privileged(bev=True)})
     assert np.all(control >= [0, 0, -1]) and np.all(control <= [1, 1, 1])
     assert agent.last_outputs is not None and agent.last_outputs.feature.shape == (256,)
+
+
+def test_exploration_labels_the_last_100_steps_of_a_failed_episode_and_no_earlier_one() -> None:
+    from gymnasium import spaces
+
+    from dtcp_bench.experts.roach.exploration import GO, STOP, TURN, ExplorationRolloutBuffer
+
+    obs = spaces.Dict({"m": spaces.Box(-1, 1, (3,), dtype=np.float32)})
+    buffer = ExplorationRolloutBuffer(150, obs, spaces.Box(-1, 1, (2,), dtype=np.float32), n_envs=3)
+    assert buffer.suggest(0, 0, 120, "blocked") == 100  # rows 21..120, acc only
+    assert buffer.suggest(1, 50, 80, "route_deviation") == 31  # the episode began at row 50
+    assert buffer.suggest(2, 0, 40, "completed") == 0  # success: no suggestion
+    assert buffer.suggest(2, 41, 60, "red_light") == 20
+    assert buffer.suggested[21:121, 0, 0].all() and not buffer.suggested[:21, 0].any()
+    assert not buffer.suggested[:, 0, 1].any()
+    assert tuple(buffer.suggestion[21, 0, 0]) == GO
+    assert buffer.suggested[50:81, 1].all() and not buffer.suggested[:50, 1].any()
+    assert tuple(buffer.suggestion[80, 1, 1]) == TURN
+    assert not buffer.suggested[:41, 2].any() and tuple(buffer.suggestion[41, 2, 0]) == STOP
+    assert buffer.suggested.sum() == 100 + 2 * 31 + 20
+
+
+def test_suggestion_kl_hand_values() -> None:
+    from dtcp_bench.experts.roach.exploration import GO, suggestion_kl
+
+    alpha, beta = torch.tensor([[1.0, 2.5]]), torch.tensor([[1.0, 1.0]])
+    prior = torch.tensor([[GO, GO]])
+    # KL(Beta(1, 1) ‖ Beta(2.5, 1)) = -E_U[log(2.5 x^1.5)] = -(log 2.5 - 1.5); KL of a Beta to itself is 0
+    kl = suggestion_kl(alpha, beta, prior, torch.tensor([[1.0, 1.0]]))
+    assert math.isclose(float(kl), 1.5 - math.log(2.5), rel_tol=1e-5)
+    assert float(suggestion_kl(alpha, beta, prior, torch.tensor([[0.0, 1.0]]))) == pytest.approx(
+        0.0, abs=1e-6
+    )
+    assert float(suggestion_kl(alpha, beta, prior, torch.tensor([[0.0, 0.0]]))) == 0.0

@@ -73,6 +73,8 @@ class PPOConfig:
     # encoder frozen), so a cloned actor is not updated against a critic that never saw its returns
     # (not in Roach, which trains from scratch)
     value_warmup_steps: int = 0
+    # [-] × KL(policy ‖ suggestion) on the last 100 steps before a failure (Roach 0.05; .exploration)
+    exploration_coef: Real = 0.0
 
 
 @pydantic_dataclass(frozen=True, config=CONFIG)
@@ -663,6 +665,10 @@ def _callbacks(config: TrainConfig, envs: list[RoachEnv], extra: dict[str, Any])
     cbs: list[Any] = [RewardParts(), AtomicCheckpoint()]
     if config.ppo.value_warmup_steps > 0:
         cbs.append(ValueWarmup())
+    if config.ppo.exploration_coef > 0:
+        from dtcp_bench.experts.roach.exploration import SuggestAfterFailure
+
+        cbs.append(SuggestAfterFailure())
     if config.progress_bar:
         from stable_baselines3.common.callbacks import ProgressBarCallback
 
@@ -687,6 +693,17 @@ def _load_parent(policy: Any, path: Path) -> dict[str, Any]:
     }
 
 
+def _algorithm(config: TrainConfig) -> Any:
+    """SB3's PPO, or :class:`~.exploration.RoachPPO` when the exploration loss is on."""
+    if config.ppo.exploration_coef > 0:
+        from dtcp_bench.experts.roach.exploration import RoachPPO
+
+        return RoachPPO
+    from stable_baselines3 import PPO
+
+    return PPO
+
+
 def _comparable(cfg: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in cfg.items() if k not in ("total_timesteps", "progress_bar", "out")}
 
@@ -696,9 +713,7 @@ def _resumed_model(
 ) -> tuple[Any, dict[str, Any]]:
     """(PPO model, roach_meta extras) from the newest checkpoint; its config must match (but for
     ``total_timesteps``), and the generators continue where it left them."""
-    from stable_baselines3 import PPO
-
-    model = PPO.load(str(start), env=vec, device=config.device)
+    model = _algorithm(config).load(str(start), env=vec, device=config.device)
     meta = getattr(model, META_KEY, None)
     if not isinstance(meta, dict) or meta.get("format") != ROACH_FORMAT:
         raise TrainingError(f"{start}: not a Roach training checkpoint (no {META_KEY!r} of {ROACH_FORMAT})")
@@ -717,13 +732,12 @@ def _new_model(
 ) -> tuple[Any, dict[str, Any]]:
     """(PPO model, roach_meta extras) of a fresh run: the parent policy loaded, then the warm start
     (resumable, checkpointed as ``ckpt_000000000.zip`` before PPO starts)."""
-    from stable_baselines3 import PPO
-
     from dtcp_bench.experts.roach.distributions import BetaActorCriticPolicy
 
     out, p = Path(config.out), config.ppo
     extra: dict[str, Any] = {}
-    model = PPO(
+    explore = {"exploration_coef": p.exploration_coef} if p.exploration_coef > 0 else {}
+    model = _algorithm(config)(
         BetaActorCriticPolicy,
         vec,
         learning_rate=p.learning_rate,
@@ -742,6 +756,7 @@ def _new_model(
         seed=config.seed,
         device=config.device,
         verbose=0,
+        **explore,
     )
     if config.init_policy is not None:
         extra["parent"] = _load_parent(model.policy, Path(config.init_policy))
@@ -773,6 +788,8 @@ def train_expert(config: TrainConfig, resume: bool = False) -> Path:
 
     if config.bc is not None and config.bc.steps == 0 and config.init_policy is None:
         raise ConfigError(None, "bc.steps", "> 0 (or an init_policy for DAgger rounds alone)", 0)
+    if config.ppo.exploration_coef < 0:
+        raise ConfigError(None, "ppo.exploration_coef", "a number >= 0", config.ppo.exploration_coef)
     if config.ppo.value_warmup_steps < 0:
         raise ConfigError(
             None, "ppo.value_warmup_steps", "an integer >= 0 (env steps)", config.ppo.value_warmup_steps
