@@ -37,6 +37,7 @@ CURVE_DIR = "curve"
 TB_DIR = "tb"
 TB_PREFIX = "ppo"  # SB3's tb_log_name folders (ppo_1, ...)
 SCORE_COLUMNS = ("ds", "rc", "ip")
+SMOOTH_ROLLOUTS = 5  # the training curves are drawn as a running mean over this many logged rollouts
 
 
 @dataclass(frozen=True)
@@ -173,19 +174,24 @@ def plot_expert_curve(table: pd.DataFrame, scalars: pd.DataFrame, path: Path, la
     ax.set(title=f"driving on {label}", ylabel="score", ylim=(0, 105))
     ax.legend(loc="lower right")
 
-    def lines(axis: Any, prefix: str, title: str, ylabel: str, strip: str = "") -> None:
+    def lines(axis: Any, prefix: str, title: str, ylabel: str, strip: str, fill: bool = False) -> None:
+        """The tags under ``prefix`` as a mean over SMOOTH_ROLLOUTS logged rollouts; ``fill``: a tag not
+        logged at a step where another was is 0 there (an end that did not happen)."""
         chosen = scalars[scalars["tag"].str.startswith(prefix)] if len(scalars) else scalars
-        for tag, group in chosen.groupby("tag"):
-            axis.plot(group["step"], group["value"], label=str(tag)[len(strip) :] or str(tag))
-        if len(chosen):
-            axis.legend(fontsize=7, loc="best")
-        else:
+        if not len(chosen):
             axis.text(0.5, 0.5, "no TensorBoard scalars", ha="center", va="center", transform=axis.transAxes)
-        axis.set(title=title, ylabel=ylabel)
+        else:
+            wide = chosen.pivot_table(index="step", columns="tag", values="value").sort_index()
+            wide = wide.fillna(0.0) if fill else wide
+            smooth = wide.rolling(SMOOTH_ROLLOUTS, min_periods=1).mean()
+            for tag in smooth.columns:
+                axis.plot(smooth.index, smooth[tag], label=str(tag)[len(strip) :] or str(tag))
+            axis.legend(fontsize=7, loc="best")
+        axis.set(title=f"{title} ({SMOOTH_ROLLOUTS}-rollout mean)", ylabel=ylabel)
 
-    lines(axes[0, 1], "rollout/ep_rew_mean", "mean episode return", "return", "rollout/")
+    lines(axes[0, 1], "rollout/ep_rew_mean", "episode return", "return", "rollout/")
     lines(axes[1, 0], "roach/part_", "reward parts per episode", "sum per episode", "roach/part_")
-    lines(axes[1, 1], "roach/end_", "episode ends", "share of episodes", "roach/end_")
+    lines(axes[1, 1], "roach/end_", "episode ends", "share of episodes", "roach/end_", fill=True)
     for axis in axes[1]:
         axis.set_xlabel("PPO env steps")
     fig.tight_layout()
