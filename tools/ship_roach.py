@@ -1,17 +1,21 @@
 """Ship a qualified Roach expert into ``agents/``: checkpoint, agent spec and a JSON of how it was made.
 
-Run: ``python tools/ship_roach.py RUN_DIR --lav RESULTS_DIR [--out agents] [--max-mb 10]``.
+Run: ``python tools/ship_roach.py RUN_DIR --lav RESULTS_DIR [--checkpoint CKPT] [--heldout RESULTS_DIR]
+[--out agents] [--max-mb 10]``.
 
-``RUN_DIR`` is a finished ``dtcp-bench expert train`` folder whose ``roach_expert.zip`` has passed
-``dtcp-bench expert qualify`` (its verdict ``roach_expert.zip.qualification.json`` says ready);
+``RUN_DIR`` is a ``dtcp-bench expert train`` folder whose ``roach_expert.zip`` (or ``--checkpoint``, one of
+its ``checkpoints/ckpt_<steps>.zip``) has passed ``dtcp-bench expert qualify`` (its verdict
+``<checkpoint>.qualification.json`` says ready); ``--heldout`` is an evaluation on the held-out gate's
+suite, recorded beside the others when the verdict has none;
 ``RESULTS_DIR`` is an evaluation of it on ``lav`` (``dtcp-bench evaluate --agent RUN_DIR/roach_expert.toml
 --suite lav --seeds 0 --out ...``). Writes
 
 * ``agents/roach.zip``: the checkpoint, byte for byte (refused above ``--max-mb``);
 * ``agents/roach.toml``: its agent spec;
 * ``agents/roach.json``: the training config (env, PPO, BC/DAgger), env steps, seeds, the warm start's
-  statistics, scores on ``train`` and ``lav`` (DS, RC, IP and per-km infractions), package versions, git SHA
-  and the checkpoint's SHA-256;
+  statistics, the last stage's wall time (from its TensorBoard events), scores on ``train``, ``lav`` and
+  the held-out gate (DS, RC, IP and per-km infractions), package versions, git SHA and the checkpoint's
+  SHA-256;
 * ``agents/roach.zip.qualification.json``: the qualification verdict, beside the checkpoint it judges.
 
 Nothing is written unless every check passes.
@@ -33,7 +37,20 @@ from dtcp_bench.experts.roach.agent import load_policy
 from dtcp_bench.experts.roach.train import FINAL_NAME, write_agent_spec
 
 NAME = "roach"
-DESCRIPTION = "Roach-style expert (BEV, Beta policy) cloned with DAgger; see roach.json."
+DESCRIPTION = "Roach-style expert (BEV, Beta policy) cloned with DAgger{ppo}; see roach.json."
+
+
+def wall_seconds(tb_dir: Path) -> float | None:
+    """Seconds between the first and the last TensorBoard event of a run's PPO logs (None: no logs)."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    times: list[float] = []
+    for folder in sorted(tb_dir.glob("ppo_*")):
+        events = EventAccumulator(str(folder), size_guidance={"scalars": 0})
+        events.Reload()
+        for tag in events.Tags().get("scalars", []):
+            times += [e.wall_time for e in events.Scalars(tag)]
+    return round(max(times) - min(times), 1) if times else None
 
 
 def scores(results: Path) -> dict[str, Any]:
@@ -81,11 +98,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run", type=Path, help="expert training folder (holds roach_expert.zip)")
     parser.add_argument("--lav", type=Path, required=True, help="evaluation results folder on lav")
+    parser.add_argument("--checkpoint", type=Path, help="a checkpoint of RUN (default RUN/roach_expert.zip)")
+    parser.add_argument("--heldout", type=Path, help="evaluation results folder on the held-out gate's suite")
     parser.add_argument("--out", type=Path, default=Path("agents"))
     parser.add_argument("--max-mb", type=float, default=10.0)
     args = parser.parse_args()
 
-    checkpoint = args.run / f"{FINAL_NAME}.zip"
+    checkpoint = args.checkpoint if args.checkpoint is not None else args.run / f"{FINAL_NAME}.zip"
     verdict_file = checkpoint.with_name(checkpoint.name + QUALIFICATION_SUFFIX)
     if not verdict_file.is_file():
         sys.exit(f"{verdict_file}: no qualification verdict; run dtcp-bench expert qualify first")
@@ -100,11 +119,16 @@ def main() -> None:
     if lav["suite"] != "lav":
         sys.exit(f"{args.lav}: an evaluation on {lav['suite']!r}, expected 'lav'")
     train = scores(Path(verdict["results_dir"]))
+    held = verdict.get("heldout") or {}
+    heldout_dir = Path(held["results_dir"]) if held.get("results_dir") else args.heldout
+    heldout = scores(heldout_dir) if heldout_dir is not None else None
 
     args.out.mkdir(parents=True, exist_ok=True)
     shipped = args.out / f"{NAME}.zip"
     shutil.copyfile(checkpoint, shipped)
-    spec = write_agent_spec(shipped, name=NAME, description=DESCRIPTION)
+    ppo_steps = sum(st["ppo_steps"] for st in lineage(meta))
+    description = DESCRIPTION.format(ppo=f", then {ppo_steps} PPO steps" if ppo_steps else "")
+    spec = write_agent_spec(shipped, name=NAME, description=description)
     digest = hashlib.sha256(shipped.read_bytes()).hexdigest()
     git = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=False)
     config = meta["config"]
@@ -116,10 +140,12 @@ def main() -> None:
         "size_mb": round(size_mb, 2),
         "how": (
             "the Roach network (BEV + measurements, Beta heads) trained by behaviour cloning of the "
-            "rule-based expert (agents/rule_based.toml) inside RoachEnv and DAgger rounds labelled by it, in "
+            "rule-based expert (agents/rule_based.toml) inside RoachEnv and DAgger rounds labelled by it, "
+            "then PPO with Roach's reward where a stage has PPO steps, in "
             f"{len(stages)} stage(s), each starting from the previous one's weights; PPO env steps: "
             f"{sum(st['ppo_steps'] for st in stages)}"
         ),
+        "last_stage_wall_s": wall_seconds(args.run / "tb"),
         "stages": stages,
         "env_steps": {
             "bc_demonstrations": sum(st["bc_steps"] for st in stages),
@@ -134,7 +160,7 @@ def main() -> None:
         "config": config,
         "warm_start": meta.get("bc"),
         "qualification": {k: verdict[k] for k in ("ready", "message", "global_ds", "threshold_ds")},
-        "scores": {"train": train, "lav": lav},
+        "scores": {"train": train, "lav": lav, **({"heldout": heldout} if heldout else {})},
         "versions": meta["versions"],
         "git_sha": git.stdout.strip() or None,
         "trained_from": str(args.run),
