@@ -254,7 +254,7 @@ def write_agent_spec(
     spec: Path | None = None,
 ) -> Path:
     """An agent spec for the evaluator and :func:`~.qualify.qualify`: next to the checkpoint, or at ``spec``
-    (then naming the checkpoint by its absolute path)."""
+    (then naming the checkpoint by its path relative to the spec's folder, so a moved run still resolves)."""
     where = checkpoint.name if spec is None else os.path.relpath(checkpoint.resolve(), spec.resolve().parent)
     spec = checkpoint.with_suffix(".toml") if spec is None else spec
     spec.parent.mkdir(parents=True, exist_ok=True)
