@@ -27,6 +27,21 @@ def _mean_return(model, config, seeds=(11, 12), max_steps=300) -> float:
     return float(np.mean(returns))
 
 
+def _cloned_parent(out):
+    """A tiny behaviour-cloned policy on the smoke suite (0 PPO steps): the start of a fine-tuning test."""
+    from dtcp_bench.experts.roach.env_wrapper import RoachEnvConfig
+    from dtcp_bench.experts.roach.train import BCConfig, TrainConfig, train_expert
+
+    config = TrainConfig(
+        out=str(out),
+        total_timesteps=0,
+        progress_bar=False,
+        env=RoachEnvConfig(suite="smoke"),
+        bc=BCConfig(steps=60, epochs=1, batch_size=32),
+    )
+    return train_expert(config)
+
+
 @pytest.mark.slow
 def test_tiny_seeded_ppo_run_raises_mean_return() -> None:
     import torch
@@ -220,21 +235,12 @@ def test_value_warmup_trains_only_the_critic_then_everything(tmp_path) -> None:
     from dtcp_bench.experts.roach.env_wrapper import RoachEnvConfig
     from dtcp_bench.experts.roach.train import (
         VALUE_PARAMETERS,
-        BCConfig,
         PPOConfig,
         TrainConfig,
         train_expert,
     )
 
-    parent = train_expert(
-        TrainConfig(
-            out=str(tmp_path / "parent"),
-            total_timesteps=0,
-            progress_bar=False,
-            env=RoachEnvConfig(suite="smoke"),
-            bc=BCConfig(steps=60, epochs=1, batch_size=32),
-        )
-    )
+    parent = _cloned_parent(tmp_path / "parent")
 
     def fine_tune(name: str, total: int) -> dict[str, torch.Tensor]:
         child = train_expert(
@@ -277,7 +283,6 @@ def test_the_curve_drives_the_parent_and_each_checkpoint_and_plots_them(tmp_path
     from dtcp_bench.expert_cli import app
     from dtcp_bench.experts.roach.env_wrapper import RoachEnvConfig
     from dtcp_bench.experts.roach.train import (
-        BCConfig,
         PPOConfig,
         TrainConfig,
         TrainingError,
@@ -285,15 +290,7 @@ def test_the_curve_drives_the_parent_and_each_checkpoint_and_plots_them(tmp_path
         train_expert,
     )
 
-    parent = train_expert(
-        TrainConfig(
-            out=str(tmp_path / "parent"),
-            total_timesteps=0,
-            progress_bar=False,
-            env=RoachEnvConfig(suite="smoke"),
-            bc=BCConfig(steps=60, epochs=1, batch_size=32),
-        )
-    )
+    parent = _cloned_parent(tmp_path / "parent")
     parent_spec = parent.with_suffix(".toml").read_bytes()
     run = tmp_path / "ppo"
     train_expert(
