@@ -32,6 +32,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from dtcp_bench.evaluate.expert_curve import read_training_scalars
 from dtcp_bench.evaluate.qualify import QUALIFICATION_SUFFIX, global_driving_score
 from dtcp_bench.experts.roach.agent import load_policy
 from dtcp_bench.experts.roach.train import FINAL_NAME, write_agent_spec
@@ -42,15 +43,8 @@ DESCRIPTION = "Roach-style expert (BEV, Beta policy) cloned with DAgger{ppo}; se
 
 def wall_seconds(tb_dir: Path) -> float | None:
     """Seconds between the first and the last TensorBoard event of a run's PPO logs (None: no logs)."""
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    times: list[float] = []
-    for folder in sorted(tb_dir.glob("ppo_*")):
-        events = EventAccumulator(str(folder), size_guidance={"scalars": 0})
-        events.Reload()
-        for tag in events.Tags().get("scalars", []):
-            times += [e.wall_time for e in events.Scalars(tag)]
-    return round(max(times) - min(times), 1) if times else None
+    times = read_training_scalars(tb_dir)["wall_time"]
+    return round(float(times.max() - times.min()), 1) if len(times) else None
 
 
 def scores(results: Path) -> dict[str, Any]:

@@ -131,7 +131,8 @@ def _write_tensorboard(folder: Path, table: pd.DataFrame, label: str) -> None:
 
 
 def read_training_scalars(tb_dir: str | Path) -> pd.DataFrame:
-    """Every scalar PPO logged under ``tb_dir/ppo_*`` as a long table (tag, step, value). A step logged twice
+    """Every scalar PPO logged under ``tb_dir/ppo_*`` as a long table (tag, step, value, wall_time [s since
+    the epoch]). A step logged twice
     (a resumed run appends to its folder; a restart without ``--resume`` opens ``ppo_<n+1>``) keeps the
     value written last: the later folder's, else the later event."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -147,12 +148,15 @@ def read_training_scalars(tb_dir: str | Path) -> pd.DataFrame:
         for tag in events.Tags().get("scalars", []):
             frames.append(
                 pd.DataFrame(
-                    [(tag, e.step, e.value, order, i) for i, e in enumerate(events.Scalars(tag))],
-                    columns=["tag", "step", "value", "order", "seq"],
+                    [
+                        (tag, e.step, e.value, e.wall_time, order, i)
+                        for i, e in enumerate(events.Scalars(tag))
+                    ],
+                    columns=["tag", "step", "value", "wall_time", "order", "seq"],
                 )
             )
     if not frames:
-        return pd.DataFrame(columns=["tag", "step", "value"])
+        return pd.DataFrame(columns=["tag", "step", "value", "wall_time"])
     long = pd.concat(frames).sort_values(["tag", "step", "order", "seq"])
     last = long.drop_duplicates(["tag", "step"], keep="last")
     return last.drop(columns=["order", "seq"]).reset_index(drop=True)
