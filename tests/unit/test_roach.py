@@ -161,6 +161,25 @@ def test_wrapper_spaces_and_named_reward_parts(roach_env) -> None:
     assert info["expert_action"].shape == (2,)
 
 
+def test_speed_reward_hand_values() -> None:
+    from dtcp_bench.errors import ConfigError
+    from dtcp_bench.experts.roach.env_wrapper import RoachEnvConfig, speed_reward
+
+    limit = RoachEnvConfig()
+    # Standing where the planner wants 5 m/s on an 11 m/s road: 1 - 5/11 under the limit scale ...
+    assert speed_reward(limit, 0.0, 5.0, 11.0) == pytest.approx(6.0 / 11.0)
+    desired = RoachEnvConfig.from_dict({"speed_scale": "desired", "speed_scale_floor": 1.0})
+    # ... and nothing when the scale is the desired speed, down to a 1.5 m/s creep
+    assert speed_reward(desired, 0.0, 5.0, 11.0) == 0.0
+    assert speed_reward(desired, 0.0, 1.5, 11.0) == 0.0
+    assert speed_reward(desired, 5.0, 5.0, 11.0) == 1.0
+    assert speed_reward(desired, 4.0, 5.0, 11.0) == pytest.approx(0.8)
+    assert speed_reward(desired, 0.5, 0.0, 11.0) == pytest.approx(0.5)  # the 1 m/s floor at v_des = 0
+    assert speed_reward(desired, 3.0, 0.0, 11.0) == -1.0  # clipped, not -2
+    with pytest.raises(ConfigError, match="speed_scale_floor"):
+        RoachEnvConfig.from_dict({"speed_scale_floor": 0})
+
+
 def test_wrapper_episodes_are_seeded(roach_env) -> None:
     def run() -> list[float]:
         roach_env.reset(seed=5)

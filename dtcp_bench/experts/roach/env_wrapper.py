@@ -7,9 +7,12 @@ the expert never sees it):
 * action ``Box(-1, 1, (2,))`` = (acc, steer), mapped by :func:`.control.acc_steer_to_control`;
 * reward (protocol.md §3.8 adapted), every part reported by name in ``info["reward_parts"]``:
 
-  ``speed    = w_speed · (1 - |v - v_des| / v_limit)``, v_des = the desired speed, by default the rule-based
+  ``speed    = w_speed · (1 - |v - v_des| / scale)``, v_des = the desired speed, by default the rule-based
   expert's planned target speed (the speed limit, curves, and stopping for lights, stop signs, yielding
   and actors in its corridor: Roach's hazard speeds, derived from the privileged state), else the limit;
+  ``scale`` is the route's speed limit (``speed_scale="limit"``, Roach's v_max) or the desired speed itself,
+  at least ``speed_scale_floor`` (``"desired"``: standing still earns 0 whenever the planner wants to
+  move, however slowly; the part is clipped at -1 there). See :func:`speed_reward`.
   ``position = -w_position · d_lat`` (Roach: d_lat / 2), d_lat [m] from the route centre line;
   ``rotation = -w_rotation · |Δyaw|`` [rad] against the route heading;
   ``action   = -steer_change_penalty`` when |steer_t - steer_t-1| > steer_change_threshold;
@@ -29,11 +32,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import field
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from pydantic import Field
 
 from dtcp_bench.config import CONFIG, Real, build, pydantic_dataclass
 from dtcp_bench.errors import ConfigError
@@ -59,6 +63,8 @@ class RoachEnvConfig:
     routes: Literal["suite", "random"] = "suite"  # or random routes in the training towns
     env_config: dict[str, Any] = field(default_factory=dict)  # RouteDrive overrides (camera is always off)
     desired_speed: Literal["rule_based", "limit"] = "rule_based"  # source of v_des in the speed reward
+    speed_scale: Literal["limit", "desired"] = "limit"  # denominator of the speed reward (see speed_reward)
+    speed_scale_floor: Annotated[Real, Field(gt=0)] = 1.0  # [m/s] least denominator with speed_scale="desired"
     # --- reward weights
     w_speed: Real = 1.0  # [-] per step
     w_position: Real = 0.5  # [1/m] Roach: -d_lat / 2
@@ -85,6 +91,21 @@ def _training_towns() -> list[str]:
     from dtcp_bench.world.town import TOWNS_DIR, list_towns, parse_town
 
     return [n for n in list_towns() if parse_town(TOWNS_DIR / f"{n}.toml").split == "train"]
+
+
+def speed_reward(config: RoachEnvConfig, speed: float, v_des: float, limit: float) -> float:
+    """The speed part of the reward [-] at ``speed`` [m/s] against the desired speed and the limit.
+
+    With ``speed_scale="limit"`` (Roach, whose v_max is a constant 6 m/s) a car standing where the planner
+    wants 5 m/s on an 11 m/s road still earns 1 - 5/11 = 0.55 a step, and 0.86 where it wants to creep at
+    1.5 m/s: over a 40 s wait that outweighs the blocked penalty, and PPO learns to stand still.
+    ``"desired"`` divides by max(v_des, speed_scale_floor) instead, so standing still earns 0 whenever the
+    planner wants to move and driving at v_des always earns 1; overshooting a low v_des is clipped at -1.
+    """
+    if config.speed_scale == "limit":
+        return config.w_speed * (1.0 - abs(speed - v_des) / max(limit, 1e-6))
+    scale = max(v_des, config.speed_scale_floor, 1e-6)
+    return config.w_speed * (1.0 - min(abs(speed - v_des) / scale, 2.0))
 
 
 def _wrap(angle: float) -> float:
@@ -240,7 +261,7 @@ class RoachEnv(gym.Wrapper):
             if reason in TERMINATIONS_WITH_SPEED_PENALTY:
                 terminal -= cfg.speed_penalty * speed
         parts = {
-            "speed": cfg.w_speed * (1.0 - abs(speed - v_des) / max(limit, 1e-6)),
+            "speed": speed_reward(cfg, speed, v_des, limit),
             "position": -cfg.w_position * d_lat,
             "rotation": -cfg.w_rotation * d_yaw,
             "action": -cfg.steer_change_penalty if steer_change > cfg.steer_change_threshold else 0.0,
