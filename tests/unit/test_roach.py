@@ -211,6 +211,29 @@ def test_save_load_identical_actions(untrained_checkpoint, roach_env) -> None:
     assert np.all(act_a >= [0, 0, -1]) and np.all(act_a <= [1, 1, 1])
 
 
+def test_agent_acts_with_the_beta_mean_when_asked(untrained_checkpoint, roach_env) -> None:
+    from dtcp_bench.experts.roach.agent import RoachAgent
+    from dtcp_bench.experts.roach.distributions import beta_mode
+
+    _, path = untrained_checkpoint
+    mode, mean = RoachAgent(path), RoachAgent(path, action="mean")
+    roach_env.reset(seed=4)
+    obs = {"privileged": roach_env.env.unwrapped.privileged(bev=True)}
+    mode.act(obs), mean.act(obs)
+    out_mode, out_mean = mode.last_outputs, mean.last_outputs
+    assert out_mode is not None and out_mean is not None
+    a, b = out_mean.alpha.astype(np.float64), out_mean.beta.astype(np.float64)
+    assert np.allclose(out_mean.action, 2 * a / (a + b) - 1, atol=1e-6)
+    m = beta_mode(torch.as_tensor(a), torch.as_tensor(b)).numpy()
+    assert np.allclose(out_mode.action, 2 * m - 1, atol=1e-5)
+    # the docstring's flat Beta: its mode is a full brake, its mean coasts
+    flat_a, flat_b = torch.tensor([1.0001], dtype=torch.float64), torch.tensor([1.04], dtype=torch.float64)
+    assert 2 * float(beta_mode(flat_a, flat_b)[0]) - 1 == pytest.approx(-1.0, abs=0.01)
+    assert 2 * float(flat_a / (flat_a + flat_b)) - 1 == pytest.approx(-0.0191, abs=1e-3)
+    with pytest.raises(ValueError, match="mode"):
+        RoachAgent(path, action="median")
+
+
 def test_agent_refuses_non_roach_files(tmp_path) -> None:
     import zipfile
 

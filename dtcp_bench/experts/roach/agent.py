@@ -1,8 +1,14 @@
 """``RoachAgent``: a trained Roach checkpoint driving through the Agent protocol, exposing what TCP distils.
 
 Privileged (``obs["privileged"]`` with the BEV: spec ``privileged = true``, ``bev = true``). It builds the 6-d
-measurements itself from the privileged ego state and its own previous control, acts with the Beta mode
-(deterministic), and keeps the step's distillation targets in :attr:`RoachAgent.last_outputs`.
+measurements itself from the privileged ego state and its own previous control, acts deterministically
+with the Beta mode (Roach; ``action = "mode"``) or mean (``action = "mean"``, a spec kwarg), and keeps the
+step's distillation targets in :attr:`RoachAgent.last_outputs`.
+
+The mode of a nearly flat Beta is a poor point estimate: at α = 1.0001, β = 1.04 the density is flat within
+4 % but its mode is 0, a full brake. A policy unsure of its acceleration (the clone in held-out towns, see
+the README) then brakes hard at random; the mean of the same Beta is 0.49 (coasting), and of a sharp Beta
+(α + β in the hundreds or more, the clone's usual) it is the mode to within a percent.
 
 Loading is strict: the file must be an SB3 zip written by this package's trainer (``roach_meta`` of format
 ``dtcp-roach-v1`` and a ``BetaActorCriticPolicy``); the policy is rebuilt from the checkpoint's own spaces and
@@ -22,6 +28,9 @@ from dtcp_bench.errors import DtcpBenchError
 from dtcp_bench.experts.roach.control import acc_steer_to_control, measurements
 
 
+ACTION_POINTS = ("mode", "mean")  # the Beta's point the agent acts with
+
+
 class CheckpointError(DtcpBenchError):
     """A file that is not a Roach policy checkpoint (or does not fit the observations it is given)."""
 
@@ -30,7 +39,7 @@ class CheckpointError(DtcpBenchError):
 class RoachOutputs:
     """One step's outputs: the targets TCP distils (protocol.md §3.11)."""
 
-    action: np.ndarray  # (2,) (acc, steer) ∈ [-1, 1]², the Beta mode
+    action: np.ndarray  # (2,) (acc, steer) ∈ [-1, 1]², the Beta mode (or mean: RoachAgent's ``action``)
     control: np.ndarray  # (3,) (throttle, brake, steer) sent to the world
     alpha: np.ndarray  # (2,) Beta α of (acc, steer)  (TCP's "action_mu")
     beta: np.ndarray  # (2,) Beta β of (acc, steer)   (TCP's "action_sigma")
@@ -89,9 +98,12 @@ class RoachAgent:
     privileged = True
     needs_bev = True
 
-    def __init__(self, checkpoint: str | Path, device: str = "cpu") -> None:
+    def __init__(self, checkpoint: str | Path, device: str = "cpu", action: str = "mode") -> None:
         import torch
 
+        if action not in ACTION_POINTS:
+            raise ValueError(f"RoachAgent: action must be one of {ACTION_POINTS}, got {action!r}")
+        self.action_point = action
         self.checkpoint = Path(checkpoint)
         self.device = device
         self.policy, self.meta = load_policy(self.checkpoint, device)
@@ -128,7 +140,12 @@ class RoachAgent:
                 "measurements": th.as_tensor(meas[None], device=self.device),
             }
             out = self.policy.explain(tensors)
-        action = np.clip(out["action"][0].cpu().numpy().astype(np.float32), -1.0, 1.0)
+        if self.action_point == "mean":
+            alpha, beta = out["alpha"][0].double(), out["beta"][0].double()
+            point = (2.0 * alpha / (alpha + beta) - 1.0).cpu().numpy()
+        else:
+            point = out["action"][0].cpu().numpy()
+        action = np.clip(point.astype(np.float32), -1.0, 1.0)
         return RoachOutputs(
             action=action,
             control=acc_steer_to_control(action),
