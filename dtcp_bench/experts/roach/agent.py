@@ -27,7 +27,6 @@ import numpy as np
 from dtcp_bench.errors import DtcpBenchError
 from dtcp_bench.experts.roach.control import acc_steer_to_control, measurements
 
-
 ACTION_POINTS = ("mode", "mean")  # the Beta's point the agent acts with
 
 

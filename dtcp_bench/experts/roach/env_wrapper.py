@@ -64,7 +64,7 @@ class RoachEnvConfig:
     env_config: dict[str, Any] = field(default_factory=dict)  # RouteDrive overrides (camera is always off)
     desired_speed: Literal["rule_based", "limit"] = "rule_based"  # source of v_des in the speed reward
     speed_scale: Literal["limit", "desired"] = "limit"  # denominator of the speed reward (see speed_reward)
-    speed_scale_floor: Annotated[Real, Field(gt=0)] = 1.0  # [m/s] least denominator with speed_scale="desired"
+    speed_scale_floor: Annotated[Real, Field(gt=0)] = 1.0  # [m/s] least "desired" denominator
     # --- reward weights
     w_speed: Real = 1.0  # [-] per step
     w_position: Real = 0.5  # [1/m] Roach: -d_lat / 2
