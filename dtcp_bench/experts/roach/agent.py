@@ -6,9 +6,10 @@ with the Beta mode (Roach; ``action = "mode"``) or mean (``action = "mean"``, a 
 step's distillation targets in :attr:`RoachAgent.last_outputs`.
 
 The mode of a nearly flat Beta is a poor point estimate: at α = 1.0001, β = 1.04 the density is flat within
-4 % but its mode is 0, a full brake. A policy unsure of its acceleration (the clone in held-out towns, see
-the README) then brakes hard at random; the mean of the same Beta is 0.49 (coasting), and of a sharp Beta
-(α + β in the hundreds or more, the clone's usual) it is the mode to within a percent.
+4 % but its mode is 0, a full brake, where its mean is 0.49 (coasting). The shipped clone's acceleration
+Beta is that flat at nearly every standstill (README, "At a standstill the clone does not know whether to
+go"). For a sharp Beta the two agree: Beta(500, 10) has mode 0.982 and mean 0.980. On `lav` the mean drove
+worse than the mode (README), so the mode stays the default.
 
 Loading is strict: the file must be an SB3 zip written by this package's trainer (``roach_meta`` of format
 ``dtcp-roach-v1`` and a ``BetaActorCriticPolicy``); the policy is rebuilt from the checkpoint's own spaces and

@@ -98,9 +98,10 @@ def speed_reward(config: RoachEnvConfig, speed: float, v_des: float, limit: floa
 
     With ``speed_scale="limit"`` (Roach, whose v_max is a constant 6 m/s) a car standing where the planner
     wants 5 m/s on an 11 m/s road still earns 1 - 5/11 = 0.55 a step, and 0.86 where it wants to creep at
-    1.5 m/s: over a 40 s wait that outweighs the blocked penalty, and PPO learns to stand still.
-    ``"desired"`` divides by max(v_des, speed_scale_floor) instead, so standing still earns 0 whenever the
-    planner wants to move and driving at v_des always earns 1; overshooting a low v_des is clipped at -1.
+    1.5 m/s: over a 40 s wait that outweighs the blocked penalty. ``"desired"`` divides by
+    max(v_des, speed_scale_floor) instead, so standing still earns 0 whenever the planner wants to move and
+    driving at v_des always earns 1; overshooting a low v_des is clipped at -1. (PPO from the clone was no
+    better with it, and no run was blocked in training with either: README, runs f and g.)
     """
     if config.speed_scale == "limit":
         return config.w_speed * (1.0 - abs(speed - v_des) / max(limit, 1e-6))
