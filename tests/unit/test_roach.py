@@ -212,6 +212,7 @@ def test_save_load_identical_actions(untrained_checkpoint, roach_env) -> None:
 
 
 def test_agent_acts_with_the_beta_mean_when_asked(untrained_checkpoint, roach_env) -> None:
+    from dtcp_bench.errors import ConfigError
     from dtcp_bench.experts.roach.agent import RoachAgent
     from dtcp_bench.experts.roach.distributions import beta_mode
 
@@ -230,7 +231,7 @@ def test_agent_acts_with_the_beta_mean_when_asked(untrained_checkpoint, roach_en
     flat_a, flat_b = torch.tensor([1.0001], dtype=torch.float64), torch.tensor([1.04], dtype=torch.float64)
     assert 2 * float(beta_mode(flat_a, flat_b)[0]) - 1 == pytest.approx(-1.0, abs=0.01)
     assert 2 * float(flat_a / (flat_a + flat_b)) - 1 == pytest.approx(-0.0191, abs=1e-3)
-    with pytest.raises(ValueError, match="mode"):
+    with pytest.raises(ConfigError, match=r"kwargs\.action.*mode.*median"):
         RoachAgent(path, action="median")
 
 

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from dtcp_bench.errors import DtcpBenchError
+from dtcp_bench.errors import ConfigError, DtcpBenchError
 from dtcp_bench.experts.roach.control import acc_steer_to_control, measurements
 
 ACTION_POINTS = ("mode", "mean")  # the Beta's point the agent acts with
@@ -102,7 +102,7 @@ class RoachAgent:
         import torch
 
         if action not in ACTION_POINTS:
-            raise ValueError(f"RoachAgent: action must be one of {ACTION_POINTS}, got {action!r}")
+            raise ConfigError(None, "kwargs.action", f"one of {list(ACTION_POINTS)}", action)
         self.action_point = action
         self.checkpoint = Path(checkpoint)
         self.device = device
