@@ -27,6 +27,10 @@ from dtcp_bench.world.town_model import Town
 
 ON = 255  # value of a set mask pixel
 VEHICLE_KINDS = (ActorKind.VEHICLE, ActorKind.CYCLIST, ActorKind.OBSTACLE)
+# The optional extra channel (``Bev.render(obstacles=True)``, last): static obstacles alone, at the current
+# frame. The vehicle channels draw them as well, like a car, and so does Roach; but the rule-based expert
+# passes a static obstacle and queues behind a stopped car, two boxes that are the same in those channels.
+OBSTACLES_CHANNEL = "obstacles"
 LIGHT_CHANNEL = {
     LightState.RED: "lights_red",
     LightState.YELLOW: "lights_yellow",
@@ -51,9 +55,11 @@ class BevConfig:
         return tuple(k * self.history_stride for k in range(self.history - 1, -1, -1))
 
 
-def bev_channels(config: BevConfig) -> tuple[str, ...]:
-    """Channel names: road, route, lane_markings, vehicles_t-N..t0, pedestrians_t-N..t0, lights_*, stops."""
+def bev_channels(config: BevConfig, obstacles: bool = False) -> tuple[str, ...]:
+    """Channel names: road, route, lane_markings, vehicles_t-N..t0, pedestrians_t-N..t0, lights_*, stops;
+    then ``obstacles`` when asked for."""
     steps = config.history_steps
+    extra = (OBSTACLES_CHANNEL,) if obstacles else ()
     return (
         "road",
         "route",
@@ -64,6 +70,7 @@ def bev_channels(config: BevConfig) -> tuple[str, ...]:
         "lights_yellow",
         "lights_green",
         "stop_signs",
+        *extra,
     )
 
 
@@ -109,16 +116,18 @@ class Bev:
         scene: SceneSnapshot,
         history: Sequence[SceneSnapshot] = (),
         served_stops: Collection[int] = (),
+        obstacles: bool = False,
     ) -> np.ndarray:
         """(C, H, W) uint8 in {0, 255}, channels in the order of :attr:`channels`.
 
         ``served_stops``: approach indices of stop signs the ego has already served; their lines are not
         drawn (Roach draws a stop sign only until it is served, so a stopped ego can tell when to go).
+        ``obstacles``: one more channel, last (:data:`OBSTACLES_CHANNEL`); the others are unchanged.
         """
         c, g = self.config, self.grid
         n = c.size
         ego = scene.ego
-        out = np.zeros((len(self.channels), n * n), dtype=np.uint8)
+        out = np.zeros((len(self.channels) + int(obstacles), n * n), dtype=np.uint8)
 
         k = c.supersample
         flags = self._flags[g.static_index(self.layers, ego.position, ego.heading)].reshape(n, k, n, k)
@@ -149,6 +158,12 @@ class Bev:
                 elif actor.kind == ActorKind.PEDESTRIAN:
                     polygons.append(actor.polygon)
                     groups.append(pedestrians)
+        if obstacles:
+            obstacle_channel = len(self.channels)
+            for actor in scene.actors:
+                if actor.kind == ActorKind.OBSTACLE:
+                    polygons.append(actor.polygon)
+                    groups.append(obstacle_channel)
         if polygons:
             shapes.append(np.array(polygons, dtype=np.float64))
             channel.append(np.array(groups))
@@ -172,7 +187,7 @@ class Bev:
             seen = g.visible(quads)
             flat, which = convex_cover(quads[seen], n, n)
             out[np.concatenate(channel)[near][seen][which], flat] = ON
-        return out.reshape(len(self.channels), n, n)
+        return out.reshape(len(out), n, n)
 
 
 def segment_quads(points: np.ndarray, half_width: float) -> np.ndarray:

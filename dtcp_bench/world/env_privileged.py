@@ -22,7 +22,8 @@ class PrivilegedMixin(ObservationMixin):
     _history: list[SceneSnapshot]
     _stop_served: StopServed
 
-    def bev(self) -> np.ndarray:
+    def bev(self, obstacles: bool = False) -> np.ndarray:
+        """The BEV now, (C, H, W); with ``obstacles``, one more channel, last: the static obstacles alone."""
         from dtcp_bench.sensors.bev import Bev, BevConfig
 
         assert self.town is not None
@@ -30,7 +31,8 @@ class PrivilegedMixin(ObservationMixin):
         if self._bev is None or self._bev.town is not self.town or self._bev.config != cfg:
             self._bev = Bev(self.town, cfg)
         scene = self.scene()
-        return self._bev.render(scene, self._history_for_bev(scene), served_stops=self.served_stops())
+        history = self._history_for_bev(scene)
+        return self._bev.render(scene, history, served_stops=self.served_stops(), obstacles=obstacles)
 
     def served_stops(self) -> frozenset[int]:
         """Approach indices of the stop signs the ego has come to a full stop at and not yet left (LB's
@@ -48,11 +50,14 @@ class PrivilegedMixin(ObservationMixin):
         return list(self._history[:-1])  # Bev.render wants the past only, oldest first
 
     def privileged(self, bev: bool = True) -> dict[str, Any]:
-        """Everything an expert may know: BEV (rendered only when asked), ego state, route, actors, lights."""
+        """Everything an expert may know: BEV (rendered only when asked; ``bev_obstacles`` is its optional
+        obstacles channel, (H, W), drawn in the same pass), ego state, route, actors, lights."""
         assert self.route is not None and self.traffic is not None and self.town is not None
         ego = self.road.ego
+        masks = self.bev(obstacles=True) if bev else None
         return {
-            "bev": self.bev() if bev else None,
+            "bev": masks[:-1] if masks is not None else None,
+            "bev_obstacles": masks[-1] if masks is not None else None,
             "ego": {
                 "position": ego.position.copy(),
                 "heading": float(ego.heading),

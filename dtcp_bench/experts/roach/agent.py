@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from dtcp_bench.errors import ConfigError, DtcpBenchError
-from dtcp_bench.experts.roach.control import acc_steer_to_control, measurements
+from dtcp_bench.experts.roach.control import acc_steer_to_control, bev_input, measurements
 
 ACTION_POINTS = ("mode", "mean")  # the Beta's point the agent acts with
 
@@ -110,6 +110,7 @@ class RoachAgent:
         self._bev_shape = tuple(self.policy.observation_space["bev"].shape)
         self._torch = torch
         self._bev_config = self.meta["config"]["env"]["env_config"].get("bev", "the default")
+        self._obstacle_channel = bool(self.meta["config"]["env"].get("obstacle_channel", False))
         self.last_outputs: RoachOutputs | None = None
         self.reset()
 
@@ -126,7 +127,7 @@ class RoachAgent:
                 "obs['privileged'] = env.unwrapped.privileged(bev=True) "
                 "(agent spec: privileged = true, bev = true)"
             )
-        bev = np.asarray(priv["bev"], dtype=np.uint8)
+        bev = bev_input(priv, self._obstacle_channel)
         if bev.shape != self._bev_shape:
             raise CheckpointError(
                 f"{self.checkpoint}: trained on BEVs of shape {self._bev_shape}, got {bev.shape}; "

@@ -69,3 +69,12 @@ def measurements(priv: dict[str, Any], last_control: np.ndarray) -> np.ndarray:
         ],
         dtype=np.float32,
     )
+
+
+def bev_input(priv: dict[str, Any], obstacle_channel: bool) -> np.ndarray:
+    """The policy's BEV from ``env.unwrapped.privileged(bev=True)``: its masks, and with ``obstacle_channel``
+    its obstacles mask as one more channel, last."""
+    bev = np.asarray(priv["bev"], dtype=np.uint8)
+    if not obstacle_channel:
+        return bev
+    return np.concatenate([bev, np.asarray(priv["bev_obstacles"], dtype=np.uint8)[None]])

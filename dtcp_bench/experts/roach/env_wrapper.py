@@ -44,6 +44,7 @@ from dtcp_bench.errors import ConfigError
 from dtcp_bench.experts.roach.control import (
     MEASUREMENT_NAMES,
     acc_steer_to_control,
+    bev_input,
     control_to_acc_steer,
     measurements,
     route_speed_limit,
@@ -65,6 +66,9 @@ class RoachEnvConfig:
     desired_speed: Literal["rule_based", "limit"] = "rule_based"  # source of v_des in the speed reward
     speed_scale: Literal["limit", "desired"] = "limit"  # denominator of the speed reward (see speed_reward)
     speed_scale_floor: Annotated[Real, Field(gt=0)] = 1.0  # [m/s] least "desired" denominator
+    # one more BEV channel, last: the static obstacles alone (the vehicle channels draw them like cars, and
+    # the rule-based expert passes one where it queues behind a car; see sensors.bev.OBSTACLES_CHANNEL)
+    obstacle_channel: bool = False
     # --- reward weights
     w_speed: Real = 1.0  # [-] per step
     w_position: Real = 0.5  # [1/m] Roach: -d_lat / 2
@@ -123,7 +127,7 @@ class RoachEnv(gym.Wrapper):
         self.config = config or RoachEnvConfig()
         super().__init__(make_env(self.config.env_overrides()))
         bev = BevConfig(**self.env.unwrapped.config["bev"])  # type: ignore[attr-defined]
-        self.bev_channels = bev_channels(bev)
+        self.bev_channels = bev_channels(bev, obstacles=self.config.obstacle_channel)
         self.observation_space = spaces.Dict(
             {
                 "bev": spaces.Box(0, 255, (len(self.bev_channels), bev.size, bev.size), dtype=np.uint8),
@@ -187,7 +191,8 @@ class RoachEnv(gym.Wrapper):
 
     def _observe(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         priv = self.env.unwrapped.privileged(bev=True)  # type: ignore[attr-defined]
-        obs = {"bev": priv["bev"], "measurements": measurements(priv, self._last_control)}
+        bev = bev_input(priv, self.config.obstacle_channel)
+        obs = {"bev": bev, "measurements": measurements(priv, self._last_control)}
         return obs, priv
 
     def _plan(self, obs: dict[str, Any], priv: dict[str, Any]) -> float | None:

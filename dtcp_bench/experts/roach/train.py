@@ -676,14 +676,22 @@ def _callbacks(config: TrainConfig, envs: list[RoachEnv], extra: dict[str, Any])
     return cbs
 
 
-def _load_parent(policy: Any, path: Path) -> dict[str, Any]:
-    """Copy a trained checkpoint's policy weights into ``policy`` (strict); the parent's record."""
+def _load_parent(policy: Any, path: Path, obstacle_channel: bool = False) -> dict[str, Any]:
+    """Copy a trained checkpoint's policy weights into ``policy`` (strict); the parent's record.
+
+    A parent trained without the BEV's obstacles channel starts a run with it (``obstacle_channel``) with
+    zero weights on that channel in each first convolution: the child then drives exactly as the parent
+    until training gives the new channel a use.
+    """
 
     from dtcp_bench.experts.roach.agent import load_policy
 
     parent, meta = load_policy(path)
+    weights = parent.state_dict()
+    if obstacle_channel and not meta["config"]["env"].get("obstacle_channel", False):
+        weights = _with_zero_input_channel(weights, policy.state_dict())
     try:
-        policy.load_state_dict(parent.state_dict(), strict=True)
+        policy.load_state_dict(weights, strict=True)
     except RuntimeError as exc:
         raise TrainingError(f"init_policy {path}: its network does not match this run's: {exc}") from None
     return {
@@ -691,6 +699,20 @@ def _load_parent(policy: Any, path: Path) -> dict[str, Any]:
         "sha256": sha256_file(path),
         **{k: meta[k] for k in ("config", "num_timesteps", "bc", "parent") if k in meta},
     }
+
+
+def _with_zero_input_channel(parent: dict[str, Any], child: dict[str, Any]) -> dict[str, Any]:
+    """``parent``'s weights, where a convolution of the child takes one input channel more (the last), with
+    zero weights appended for it."""
+    import torch as th
+
+    out = dict(parent)
+    for key, w in parent.items():
+        target = child.get(key)
+        if target is None or w.ndim != 4 or target.shape[1] != w.shape[1] + 1 or target.shape[0] != w.shape[0]:
+            continue
+        out[key] = th.cat([w, th.zeros_like(w[:, :1])], dim=1)
+    return out
 
 
 def _algorithm(config: TrainConfig) -> Any:
@@ -759,7 +781,7 @@ def _new_model(
         **explore,
     )
     if config.init_policy is not None:
-        extra["parent"] = _load_parent(model.policy, Path(config.init_policy))
+        extra["parent"] = _load_parent(model.policy, Path(config.init_policy), config.env.obstacle_channel)
     if config.bc is not None:
         demo_env = RoachEnv(config.env, seed=config.seed * 1000 + 999)
         stats = warm_start(
