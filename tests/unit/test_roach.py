@@ -235,6 +235,45 @@ def test_agent_acts_with_the_beta_mean_when_asked(untrained_checkpoint, roach_en
         RoachAgent(path, action="median")
 
 
+def test_obstacle_channel_child_of_a_parent_without_it_drives_as_the_parent(
+    untrained_checkpoint, tmp_path
+) -> None:
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from dtcp_bench.experts.roach.agent import RoachAgent
+    from dtcp_bench.experts.roach.distributions import BetaActorCriticPolicy
+    from dtcp_bench.experts.roach.env_wrapper import RoachEnv, RoachEnvConfig
+    from dtcp_bench.experts.roach.train import TrainConfig, _load_parent, policy_kwargs, save_checkpoint
+
+    parent_model, parent_path = untrained_checkpoint
+    env = RoachEnv(RoachEnvConfig(suite="smoke", obstacle_channel=True), seed=0)
+    obs, _ = env.reset(seed=2)
+    priv = env.env.unwrapped.privileged(bev=True)
+    assert env.bev_channels[-1] == "obstacles" and obs["bev"].shape[0] == len(priv["bev"]) + 1
+    np.testing.assert_array_equal(obs["bev"][:-1], priv["bev"])
+    np.testing.assert_array_equal(obs["bev"][-1], priv["bev_obstacles"])
+    child = PPO(BetaActorCriticPolicy, DummyVecEnv([lambda: env]), n_steps=64, policy_kwargs=policy_kwargs())
+    record = _load_parent(child.policy, parent_path, obstacle_channel=True)
+    assert record["checkpoint"] == str(parent_path)
+    bev = torch.as_tensor(obs["bev"][None]).clone()
+    bev[0, -1] = 255  # whatever the new channel shows, the child starts as its parent
+    meas = torch.as_tensor(obs["measurements"][None])
+    with torch.no_grad():
+        a = child.policy.explain({"bev": bev, "measurements": meas})
+        b = parent_model.policy.explain({"bev": bev[:, :-1], "measurements": meas})
+    for key in ("alpha", "beta", "value", "feature"):
+        assert torch.equal(a[key], b[key]), key
+    # the agent of a checkpoint trained with the channel builds it from obs["privileged"]
+    config = TrainConfig.from_dict({"env": {"suite": "smoke", "obstacle_channel": True}})
+    path = save_checkpoint(child, tmp_path / "child.zip", config, [env])
+    agent = RoachAgent(path)
+    agent.act({"privileged": priv})
+    assert agent.last_outputs is not None
+    assert np.allclose(agent.last_outputs.alpha, a["alpha"][0].numpy(), atol=1e-6)
+    env.close()
+
+
 def test_agent_refuses_non_roach_files(tmp_path) -> None:
     import zipfile
 

@@ -339,6 +339,34 @@ def test_bev_leaves_out_a_served_stop_sign_and_only_that_one():
     np.testing.assert_array_equal(others, hidden)  # no other channel changes
 
 
+def test_bev_obstacles_channel_holds_the_obstacle_alone_and_leaves_the_others_unchanged(town):
+    bev = Bev(town)
+    cfg = bev.config
+    scene = scene_before_stop_line(town, signalised(town))
+    ego = scene.ego
+    obstacle = rectangle(7, ActorKind.OBSTACLE, ahead(ego, 8.0), ego.heading, 2.0, 2.0)
+    car = rectangle(8, ActorKind.VEHICLE, ahead(ego, 16.0), ego.heading)
+    now = dataclasses.replace(scene, actors=(obstacle, car))
+    plain = bev.render(now)
+    out = bev.render(now, obstacles=True)
+    assert bev_channels(cfg, obstacles=True)[-1] == "obstacles" and out.shape == (16, cfg.size, cfg.size)
+    np.testing.assert_array_equal(out[:-1], plain)  # the 15 channels are the same bytes
+    rows, cols = np.nonzero(out[-1])
+    # a 2 m x 2 m box centred 8 m ahead at 2 px/m: rows 8 +- 1 m above the ego's, columns +- 1 m around its
+    ego_row, ego_col = cfg.size * cfg.ego_row_fraction, cfg.size / 2
+    assert (
+        rows.min() >= ego_row - 9 * cfg.pixels_per_metre - 1
+        and rows.max() <= ego_row - 7 * cfg.pixels_per_metre
+    )
+    assert (
+        cols.min() >= ego_col - 1 * cfg.pixels_per_metre - 1
+        and cols.max() <= ego_col + 1 * cfg.pixels_per_metre
+    )
+    assert len(rows) == 16  # 4 x 4 pixels: the car 16 m ahead is not in it
+    vehicles = out[bev.channel_index["vehicles_t0"]]
+    assert np.all(vehicles[out[-1] > 0] == 255) and vehicles.sum() > out[-1].sum()  # cars still draw both
+
+
 # ------------------------------------------------------------------------------------------------------------
 # The fast paths against the straightforward implementation they replaced, bit for bit
 # ------------------------------------------------------------------------------------------------------------

@@ -709,7 +709,12 @@ def _with_zero_input_channel(parent: dict[str, Any], child: dict[str, Any]) -> d
     out = dict(parent)
     for key, w in parent.items():
         target = child.get(key)
-        if target is None or w.ndim != 4 or target.shape[1] != w.shape[1] + 1 or target.shape[0] != w.shape[0]:
+        if (
+            target is None
+            or w.ndim != 4
+            or target.shape[1] != w.shape[1] + 1
+            or target.shape[0] != w.shape[0]
+        ):
             continue
         out[key] = th.cat([w, th.zeros_like(w[:, :1])], dim=1)
     return out
