@@ -56,6 +56,7 @@ def colourise_bev(bev: np.ndarray, channel_names: tuple[str, ...]) -> np.ndarray
         "lights_green": (0, 220, 0),
         "lights_yellow": (250, 220, 0),
         "lights_red": (255, 0, 0),
+        "obstacles": (0, 200, 200),  # over the vehicle channels, which draw them too
     }
     h, w = bev.shape[1:]
     out = np.zeros((h, w, 3), dtype=np.uint8)
@@ -82,7 +83,7 @@ def _history_age(name: str) -> int:
 
 
 def _bev_rank(name: str) -> tuple[int, int]:
-    ranks = ["road", "route", "lane_markings", "stop_signs", "lights", "vehicles", "pedestrians"]
+    ranks = ["road", "route", "lane_markings", "stop_signs", "lights", "vehicles", "obstacles", "pedestrians"]
     for k, prefix in enumerate(ranks):
         if name.startswith(prefix):
             return (k, -_history_age(name))
@@ -96,6 +97,7 @@ def render_town_views(
     import gymnasium as gym
     from PIL import Image
 
+    from dtcp_bench.sensors.bev import OBSTACLES_CHANNEL
     from dtcp_bench.world.registration import ROUTE_DRIVE_ID, register_envs
 
     out.mkdir(parents=True, exist_ok=True)
@@ -122,7 +124,7 @@ def render_town_views(
         made.step(np.array([0.0, 1.0, 0.0]))
         env.bev()  # keep the history filled
     frame = env.camera_frame()
-    bev = env.bev()
+    bev = env.bev(obstacles=True)
     stem = f"{env.town.name}_seed{seed}_{env.weather.value}"
     paths = [
         out / f"{stem}_camera.png",
@@ -133,7 +135,7 @@ def render_town_views(
     Image.fromarray(frame.rgb).save(paths[0])
     Image.fromarray(colourise_semantic(frame.semantic)).save(paths[1])
     Image.fromarray(colourise_instance(frame.instance)).save(paths[2])
-    channels = env._bev.channels
+    channels = (*env._bev.channels, OBSTACLES_CHANNEL)
     Image.fromarray(colourise_bev(bev, channels)).resize((384, 384), Image.Resampling.NEAREST).save(paths[3])
     made.close()
     return paths
