@@ -51,6 +51,10 @@ from dtcp_bench.experts.roach.control import (
 )
 
 EPISODE_SEED_HIGH = 2**31 - 1
+OBSTACLE_STREAM = 7  # seed-sequence word of the generator that plans a random route with obstacles
+OBSTACLE_START_CLEAR = 40.0  # [m] of the route before the first random obstacle
+OBSTACLE_EDGE_CLEAR = (15.0, 25.0)  # [m] from the start / end of its road edge (not at a junction mouth)
+OBSTACLE_SPACING = 80.0  # [m] at least between two random obstacles
 ROUTE_SEARCH_BACK = 3  # [points] of the dense route (1 m apart) searched behind the progress index
 ROUTE_SEARCH_AHEAD = 12  # [points] ... and ahead, for the reference point of d_lat and Δyaw
 TERMINATIONS_WITH_SPEED_PENALTY = ("collision", "red_light", "stop_sign")
@@ -69,6 +73,8 @@ class RoachEnvConfig:
     # one more BEV channel, last: the static obstacles alone (the vehicle channels draw them like cars, and
     # the rule-based expert passes one where it queues behind a car; see sensors.bev.OBSTACLES_CHANNEL)
     obstacle_channel: bool = False
+    # random routes carry no scenarios; this puts obstacle_in_lane ones on them (Poisson, per km of route)
+    random_obstacles_per_km: Annotated[Real, Field(ge=0)] = 0.0
     # --- reward weights
     w_speed: Real = 1.0  # [-] per step
     w_position: Real = 0.5  # [1/m] Roach: -d_lat / 2
@@ -95,6 +101,27 @@ def _training_towns() -> list[str]:
     from dtcp_bench.world.town import TOWNS_DIR, list_towns, parse_town
 
     return [n for n in list_towns() if parse_town(TOWNS_DIR / f"{n}.toml").split == "train"]
+
+
+def random_obstacle_positions(town: Any, route: Any, per_km: float, rng: np.random.Generator) -> list[float]:
+    """Distances [m] along ``route`` for Poisson(``per_km`` · length) obstacles: on road edges only, clear
+    of the route's start, of their edge's ends (junction mouths) and of each other; fewer where no room."""
+    roads = set(town.road_edges())
+    s = route.cumulative
+    starts = np.array([route.edge_start_s(k) for k in range(len(route.edges))] + [route.length])
+    k = route.edge_index
+    lo, hi = OBSTACLE_EDGE_CLEAR
+    ok = np.array([route.edges[i] in roads for i in k]) & (s >= OBSTACLE_START_CLEAR)
+    ok &= (s - starts[k] >= lo) & (starts[k + 1] - s >= hi)
+    candidates = s[ok]
+    wanted = int(rng.poisson(per_km * route.length / 1000.0))
+    chosen: list[float] = []
+    for x in rng.permutation(candidates):
+        if len(chosen) == wanted:
+            break
+        if all(abs(x - c) >= OBSTACLE_SPACING for c in chosen):
+            chosen.append(float(x))
+    return sorted(chosen)
 
 
 def speed_reward(config: RoachEnvConfig, speed: float, v_des: float, limit: float) -> float:
@@ -177,6 +204,8 @@ class RoachEnv(gym.Wrapper):
         else:
             self.route_id, request = self._routes[int(self._rng.integers(len(self._routes)))]
         episode_seed = int(self._rng.integers(EPISODE_SEED_HIGH))
+        if self.route_id.startswith("random_") and self.config.random_obstacles_per_km > 0:
+            request = self._with_random_obstacles(request, episode_seed)
         _, info = self.env.reset(seed=episode_seed, options={**options, "route": request})
         u = self.env.unwrapped
         self.scorer = RouteScorer(u)
@@ -188,6 +217,22 @@ class RoachEnv(gym.Wrapper):
         self._plan(obs, priv)
         info.update({"route_id": self.route_id, "episode_seed": episode_seed})
         return obs, info
+
+    def _with_random_obstacles(self, request: Any, episode_seed: int) -> Any:
+        """``request`` (a random route in a town) as a fixed random route with random obstacles on it."""
+        from dtcp_bench.world.route import RouteRequest, plan_route, random_route
+        from dtcp_bench.world.town import load_town
+
+        cfg = self.env.unwrapped.config  # type: ignore[attr-defined]
+        town = load_town(request.town)
+        rng = np.random.default_rng([episode_seed, OBSTACLE_STREAM])
+        edges = random_route(town, rng, *(float(x) for x in cfg["route_length"]))
+        start = request.start_offset if request.start_offset is not None else cfg["start_offset"]
+        planned = plan_route(town, edges, start_s=float(start))
+        at = random_obstacle_positions(town, planned, float(self.config.random_obstacles_per_km), rng)
+        scenarios = [{"kind": "obstacle_in_lane", "at": s} for s in at]
+        raw = {**request.model_dump(exclude_none=True), "edges": [list(e) for e in edges]}
+        return RouteRequest.model_validate({**raw, "scenarios": scenarios})
 
     def _observe(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         priv = self.env.unwrapped.privileged(bev=True)  # type: ignore[attr-defined]
