@@ -180,6 +180,48 @@ def test_speed_reward_hand_values() -> None:
         RoachEnvConfig.from_dict({"speed_scale_floor": 0})
 
 
+def test_random_obstacles_sit_on_road_edges_clear_of_junction_mouths_and_of_each_other() -> None:
+    from dtcp_bench.experts.roach import env_wrapper as ew
+    from dtcp_bench.world.route import plan_route, random_route
+    from dtcp_bench.world.town import load_town
+
+    town = load_town("town01_grid")
+    roads = set(town.road_edges())
+    placed = 0
+    for seed in range(6):
+        rng = np.random.default_rng(seed)
+        route = plan_route(town, random_route(town, rng, 600.0, 900.0))
+        at = ew.random_obstacle_positions(town, route, 5.0, np.random.default_rng(seed))
+        assert at == ew.random_obstacle_positions(town, route, 5.0, np.random.default_rng(seed))
+        assert at == sorted(at) and bool(np.all(np.diff(at) >= ew.OBSTACLE_SPACING))
+        for s in at:
+            k = int(route.edge_index[route.index_at(s)])
+            assert route.edges[k] in roads and s >= ew.OBSTACLE_START_CLEAR
+            start = route.edge_start_s(k)
+            end = route.edge_start_s(k + 1) if k + 1 < len(route.edges) else route.length
+            assert s - start >= ew.OBSTACLE_EDGE_CLEAR[0] and end - s >= ew.OBSTACLE_EDGE_CLEAR[1]
+        placed += len(at)
+        assert ew.random_obstacle_positions(town, route, 0.0, np.random.default_rng(seed)) == []
+    assert placed > 0
+
+
+def test_random_routes_with_obstacles_put_them_in_the_world() -> None:
+    from dtcp_bench.experts.roach.env_wrapper import RoachEnv, RoachEnvConfig
+
+    config = RoachEnvConfig.from_dict({"routes": "random", "random_obstacles_per_km": 4.0})
+    env = RoachEnv(config, seed=3)
+    counts = []
+    for _ in range(3):
+        env.reset()
+        u = env.env.unwrapped
+        kinds = [item.spec.kind for item in u.scenarios.items]
+        assert set(kinds) <= {"obstacle_in_lane"}
+        counts.append(len(kinds))
+        assert sum(type(o).__name__ == "StaticObstacle" for o in u.road.objects) >= len(kinds)
+    assert sum(counts) > 0
+    env.close()
+
+
 def test_wrapper_episodes_are_seeded(roach_env) -> None:
     def run() -> list[float]:
         roach_env.reset(seed=5)
