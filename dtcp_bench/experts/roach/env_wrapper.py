@@ -24,7 +24,8 @@ the expert never sees it):
   ``off_road``, ``route_deviation`` (d_lat > max_lateral_deviation), ``blocked`` (below blocked_speed for
   blocked_seconds), the scorer's own route-ending events, and ``completed``; ``timeout`` truncates.
 
-Routes are drawn from a suite (or are random routes in the training towns), with one seed per episode
+Routes are drawn from a suite, or are random routes in the training towns (optionally with random
+obstacles on them), or either at even odds (``routes="mixed"``), with one seed per episode
 drawn from the wrapper's own generator, so a run is reproducible from its seed alone.
 """
 
@@ -65,7 +66,8 @@ class RoachEnvConfig:
     """Everything the training environment is made of, with units. Frozen; recorded in every checkpoint."""
 
     suite: str = "train"  # route suite the episodes draw from (``routes="suite"``)
-    routes: Literal["suite", "random"] = "suite"  # or random routes in the training towns
+    # or random routes in the training towns, or "mixed": each episode one or the other at even odds
+    routes: Literal["suite", "random", "mixed"] = "suite"
     env_config: dict[str, Any] = field(default_factory=dict)  # RouteDrive overrides (camera is always off)
     desired_speed: Literal["rule_based", "limit"] = "rule_based"  # source of v_des in the speed reward
     speed_scale: Literal["limit", "desired"] = "limit"  # denominator of the speed reward (see speed_reward)
@@ -163,18 +165,20 @@ class RoachEnv(gym.Wrapper):
         )
         self.action_space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
         self._rng = np.random.default_rng(seed)
-        if self.config.routes == "suite":
+        if self.config.routes not in ("suite", "random", "mixed"):
+            raise ConfigError(None, "env.routes", "'suite', 'random' or 'mixed'", self.config.routes)
+        self._routes: list[Any] = []  # the suite's (id, request) pairs
+        self._random_routes: list[Any] = []  # one random-route request per training town
+        if self.config.routes in ("suite", "mixed"):
             from dtcp_bench.world.suite import load_suite
 
-            self._routes: list[Any] = list(load_suite(self.config.suite).routes)
-        elif self.config.routes == "random":
+            self._routes = list(load_suite(self.config.suite).routes)
+        if self.config.routes in ("random", "mixed"):
             from dtcp_bench.world.route import RouteRequest
 
-            self._routes = [
+            self._random_routes = [
                 (f"random_{t}", RouteRequest.model_validate({"town": t})) for t in _training_towns()
             ]
-        else:
-            raise ConfigError(None, "env.routes", "'suite' or 'random'", self.config.routes)
         self._planner: Any = None
         if self.config.desired_speed == "rule_based":
             from dtcp_bench.experts.rule_based import RuleBasedExpert
@@ -202,7 +206,10 @@ class RoachEnv(gym.Wrapper):
         if "route" in options:
             self.route_id, request = "custom", options.pop("route")
         else:
-            self.route_id, request = self._routes[int(self._rng.integers(len(self._routes)))]
+            pool = self._routes or self._random_routes
+            if self._routes and self._random_routes and self._rng.random() < 0.5:  # "mixed"
+                pool = self._random_routes
+            self.route_id, request = pool[int(self._rng.integers(len(pool)))]
         episode_seed = int(self._rng.integers(EPISODE_SEED_HIGH))
         if self.route_id.startswith("random_") and self.config.random_obstacles_per_km > 0:
             request = self._with_random_obstacles(request, episode_seed)
