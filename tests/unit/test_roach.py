@@ -222,6 +222,18 @@ def test_random_routes_with_obstacles_put_them_in_the_world() -> None:
     env.close()
 
 
+def test_mixed_routes_draw_from_the_suite_and_from_random_routes() -> None:
+    from dtcp_bench.experts.roach.env_wrapper import RoachEnv, RoachEnvConfig
+
+    env = RoachEnv(RoachEnvConfig.from_dict({"suite": "smoke", "routes": "mixed"}), seed=1)
+    ids = []
+    for _ in range(8):
+        env.reset()
+        ids.append(env.route_id)
+    env.close()
+    assert any(i.startswith("random_") for i in ids) and any(not i.startswith("random_") for i in ids)
+
+
 def test_wrapper_episodes_are_seeded(roach_env) -> None:
     def run() -> list[float]:
         roach_env.reset(seed=5)
