@@ -233,7 +233,8 @@ class RoachEnv(gym.Wrapper):
         cfg = self.env.unwrapped.config  # type: ignore[attr-defined]
         town = load_town(request.town)
         rng = np.random.default_rng([episode_seed, OBSTACLE_STREAM])
-        edges = random_route(town, rng, *(float(x) for x in cfg["route_length"]))
+        low, high = (float(x) for x in cfg["route_length"])
+        edges = random_route(town, rng, low, high)
         start = request.start_offset if request.start_offset is not None else cfg["start_offset"]
         planned = plan_route(town, edges, start_s=float(start))
         at = random_obstacle_positions(town, planned, float(self.config.random_obstacles_per_km), rng)
