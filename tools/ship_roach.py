@@ -10,7 +10,9 @@ suite, recorded beside the others when the verdict has none;
 ``RESULTS_DIR`` is an evaluation of it on ``lav`` (``dtcp-bench evaluate --agent RUN_DIR/roach_expert.toml
 --suite lav --seeds 0 --out ...``). Writes
 
-* ``agents/roach.zip``: the checkpoint, byte for byte (refused above ``--max-mb``);
+* ``agents/roach.zip``: the checkpoint without its optimizer state (``policy.optimizer.pth``: PPO's Adam
+  moments, twice the weights' size, which an agent never reads), every other member byte for byte
+  (refused above ``--max-mb``);
 * ``agents/roach.toml``: its agent spec;
 * ``agents/roach.json``: the training config (env, PPO, BC/DAgger), env steps, seeds, the warm start's
   statistics, the last stage's wall time (from its TensorBoard events), scores on ``train``, ``lav`` and
@@ -29,6 +31,8 @@ import json
 import shutil
 import subprocess
 import sys
+import tempfile
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +42,7 @@ from dtcp_bench.experts.roach.agent import load_policy
 from dtcp_bench.experts.roach.train import FINAL_NAME, write_agent_spec
 
 NAME = "roach"
+OPTIMIZER_MEMBER = "policy.optimizer.pth"  # SB3's optimizer state in a saved model's zip
 DESCRIPTION = "Roach-style expert (BEV, Beta policy) cloned with DAgger{ppo}; see roach.json."
 
 
@@ -88,6 +93,14 @@ def lineage(meta: dict[str, Any]) -> list[dict[str, Any]]:
     return stages[::-1]
 
 
+def copy_without_optimizer(src: Path, dst: Path) -> None:
+    """``src`` (an SB3 zip) as ``dst`` without the optimizer state; the agent loads the policy alone."""
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, "w", zipfile.ZIP_DEFLATED) as zout:
+        for item in zin.infolist():
+            if item.filename != OPTIMIZER_MEMBER:
+                zout.writestr(item, zin.read(item.filename))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run", type=Path, help="expert training folder (holds roach_expert.zip)")
@@ -105,9 +118,6 @@ def main() -> None:
     verdict = json.loads(verdict_file.read_text())
     if not verdict.get("ready"):
         sys.exit(f"{verdict_file}: not qualified ({verdict.get('message')})")
-    size_mb = checkpoint.stat().st_size / 1e6
-    if size_mb > args.max_mb:
-        sys.exit(f"{checkpoint}: {size_mb:.1f} MB > {args.max_mb} MB")
     _, meta = load_policy(checkpoint)  # refuses anything but a trainer's checkpoint
     lav = scores(args.lav)
     if lav["suite"] != "lav":
@@ -117,9 +127,16 @@ def main() -> None:
     heldout_dir = Path(held["results_dir"]) if held.get("results_dir") else args.heldout
     heldout = scores(heldout_dir) if heldout_dir is not None else None
 
-    args.out.mkdir(parents=True, exist_ok=True)
-    shipped = args.out / f"{NAME}.zip"
-    shutil.copyfile(checkpoint, shipped)
+    with tempfile.TemporaryDirectory() as tmp:
+        stripped = Path(tmp) / f"{NAME}.zip"
+        copy_without_optimizer(checkpoint, stripped)
+        size_mb = stripped.stat().st_size / 1e6
+        if size_mb > args.max_mb:
+            sys.exit(f"{checkpoint}: {size_mb:.1f} MB without its optimizer state > {args.max_mb} MB")
+        load_policy(stripped)  # the agent still loads it
+        args.out.mkdir(parents=True, exist_ok=True)
+        shipped = args.out / f"{NAME}.zip"
+        shutil.copyfile(stripped, shipped)
     ppo_steps = sum(st["ppo_steps"] for st in lineage(meta))
     description = DESCRIPTION.format(ppo=f", then {ppo_steps} PPO steps" if ppo_steps else "")
     spec = write_agent_spec(shipped, name=NAME, description=description)

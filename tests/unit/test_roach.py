@@ -484,3 +484,28 @@ def test_suggestion_kl_hand_values() -> None:
         0.0, abs=1e-6
     )
     assert float(suggestion_kl(alpha, beta, prior, torch.tensor([[0.0, 0.0]]))) == 0.0
+
+
+def test_shipping_drops_the_optimizer_state_and_keeps_the_policy(untrained_checkpoint, tmp_path) -> None:
+    import importlib
+    import sys
+    import zipfile
+    from pathlib import Path
+
+    from dtcp_bench.experts.roach.agent import load_policy
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tools"))
+    try:
+        ship = importlib.import_module("ship_roach")
+    finally:
+        sys.path.pop(0)
+    _, path = untrained_checkpoint
+    out = tmp_path / "shipped.zip"
+    ship.copy_without_optimizer(path, out)
+    with zipfile.ZipFile(path) as a, zipfile.ZipFile(out) as b:
+        assert set(a.namelist()) - set(b.namelist()) == {ship.OPTIMIZER_MEMBER}
+        assert all(a.read(n) == b.read(n) for n in b.namelist())
+    original, _ = load_policy(path)
+    stripped, _ = load_policy(out)
+    for key, value in original.state_dict().items():
+        assert torch.equal(value, stripped.state_dict()[key]), key
