@@ -18,8 +18,9 @@ from dtcp_bench.fileio import atomic_write_text
 log = logging.getLogger(__name__)
 
 DEFAULT_THRESHOLD_DS = 80.0  # [DS points] global driving score needed to qualify
-DEFAULT_HELDOUT_SUITE = "select"  # the held-out gate: towns the expert never trained in (val, in the
-# training towns, passes the shipped BC clone at 81.0 DS; select refuses it at 37.1, near its lav 35.9)
+# the held-out gate: towns the expert never trained in (val, in the training towns, passed the BC clone
+# shipped before PPO at 81.0 DS; select refuses it at 37.1, near its lav 35.9)
+DEFAULT_HELDOUT_SUITE = "select"
 HELDOUT_DIR = "heldout"  # its evaluation results, inside the qualification's results folder
 QUALIFICATION_SUFFIX = ".qualification.json"
 
