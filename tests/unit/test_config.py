@@ -67,8 +67,8 @@ CONFIG_MISTAKES: list[tuple[str, Callable[[], Any], str]] = [
     (
         "Roach env: a name not allowed",
         lambda: RoachEnvConfig.from_dict({"routes": "randm"}),
-        MEM
-        + "key 'env.routes': expected one of 'suite', 'random' or 'mixed', got 'randm'. Did you mean \"random\"?",
+        MEM + "key 'env.routes': expected one of 'suite', 'random' or 'mixed', got 'randm'. "
+        'Did you mean "random"?',
     ),
     (
         "Roach trainer: unknown nested key",
