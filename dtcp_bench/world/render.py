@@ -97,7 +97,7 @@ def render_town_views(
     import gymnasium as gym
     from PIL import Image
 
-    from dtcp_bench.sensors.bev import OBSTACLES_CHANNEL
+    from dtcp_bench.sensors.bev import bev_channels
     from dtcp_bench.world.registration import ROUTE_DRIVE_ID, register_envs
 
     out.mkdir(parents=True, exist_ok=True)
@@ -135,7 +135,7 @@ def render_town_views(
     Image.fromarray(frame.rgb).save(paths[0])
     Image.fromarray(colourise_semantic(frame.semantic)).save(paths[1])
     Image.fromarray(colourise_instance(frame.instance)).save(paths[2])
-    channels = (*env._bev.channels, OBSTACLES_CHANNEL)
+    channels = bev_channels(env._bev.config, obstacles=True)
     Image.fromarray(colourise_bev(bev, channels)).resize((384, 384), Image.Resampling.NEAREST).save(paths[3])
     made.close()
     return paths
