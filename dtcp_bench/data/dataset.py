@@ -7,7 +7,7 @@ This is the only module of ``dtcp_bench.data`` that imports torch.
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from dtcp_bench.data.kernels import lookup_channels
 from dtcp_bench.data.schema import FIELDS, FUTURE_STEPS, DatasetError, future_stride
 from dtcp_bench.data.writer import Episode, finished_episodes
 from dtcp_bench.errors import UnknownNameError
@@ -55,6 +56,7 @@ class Normalisation:
     mean: tuple[float, float, float] = (0.485, 0.456, 0.406)  # per-channel mean of pixel/255, RGB
     std: tuple[float, float, float] = (0.229, 0.224, 0.225)  # per-channel std of pixel/255, RGB
     pixel_scale: float = 255.0  # uint8 range
+    _table: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
 
     def __call__(self, image: np.ndarray) -> torch.Tensor:
         chw = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).to(torch.float32)
@@ -64,11 +66,25 @@ class Normalisation:
 
     def batch(self, images: np.ndarray) -> torch.Tensor:
         """(B, H, W, 3) uint8 → (B, 3, H, W) float32, the same values as ``self`` per image, laid out
-        channels-last in memory (a permuted view of the normalised HWC array)."""
-        hwc = torch.from_numpy(np.ascontiguousarray(images)).to(torch.float32)
-        mean = torch.tensor(self.mean, dtype=torch.float32)
-        std = torch.tensor(self.std, dtype=torch.float32)
-        return ((hwc / self.pixel_scale - mean) / std).permute(0, 3, 1, 2)
+        channels-last in memory (a permuted view of the normalised HWC array). A table lookup per byte
+        (:func:`~dtcp_bench.data.kernels.lookup_channels`), about 4x faster than the arithmetic."""
+        hwc = np.ascontiguousarray(images, dtype=np.uint8)
+        if hwc.ndim != 4 or hwc.shape[-1] != len(self.mean):
+            raise ValueError(f"expected (B, H, W, {len(self.mean)}) uint8 images, got shape {hwc.shape}")
+        out = np.empty(hwc.shape, dtype=np.float32)
+        lookup_channels(hwc.reshape(-1), self.table(), out.reshape(-1))
+        return torch.from_numpy(out).permute(0, 3, 1, 2)
+
+    def table(self) -> np.ndarray:
+        """(256, 3) float32: the normalised value of each byte in each channel, by ``self``'s arithmetic."""
+        table = self._table
+        if table is None:
+            values = torch.arange(256, dtype=torch.float32).view(256, 1)
+            mean = torch.tensor(self.mean, dtype=torch.float32)
+            std = torch.tensor(self.std, dtype=torch.float32)
+            table = np.ascontiguousarray(((values / self.pixel_scale - mean) / std).numpy())
+            object.__setattr__(self, "_table", table)  # a frozen dataclass: the cache is set once
+        return table
 
     def invert(self, image: torch.Tensor) -> np.ndarray:
         """A normalised (3, H, W) tensor back to uint8 (H, W, 3) pixels (for looking at a batch)."""
@@ -224,7 +240,10 @@ class FrameDataset(Dataset[FrameItem]):
             frames = picked[where, 1]
             arrays = self._arrays[int(episode)]
             for name in names:
-                chunk = np.asarray(arrays[name][frames])
+                if name == "semantic":  # only the cell centres: 1/16 of the class map's bytes
+                    chunk = np.asarray(arrays[name][(frames, *self._cell_slices(arrays[name].shape))])
+                else:
+                    chunk = np.asarray(arrays[name][frames])
                 if name not in gathered:
                     gathered[name] = np.empty((len(rows), *chunk.shape[1:]), dtype=chunk.dtype)
                 gathered[name][where] = chunk
@@ -236,7 +255,7 @@ class FrameDataset(Dataset[FrameItem]):
             "command": command_one_hot_batch(gathered.pop("command")),
         }
         if "semantic" in gathered:
-            values["semantic"] = torch.from_numpy(self._cells(gathered.pop("semantic")))
+            values["semantic"] = torch.from_numpy(gathered.pop("semantic").astype(np.int64))
         for name, field_name in _ITEM_FIELDS.items():
             if field_name in gathered:
                 values[name] = torch.from_numpy(
@@ -244,11 +263,16 @@ class FrameDataset(Dataset[FrameItem]):
                 )
         return FrameItem(**values)
 
+    def _cell_slices(self, shape: tuple[int, ...]) -> tuple[slice, slice]:
+        """The rows and columns of an (..., H, W) class map at the centre pixel of each semantic cell."""
+        height, width = shape[-2:]
+        sy, sx = height // self.semantic_size[0], width // self.semantic_size[1]
+        return slice(sy // 2, None, sy), slice(sx // 2, None, sx)
+
     def _cells(self, semantic: np.ndarray) -> np.ndarray:
         """(..., H, W) class map → (..., h, w) int64: the class at the centre pixel of each cell."""
-        height, width = semantic.shape[-2:]
-        sy, sx = height // self.semantic_size[0], width // self.semantic_size[1]
-        return np.ascontiguousarray(semantic[..., sy // 2 :: sy, sx // 2 :: sx], dtype=np.int64)
+        rows, cols = self._cell_slices(semantic.shape)
+        return np.ascontiguousarray(semantic[..., rows, cols], dtype=np.int64)
 
     def __getitem__(self, index: int) -> FrameItem:
         if not -len(self) <= index < len(self):

@@ -308,6 +308,29 @@ def test_dataset_expert_targets_and_batches(tmp_path: Path) -> None:
         ds[len(ds)]
 
 
+def test_normalisation_batch_is_the_arithmetic_bit_for_bit() -> None:
+    """The loader's table lookup gives, for every byte in every channel, exactly ``(v / 255 - mean) / std``
+    in float32 (ImageNet statistics: byte 0 of the red channel is -0.485 / 0.229 = -2.1179...)."""
+    import torch
+
+    from dtcp_bench.data.dataset import Normalisation
+
+    norm = Normalisation()
+    # byte i % 256 in channel i % 3: every (byte, channel) pair occurs, as 3 and 256 are coprime
+    images = (np.arange(4 * 16 * 16 * 3) % 256).astype(np.uint8).reshape(4, 16, 16, 3)
+    got = norm.batch(images)
+    assert got.shape == (4, 3, 16, 16) and got.dtype == torch.float32
+    hwc = torch.from_numpy(np.ascontiguousarray(images)).to(torch.float32)
+    expected = (hwc / 255.0 - torch.tensor(norm.mean)) / torch.tensor(norm.std)
+    assert torch.equal(got, expected.permute(0, 3, 1, 2))
+    assert got[0, 0, 0, 0].item() == pytest.approx(-0.485 / 0.229, rel=1e-6)
+    assert torch.equal(got[3], norm(images[3]))  # the per-image path
+    strided = np.repeat(images, 2, axis=2)[:, :, ::2]  # not C-contiguous
+    assert torch.equal(norm.batch(strided), got)
+    with pytest.raises(ValueError, match=r"\(B, H, W, 3\) uint8 images, got shape \(2, 8, 8\)"):
+        norm.batch(np.zeros((2, 8, 8), np.uint8))
+
+
 def test_batched_read_equals_stacked_items(tmp_path: Path) -> None:
     """``__getitems__`` (one gather per episode and field) gives exactly the stacked ``__getitem__`` items,
     across episodes, in the asked order, with repeats, and its image is channels-last in memory."""
@@ -319,8 +342,8 @@ def test_batched_read_equals_stacked_items(tmp_path: Path) -> None:
     DatasetRoot(root, PROVENANCE)
     write_episode(root, "a", make_frames(30, 0))
     write_episode(root, "b", make_frames(25, 1))
-    for optional in ((), EXPERT_TARGETS):
-        ds = FrameDataset(root, optional=optional, full_future_only=False)
+    for optional in ((), EXPERT_TARGETS, ("semantic",)):
+        ds = FrameDataset(root, optional=optional, full_future_only=False, semantic_size=(4, 2))
         order = [54, 3, 31, 3, 0, 40, 29, -1]
         batched = ds.__getitems__(order)
         stacked = collate_frames([ds[i] for i in order])
@@ -330,6 +353,10 @@ def test_batched_read_equals_stacked_items(tmp_path: Path) -> None:
             if a is not None:
                 assert a.dtype == b.dtype and torch.equal(a, b), name
         assert batched.image.is_contiguous(memory_format=torch.channels_last)
+        if "semantic" in optional:  # the centre pixel of each 8 x 16 cell of the 32 x 32 class map
+            stored = ds.episodes[0].array("semantic")[3]
+            assert batched.semantic is not None and batched.semantic.shape == (8, 4, 2)
+            assert batched.semantic[1].tolist() == stored[4::8, 8::16].tolist()
         assert collate_frames(batched) is batched
         loader = torch.utils.data.DataLoader(ds, batch_size=8, shuffle=False, collate_fn=collate_frames)
         first = next(iter(loader))
