@@ -393,3 +393,68 @@ def test_a_checkpoint_is_written_in_one_atomic_write_with_torch_saves_bytes(tmp_
         torch.save(payload, handle)
     assert (tmp_path / "run" / "last.pt").read_bytes() == (tmp_path / "handle.pt").read_bytes()
     assert [p.name for p in (tmp_path / "run").iterdir()] == ["last.pt"]  # no temporary file left
+
+
+def _augment(prob: float, brightness: float = 0.0, contrast: float = 0.0, noise: float = 0.0) -> Any:
+    from dtcp_bench.data.dataset import Normalisation
+    from dtcp_bench.train.loop import PhotometricAugment
+
+    config = replace(
+        TrainConfig(data=Path("unused")),
+        augment_prob=prob,
+        augment_brightness=brightness,
+        augment_contrast=contrast,
+        augment_noise=noise,
+    )
+    return PhotometricAugment(config, Normalisation())
+
+
+def test_photometric_augment_transforms() -> None:
+    """Each transform on its own, on mid-grey frames with a 0.1 ramp (pixel scale): a brightness shift moves
+    every pixel by the same amount in [−0.15, 0.15], a contrast change keeps each channel's mean and scales
+    the ramp by a factor in [0.75, 1.25], noise has std 0.03; prob 0 leaves the batch untouched, and the
+    result stays inside the valid pixel range."""
+    from dtcp_bench.data.dataset import Normalisation
+
+    norm = Normalisation()
+    ramp = np.linspace(0.45, 0.55, 64, dtype=np.float32)
+    pixels = np.broadcast_to(ramp[None, :, None], (64, 64, 3))
+    images = norm.batch(np.round(np.broadcast_to(pixels, (8, 64, 64, 3)) * 255).astype(np.uint8))
+    std = torch.tensor(norm.std).view(1, 3, 1, 1)
+    torch.manual_seed(0)
+    assert torch.equal(_augment(0.0, 0.15, 0.25, 0.03)(images.clone()), images)
+
+    shifted = (_augment(1.0, brightness=0.15)(images.clone()) - images) * std  # pixel scale
+    per_frame = shifted.flatten(1)
+    assert torch.allclose(per_frame, per_frame[:, :1].expand_as(per_frame), atol=1e-5)
+    assert float(per_frame.abs().max()) <= 0.15 + 1e-5 and float(per_frame[:, 0].std()) > 0.01
+
+    contrasted = _augment(1.0, contrast=0.25)(images.clone())
+    assert torch.allclose(contrasted.mean(dim=(2, 3)), images.mean(dim=(2, 3)), atol=1e-5)
+    ramp_ends = (images[..., -1] - images[..., 0]).flatten(1)
+    spread = (contrasted[..., -1] - contrasted[..., 0]).flatten(1) / ramp_ends
+    factors = spread[:, 0]
+    assert torch.allclose(spread, factors[:, None].expand_as(spread), atol=1e-4)
+    assert float(factors.min()) >= 0.75 - 1e-5 and float(factors.max()) <= 1.25 + 1e-5
+
+    noisy = ((_augment(1.0, noise=0.03)(images.clone()) - images) * std).flatten()
+    assert abs(float(noisy.std()) - 0.03) < 0.002 and abs(float(noisy.mean())) < 0.002
+
+    white = norm.batch(np.full((2, 8, 8, 3), 255, np.uint8))
+    brightened = _augment(1.0, brightness=0.15)(white.clone())
+    assert float((brightened * std + torch.tensor(norm.mean).view(1, 3, 1, 1)).max()) <= 1.0 + 1e-6
+
+
+def test_photometric_augment_touches_only_the_frames_it_fires_on() -> None:
+    """At prob 0.2 per transform about half the frames are touched (1 − 0.8³ = 0.49), the others keep their
+    values bit for bit, and the same torch seed gives the same batch."""
+    from dtcp_bench.data.dataset import Normalisation
+
+    images = Normalisation().batch(np.random.default_rng(0).integers(0, 256, (400, 8, 8, 3), dtype=np.uint8))
+    augment = _augment(0.2, 0.15, 0.25, 0.03)
+    torch.manual_seed(3)
+    first = augment(images.clone())
+    torch.manual_seed(3)
+    assert torch.equal(augment(images.clone()), first)
+    touched = (first != images).flatten(1).any(dim=1)
+    assert 0.40 < float(touched.float().mean()) < 0.58
