@@ -7,7 +7,10 @@ Run: ``python benchmarks/bench_train.py [--data DIR] [--model dtcp] [--steps N] 
   layout, batch 32 (TCP's), float32;
 - *today*: the whole batch read at once (``FrameDataset.__getitems__``), channels-last, ``--batch``
   (default 64, the study's), float32; and the same with bfloat16 autocast (``TrainConfig.bf16``; fast only
-  on a CPU with AVX512-BF16/AMX, like this one).
+  on a CPU with AVX512-BF16/AMX, like this one);
+- *recipe*: the product's own training step, ``dtcp-bench train --recipe study`` (``_Run.train_epoch``:
+  weighted sampling, speed noise, photometric augmentation, the semantic head and loss, bfloat16, the
+  finite checks, Adam, TensorBoard scalars), the figure a study's training runs at.
 
 ``--processes 2`` runs that many independent copies at once, one torch thread each, as the study trains (two
 runs at a time on two cores), and sums their samples/s. Without ``--data`` it writes a small synthetic dataset
@@ -52,6 +55,8 @@ def synthetic(root: Path, episodes: int = 4, frames: int = 120) -> Path:
                     "beta": np.array([2.0, 2.0], np.float32),
                     "value": np.float32(1.0),
                     "latent": rng.standard_normal(256).astype(np.float32),
+                    "semantic": rng.integers(0, 14, (128, 128), dtype=np.uint8),
+                    "expert_reason": np.int8(k % 3),
                 }
             )
         writer.close(
@@ -123,7 +128,50 @@ def measure(
     return {"samples_per_s": samples / (wait + compute), "loader_share": wait / (wait + compute)}
 
 
+def measure_recipe(root: str, model_kind: str, batch: int, steps: int, threads: int) -> dict[str, float]:
+    """samples/s and the loader's share of ``steps`` optimiser steps of the study recipe's training epoch."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    from dtcp_bench.train import TrainConfig
+    from dtcp_bench.train.loop import _Run
+    from dtcp_bench.train.recipes import recipe
+
+    torch.set_num_threads(threads)
+    fields, network = recipe("study")
+    wait = [0.0]
+    with tempfile.TemporaryDirectory() as out:
+        config = TrainConfig(
+            data=Path(root),
+            model=model_kind,
+            epochs=1,
+            network=TCPConfig(**network),
+            **{**fields, "batch_size": batch, "samples_per_epoch": batch * 2},
+        )
+        run = _Run(config, Path(out))
+        read = run.dataset.__getitems__
+
+        def timed_read(indices: Any) -> FrameItem:
+            start = time.perf_counter()
+            try:
+                return read(indices)
+            finally:
+                wait[0] += time.perf_counter() - start
+
+        run.dataset.__getitems__ = timed_read  # type: ignore[method-assign]  # the loader's only read
+        with SummaryWriter(out) as writer:
+            run.train_epoch(writer)  # two warm-up steps, not timed
+            run.samples_per_epoch = batch * steps
+            wait[0] = 0.0
+            start = time.perf_counter()
+            run.train_epoch(writer)
+            total = time.perf_counter() - start
+    return {"samples_per_s": batch * steps / total, "loader_share": wait[0] / total}
+
+
 def _measure(args: tuple[str, str, str, int, int, int]) -> dict[str, float]:
+    root, model_kind, variant, batch, steps, threads = args
+    if variant == "recipe":
+        return measure_recipe(root, model_kind, batch, steps, threads)
     return measure(*args)
 
 
@@ -135,15 +183,21 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=64, help="today's batch size (before: TCP's 32)")
     parser.add_argument("--threads", type=int, default=2, help="torch threads per process")
     parser.add_argument("--processes", type=int, default=1, help="independent copies at once, summed")
+    parser.add_argument("--variants", default="before,today,today_bf16,recipe", help="comma-separated")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
     figures: dict[str, dict[str, float]] = {}
     with tempfile.TemporaryDirectory() as tmp:
         root = str(args.data or synthetic(Path(tmp)))
-        for variant, batch in (("before", 32), ("today", args.batch), ("today_bf16", args.batch)):
+        wanted = args.variants.split(",")
+        unknown = sorted(set(wanted) - {"before", "today", "today_bf16", "recipe"})
+        if unknown:
+            parser.error(f"--variants: unknown {unknown}; choose from before, today, today_bf16, recipe")
+        for variant in wanted:
+            batch = 32 if variant == "before" else args.batch
             job = (root, args.model, variant, batch, args.steps, args.threads)
             if args.processes == 1:
-                results = [measure(*job)]
+                results = [_measure(job)]
             else:
                 with mp.get_context("spawn").Pool(args.processes) as pool:
                     results = pool.map(_measure, [job] * args.processes)
@@ -158,7 +212,7 @@ def main() -> None:
                 f"{f['samples_per_s']:.0f} samples/s, data loading {100 * f['loader_share']:.1f}% of a step",
                 flush=True,
             )
-    for variant in ("today", "today_bf16"):
+    for variant in (v for v in ("today", "today_bf16", "recipe") if v in figures and "before" in figures):
         ratio = figures[variant]["samples_per_s"] / figures["before"]["samples_per_s"]
         print(f"{variant} / before: {ratio:.2f}x (target: >= 500 samples/s on 2 cores, loader < 5%)")
     if args.json is not None:
