@@ -5,7 +5,9 @@ flag).
 
 from __future__ import annotations
 
+import bisect
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -22,6 +24,7 @@ LEADER_CLEARANCE = 0.4  # [m] lateral gap below which an actor ahead is followed
 APPROACH_HORIZON = 60.0  # [m] vehicles this close to a junction are "approaching" it
 RING_YIELD_TIME = 4.0  # [s] ring traffic this close in time to the merge point has priority
 CROSSING_CLEAR_DISTANCE = 14.0  # [m] at unsignalised crosswalks walkers wait while a vehicle is this close
+BOX_MARGIN = 1e-3  # [m] added to the corridor box: covers float rounding of its corners, never matters else
 
 
 class TownRoad(FastRoadMixin, Road):
@@ -44,9 +47,10 @@ class TownRoad(FastRoadMixin, Road):
         self.ego: Any = None  # the EgoVehicle, set by the env
         self.collision_log: list[CollisionEvent] = []
         self.pedestrians = PedestrianPlanner(self)
-        self._frame: tuple | None = None
+        self._frame: _FrameActors | None = None
         self.occupants: dict[str, dict[EdgeKey, list[int]]] = {}
         self.approaching: dict[str, list[tuple[int, EdgeKey, float, float]]] = {}
+        self._lane_floats: dict[int, tuple[Any, _LaneFloats | None]] = {}  # id(lane) -> (lane, floats)
 
     # ---------------------------------------------------------------- per-frame bookkeeping
     def act(self) -> None:
@@ -60,15 +64,12 @@ class TownRoad(FastRoadMixin, Road):
         self._frame = None
 
     # ---------------------------------------------------------------- car following
-    def _frame_arrays(self) -> tuple[list, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def _frame_actors(self) -> _FrameActors:
         """Everything that can lead a car, with positions, headings and half sizes, read once per frame."""
         if self._frame is None:
-            objs = [o for o in self.vehicles + self.objects if getattr(o, "collidable", True)]
-            pos = np.array([o.position for o in objs], dtype=float).reshape(-1, 2)
-            heading = np.array([o.heading for o in objs], dtype=float)
-            half_l = np.array([o.LENGTH / 2 for o in objs])
-            half_w = np.array([o.WIDTH / 2 for o in objs])
-            self._frame = (objs, pos, heading, half_l, half_w)
+            self._frame = _FrameActors.take(
+                [o for o in self.vehicles + self.objects if getattr(o, "collidable", True)]
+            )
         return self._frame
 
     def leader(self, vehicle, lane, s_from: float) -> tuple[Any, float]:
@@ -77,26 +78,43 @@ class TownRoad(FastRoadMixin, Road):
         Unlike highway-env's ``neighbour_vehicles`` (anything within a lane width + 1 m of the centre line),
         an actor counts only if its lateral extent comes within LEADER_CLEARANCE of the follower's half
         width: cars meeting on a narrow street, or an ego nudging past an obstacle, do not stop each other.
-        Returns (actor, its longitudinal position on ``lane``) or (None, inf).
+        Returns (actor, its longitudinal position on ``lane``) or (None, inf); of actors at the same
+        position, the first in the road's order.
+
+        Only the actors inside a box around the lane's corridor are examined (every qualifying actor is
+        inside it: the corridor is at most half the follower's width + the largest half length + half width
+        in the frame + the clearance wide), each in plain float arithmetic; the road's ~35 actors are too
+        few for numpy's per-call cost to pay.
         """
-        objs, pos, heading, half_l, half_w = self._frame_arrays()
-        if not objs:
+        frame = self._frame_actors()
+        if not frame.objects:
             return None, math.inf
-        s, lat = _lane_coordinates(lane, pos)
-        lane_heading = _lane_headings(lane, s)
-        rel = heading - lane_heading
-        lateral_extent = np.abs(np.sin(rel)) * half_l + np.abs(np.cos(rel)) * half_w
-        ok = (
-            (np.abs(lat) <= vehicle.WIDTH / 2 + lateral_extent + LEADER_CLEARANCE)
-            & (s >= s_from)
-            & (s < lane.length + vehicle.LENGTH / 2)
-        )
+        s_end = lane.length + vehicle.LENGTH / 2
+        reach = vehicle.WIDTH / 2 + frame.max_extent + LEADER_CLEARANCE + BOX_MARGIN
+        entry = self._lane_floats.get(id(lane))
+        if entry is None or entry[0] is not lane:
+            entry = self._lane_floats[id(lane)] = (lane, _LaneFloats.of(lane))
+        g = entry[1]
+        box = None if g is None else g.corridor_box(s_from, s_end, reach)
+        if box is None:
+            candidates: Any = range(len(frame.objects))
+        else:
+            candidates = frame.inside(*box)
         best, best_s = None, math.inf
-        for k in np.flatnonzero(ok).tolist():
-            o = objs[k]
-            if o is vehicle or s[k] >= best_s:
+        for k in candidates:
+            o = frame.objects[k]
+            if o is vehicle:
                 continue
-            best, best_s = o, float(s[k])
+            x, y = frame.positions[k]
+            s, lat, lane_heading = _lane_frame(lane, x, y) if g is None else g.lane_frame(x, y)
+            if not s_from <= s < s_end or s >= best_s:
+                continue
+            rel = frame.headings[k] - lane_heading
+            lateral_extent = (
+                abs(math.sin(rel)) * frame.half_lengths[k] + abs(math.cos(rel)) * frame.half_widths[k]
+            )
+            if abs(lat) <= vehicle.WIDTH / 2 + lateral_extent + LEADER_CLEARANCE:
+                best, best_s = o, s
         return best, best_s
 
     def _handle_pair(self, a, b, dt: float) -> None:
@@ -252,28 +270,113 @@ class PedestrianPlanner:
         return allowed
 
 
-def _lane_coordinates(lane, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Vectorised ``lane.local_coordinates`` for straight and circular lanes (other lanes: per point)."""
-    if type(lane) is StraightLane:  # not SineLane, a subclass with its own geometry
-        delta = points - lane.start
-        return delta @ lane.direction, delta @ lane.direction_lateral
-    if type(lane) is CircularLane:
-        delta = points - lane.center
-        phi = np.arctan2(delta[:, 1], delta[:, 0])
-        phi = lane.start_phase + ((phi - lane.start_phase + np.pi) % (2 * np.pi) - np.pi)
-        r = np.hypot(delta[:, 0], delta[:, 1])
-        return lane.direction * (phi - lane.start_phase) * lane.radius, lane.direction * (lane.radius - r)
-    coords = np.array([lane.local_coordinates(p) for p in points]).reshape(-1, 2)
-    return coords[:, 0], coords[:, 1]
+@dataclass(frozen=True)
+class _FrameActors:
+    """The actors that can lead a car in one frame, as plain floats."""
+
+    objects: list[Any]
+    positions: list[tuple[float, float]]
+    headings: list[float]
+    half_lengths: list[float]
+    half_widths: list[float]
+    max_extent: float  # [m] the largest half length + half width: no footprint reaches farther sideways
+    by_x: list[int]  # indices of the actors with a finite position, in order of x
+    xs: list[float]  # their x, sorted
+
+    @classmethod
+    def take(cls, objects: list[Any]) -> _FrameActors:
+        half_lengths = [float(o.LENGTH) / 2 for o in objects]
+        half_widths = [float(o.WIDTH) / 2 for o in objects]
+        positions = [(float(o.position[0]), float(o.position[1])) for o in objects]
+        by_x = sorted(
+            (k for k, (x, y) in enumerate(positions) if math.isfinite(x) and math.isfinite(y)),
+            key=lambda k: positions[k][0],
+        )
+        return cls(
+            objects=objects,
+            positions=positions,
+            headings=[float(o.heading) for o in objects],
+            half_lengths=half_lengths,
+            half_widths=half_widths,
+            max_extent=max((a + b for a, b in zip(half_lengths, half_widths, strict=True)), default=0.0),
+            by_x=by_x,
+            xs=[positions[k][0] for k in by_x],
+        )
+
+    def inside(self, x0: float, y0: float, x1: float, y1: float) -> list[int]:
+        """Indices of the actors inside the box, in the road's order (an actor off the map is never)."""
+        lo, hi = bisect.bisect_left(self.xs, x0), bisect.bisect_right(self.xs, x1)
+        return sorted(k for k in self.by_x[lo:hi] if y0 <= self.positions[k][1] <= y1)
 
 
-def _lane_headings(lane, s: np.ndarray) -> np.ndarray | float:
-    if type(lane) is StraightLane:  # not SineLane, a subclass with its own geometry
-        return float(lane.heading)
-    if type(lane) is CircularLane:
-        phi = lane.direction * s / lane.radius + lane.start_phase
-        return phi + np.pi / 2 * lane.direction
-    return np.array([lane.heading_at(x) for x in s])
+@dataclass(frozen=True)
+class _LaneFloats:
+    """A straight or circular lane's geometry as Python floats (numpy scalars cost ~10x per operation), for
+    the car-following queries: highway-env's ``local_coordinates`` and ``heading_at`` in float arithmetic."""
+
+    straight: bool
+    a: tuple[float, float]  # straight: start; circular: centre
+    d: tuple[float, float]  # straight: direction (unit)
+    lat: tuple[float, float]  # straight: lateral direction (unit)
+    heading: float  # straight: the lane's heading
+    radius: float  # circular
+    start_phase: float  # circular
+    direction: float  # circular: +1 or -1
+
+    @classmethod
+    def of(cls, lane) -> _LaneFloats | None:
+        """The floats of a StraightLane or CircularLane (not subclasses: SineLane has its own geometry)."""
+        if type(lane) is StraightLane:
+            return cls(
+                True,
+                (float(lane.start[0]), float(lane.start[1])),
+                (float(lane.direction[0]), float(lane.direction[1])),
+                (float(lane.direction_lateral[0]), float(lane.direction_lateral[1])),
+                float(lane.heading),
+                0.0,
+                0.0,
+                0.0,
+            )
+        if type(lane) is CircularLane:
+            return cls(
+                False,
+                (float(lane.center[0]), float(lane.center[1])),
+                (0.0, 0.0),
+                (0.0, 0.0),
+                0.0,
+                float(lane.radius),
+                float(lane.start_phase),
+                float(lane.direction),
+            )
+        return None
+
+    def corridor_box(self, s_from: float, s_end: float, reach: float) -> tuple[float, float, float, float]:
+        """(x0, y0, x1, y1): a world box holding every point within ``reach`` of the centre line between
+        ``s_from`` and ``s_end`` (for an arc, of the whole circle: arcs are short, the box is small)."""
+        if not self.straight:
+            r = self.radius + reach
+            return self.a[0] - r, self.a[1] - r, self.a[0] + r, self.a[1] + r
+        xa, xb = self.a[0] + self.d[0] * s_from, self.a[0] + self.d[0] * s_end
+        ya, yb = self.a[1] + self.d[1] * s_from, self.a[1] + self.d[1] * s_end
+        wx, wy = abs(self.lat[0]) * reach, abs(self.lat[1]) * reach
+        return min(xa, xb) - wx, min(ya, yb) - wy, max(xa, xb) + wx, max(ya, yb) + wy
+
+    def lane_frame(self, x: float, y: float) -> tuple[float, float, float]:
+        """(longitudinal, lateral, heading of the lane there) of the point (x, y)."""
+        ex, ey = x - self.a[0], y - self.a[1]
+        if self.straight:
+            return ex * self.d[0] + ey * self.d[1], ex * self.lat[0] + ey * self.lat[1], self.heading
+        phi = math.atan2(ey, ex)
+        phi = self.start_phase + ((phi - self.start_phase + math.pi) % (2 * math.pi) - math.pi)
+        s = self.direction * (phi - self.start_phase) * self.radius
+        heading = self.direction * s / self.radius + self.start_phase + math.pi / 2 * self.direction
+        return s, self.direction * (self.radius - math.hypot(ex, ey)), heading
+
+
+def _lane_frame(lane, x: float, y: float) -> tuple[float, float, float]:
+    """``_LaneFloats.lane_frame`` for a lane of another shape, through highway-env's own methods."""
+    s, lat = (float(v) for v in lane.local_coordinates(np.array([x, y])))
+    return s, lat, float(lane.heading_at(s))
 
 
 def _point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:

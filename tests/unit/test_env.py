@@ -476,3 +476,47 @@ def test_light_states_are_each_approaches_light_state_overrides_included():
         assert traffic.light_states(time)[n - 1] == LightState.RED
         traffic.overrides.clear()
         assert traffic.light_states(time) == tuple(traffic.light_state(i, time) for i in range(n))
+
+
+def _leader_by_definition(road, vehicle, lane, s_from):
+    """``TownRoad.leader`` by its definition, over every actor with highway-env's own lane geometry."""
+    best, best_s = None, math.inf
+    for o in road.vehicles + road.objects:
+        if not getattr(o, "collidable", True) or o is vehicle:
+            continue
+        s, lat = lane.local_coordinates(o.position)
+        rel = o.heading - lane.heading_at(s)
+        extent = abs(math.sin(rel)) * o.LENGTH / 2 + abs(math.cos(rel)) * o.WIDTH / 2
+        if abs(lat) <= vehicle.WIDTH / 2 + extent + 0.4 and s_from <= s < lane.length + vehicle.LENGTH / 2:
+            if s < best_s:
+                best, best_s = o, float(s)
+    return best, best_s
+
+
+@pytest.mark.parametrize("town", ["town05_mixed", "town06_ring"])  # straight lanes and roundabout arcs
+def test_leader_is_the_nearest_actor_in_the_corridor_by_definition(town):
+    """Over 60 steps of a held-out town's traffic, for every car on its lane and the next one: the leader
+    (found among the actors in a box around the corridor, in float arithmetic) is the one the definition
+    gives over every actor with highway-env's geometry, at the same position to 1e-9 m."""
+    env = RouteDriveEnv(
+        config={"town": town, "vehicles": 20, "cyclists": 2, "pedestrians": 12, "render_camera": False}
+    )
+    env.reset(seed=3)
+    road = env.unwrapped.road
+    checked = found = 0
+    for _ in range(60):
+        env.step(np.array([0.4, 0.0, 0.0]))
+        road._frame = None
+        for v in road.vehicles:
+            if not isinstance(v, TownVehicle):
+                continue
+            lane = road.network.get_lane(v.lane_index)
+            s = lane.local_coordinates(v.position)[0]
+            for query_lane, s_from in ((lane, s), (lane, s - 30.0), (lane, 0.0)):
+                got, got_s = road.leader(v, query_lane, s_from)
+                want, want_s = _leader_by_definition(road, v, query_lane, s_from)
+                assert got is want
+                assert got_s == pytest.approx(want_s, abs=1e-9) if want is not None else got_s == math.inf
+                checked += 1
+                found += want is not None
+    assert checked > 1000 and found > 100  # the scenes do have leaders to find
