@@ -487,9 +487,9 @@ def _leader_by_definition(road, vehicle, lane, s_from):
         s, lat = lane.local_coordinates(o.position)
         rel = o.heading - lane.heading_at(s)
         extent = abs(math.sin(rel)) * o.LENGTH / 2 + abs(math.cos(rel)) * o.WIDTH / 2
-        if abs(lat) <= vehicle.WIDTH / 2 + extent + 0.4 and s_from <= s < lane.length + vehicle.LENGTH / 2:
-            if s < best_s:
-                best, best_s = o, float(s)
+        in_corridor = abs(lat) <= vehicle.WIDTH / 2 + extent + 0.4
+        if in_corridor and s_from <= s < lane.length + vehicle.LENGTH / 2 and s < best_s:
+            best, best_s = o, float(s)
     return best, best_s
 
 
