@@ -32,6 +32,8 @@ from highway_env.road.lane import AbstractLane, CircularLane, StraightLane
 from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.objects import Landmark, RoadObject
 
+from dtcp_bench.world.fast_kernels import ROW_WIDTH, near_candidates
+
 LaneIndex = tuple[str, str, int]
 
 # Error bounds. The vectorised values differ from upstream's by a few ulps of the magnitudes involved (≈1e-16
@@ -158,11 +160,18 @@ class _LaneTable:
         return table
 
     def subset(self, rows: np.ndarray) -> _NearLanes:
-        """The lanes at ``rows`` (ascending: the network's order is kept), their geometry as Python floats."""
+        """The lanes at ``rows`` (ascending: the network's order is kept), their geometry as Python floats
+        and as the compiled query's (n, ROW_WIDTH) array."""
+        floats = [self._row_py(i) for i in rows.tolist()]
+        packed = np.zeros((len(floats), ROW_WIDTH))
+        for k, row in enumerate(floats):
+            packed[k, : len(row)] = row
         return _NearLanes(
             indexes=[self.indexes[i] for i in rows.tolist()],
             lanes=[self.lanes[i] for i in rows.tolist()],
-            rows=[self._row_py(i) for i in rows.tolist()],
+            rows=floats,
+            packed=packed,
+            found=np.empty(len(floats), dtype=np.intp),
         )
 
     def _row_py(self, row: int) -> tuple[float, ...]:
@@ -233,6 +242,15 @@ class _NearLanes:
     indexes: list[LaneIndex]
     lanes: list[AbstractLane]
     rows: list[tuple[float, ...]]  # see _LaneTable._row_py
+    packed: np.ndarray  # the rows as one float array, zero-padded (fast_kernels.near_candidates)
+    found: np.ndarray  # scratch for the compiled query's candidate rows
+
+    def candidates(self, x: float, y: float, heading: float | None, slack: float) -> tuple[float, list[int]]:
+        """(the best approximate distance, the rows within ``slack`` of it), compiled: the same formulas
+        and bound as :meth:`approximate_list`."""
+        h = 0.0 if heading is None else heading
+        best, n = near_candidates(self.packed, x, y, h, heading is not None, slack, self.found)
+        return best, self.found[:n].tolist()
 
     def approximate_list(self, x: float, y: float, heading: float | None) -> list[float]:
         """:meth:`_LaneTable.approximate_distances` of these lanes, in Python floats (same formulas, same
@@ -326,13 +344,10 @@ class FastNetworkMixin(RoadNetwork):
         finite = math.isfinite(x) and math.isfinite(y) and (h is None or math.isfinite(h))
         near = table.near(x, y) if finite else None
         if near is not None:
-            near_d = near.approximate_list(x, y, h)
-            best = min(near_d)
+            best, rows = near.candidates(x, y, h, 2 * tol)
             # every lane not in `near` is farther than GRID_MARGIN: with the best one nearer (tolerances
             # and the boxes' rounding aside) none of them can be a candidate below
             if best + 4 * tol + 1e-6 < GRID_MARGIN:
-                limit = best + 2 * tol
-                rows = [k for k, d in enumerate(near_d) if d <= limit]
                 if len(rows) == 1:
                     return near.indexes[rows[0]]
                 exact = [near.lanes[k].distance_with_heading(position, heading) for k in rows]

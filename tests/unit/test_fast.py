@@ -137,6 +137,30 @@ def test_closest_lane_grid_scans_few_lanes_and_falls_back_far_from_roads():
     assert fast.get_closest_lane_index(far, 0.3) == stock_closest(fast, far, 0.3)
 
 
+def test_compiled_near_lane_query_keeps_the_python_loops_candidates():
+    """The compiled query of a grid cell's lanes gives the best approximate distance of the Python loop
+    (to far below the tolerance) and the same candidate lanes, with and without a heading, on straight
+    lanes and roundabout arcs."""
+    town = load_town("town06_ring")
+    table = town_network(town).lane_table()
+    checked = 0
+    for k, (p, heading) in enumerate(_queries(town, 3000, seed=4)):
+        x, y = float(p[0]), float(p[1])
+        near = table.near(x, y)
+        if near is None:
+            continue
+        h = None if k % 2 else heading
+        tol = table.tolerance(x, y, h)
+        listed = near.approximate_list(x, y, h)
+        best, rows = near.candidates(x, y, h, 2 * tol)
+        assert abs(best - min(listed)) < 1e-9
+        assert rows == [k for k, d in enumerate(listed) if d <= min(listed) + 2 * tol]
+        checked += 1
+    assert checked > 2000
+    kinds = {row[0] for near in table.cells.values() if near is not None for row in near.rows}
+    assert kinds == {0.0, 1.0}  # both lane shapes were met
+
+
 def test_closest_lane_grid_leaves_out_only_lanes_beyond_the_margin(monkeypatch):
     """A lane outside the cell's list is only ever farther than the margin; at the margin it is scanned."""
     monkeypatch.setattr(fast, "GRID_CELL", 16.0)  # [m] the geometry below is drawn for these
