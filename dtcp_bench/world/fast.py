@@ -317,7 +317,7 @@ class FastNetworkMixin(RoadNetwork):
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)
-        _check_mro(cls, FastNetworkMixin, RoadNetwork, ("get_closest_lane_index",))
+        _check_mro(cls, FastNetworkMixin, RoadNetwork, ("get_closest_lane_index", "next_lane"))
 
     def invalidate_lane_cache(self) -> None:
         self._lane_table = None
@@ -331,6 +331,34 @@ class FastNetworkMixin(RoadNetwork):
         if table is None or table.graph_size != len(self.graph):
             table = self._lane_table = _LaneTable.build(self)
         return table
+
+    def next_lane(
+        self,
+        current_index: LaneIndex,
+        route: Any = None,
+        position: np.ndarray | None = None,
+        np_random: Any = np.random,
+    ) -> LaneIndex:
+        """Upstream's ``next_lane`` without its geometry where the answer does not depend on it: the route
+        names the next road and it has as many lanes as the current one, so upstream keeps the lane id (or
+        the route's) and discards the distance it computes (4 in 5 calls in a town). The route is popped as
+        upstream pops it. Any other case is upstream's own code."""
+        if not self.fast_paths or not route or position is None:
+            return super().next_lane(current_index, route, position, np_random)
+        _from, _to, _id = current_index
+        drop = route[0][:2] == current_index[:2]  # upstream: "we just finished the first step", popped
+        ahead = route[1] if drop and len(route) > 1 else (None if drop else route[0])
+        if ahead is None or ahead[0] != _to:
+            return super().next_lane(current_index, route, position, np_random)
+        _, next_to, next_id = ahead
+        here, there = self.graph.get(_from, {}).get(_to), self.graph.get(_to, {}).get(next_to)
+        lane_id = _id if next_id is None else next_id
+        same_count = here is not None and there is not None and len(here) == len(there)
+        if not same_count or not (0 <= _id < len(here) and 0 <= lane_id < len(there)):  # type: ignore[arg-type]
+            return super().next_lane(current_index, route, position, np_random)  # upstream's errors too
+        if drop:
+            route.pop(0)
+        return _to, next_to, lane_id
 
     def get_closest_lane_index(self, position: np.ndarray, heading: float | None = None) -> LaneIndex:
         if not self.fast_paths:

@@ -161,6 +161,39 @@ def test_compiled_near_lane_query_keeps_the_python_loops_candidates():
     assert kinds == {0.0, 1.0}  # both lane shapes were met
 
 
+@pytest.mark.parametrize("town_name", ["town05_mixed", "town06_ring"])
+def test_next_lane_matches_stock_and_pops_the_route_as_stock_does(town_name):
+    """For every lane of a town and every road after it, with routes that name the next road (with and
+    without a lane id, with the current road still first), that do not, or that are empty: the same next
+    lane as upstream's ``next_lane`` (or the same error), and the route list left the same."""
+    town = load_town(town_name)
+    net = town_network(town)
+    rng = np.random.default_rng(1)
+    checked = 0
+    for _from, to_dict in net.graph.items():
+        for _to, lanes in to_dict.items():
+            for _id, lane in enumerate(lanes):
+                position = lane.position(rng.uniform(0, lane.length), rng.uniform(-1.5, 1.5))
+                routes: list[list] = [[], [(_from, _to, _id)], [("nowhere", "else", None)]]
+                for next_to, next_lanes in net.graph.get(_to, {}).items():
+                    for next_id in (None, 0, len(next_lanes) - 1, len(next_lanes)):
+                        routes.append([(_to, next_to, next_id)])
+                        routes.append([(_from, _to, _id), (_to, next_to, next_id), (next_to, "x", None)])
+                for route in routes:
+                    fast_route, stock_route = list(route), list(route)
+                    try:
+                        want: object = RoadNetwork.next_lane(net, (_from, _to, _id), stock_route, position)
+                    except (KeyError, IndexError) as exc:
+                        want = type(exc)
+                    try:
+                        got: object = net.next_lane((_from, _to, _id), fast_route, position)
+                    except (KeyError, IndexError) as exc:
+                        got = type(exc)
+                    assert got == want and fast_route == stock_route, (route, got, want)
+                    checked += 1
+    assert checked > 500
+
+
 def test_closest_lane_grid_leaves_out_only_lanes_beyond_the_margin(monkeypatch):
     """A lane outside the cell's list is only ever farther than the margin; at the margin it is scanned."""
     monkeypatch.setattr(fast, "GRID_CELL", 16.0)  # [m] the geometry below is drawn for these
