@@ -9,6 +9,7 @@ from that.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 from highway_env.vehicle.behavior import IDMVehicle
@@ -164,11 +165,19 @@ class TownVehicle(IDMVehicle):
 
     def allowed_lanes(self) -> set[int] | None:
         """Lanes of the current road from which the route's next edge can be reached (None: any lane)."""
-        net = self.road.network
         lane_from, lane_to, _ = self.target_lane_index
         nxt = next((e for e in (self.route or []) if e[0] == lane_to), None)
         if nxt is None:
             return None
+        cache = self.road.allowed_lanes_cache  # geometry alone decides, and the town's never changes
+        key = (lane_from, lane_to, nxt[0], nxt[1])
+        if key not in cache:
+            cache[key] = self._allowed_lanes(lane_from, lane_to, nxt)
+        allowed = cache[key]
+        return None if allowed is None else set(allowed)
+
+    def _allowed_lanes(self, lane_from: str, lane_to: str, nxt: Any) -> frozenset[int] | None:
+        net = self.road.network
         starts = [ln.position(0.0, 0.0) for ln in net.graph[nxt[0]][nxt[1]]]
         lanes = net.graph[lane_from][lane_to]
         allowed = {
@@ -176,7 +185,7 @@ class TownVehicle(IDMVehicle):
             for i, ln in enumerate(lanes)
             if min(float(np.hypot(*(ln.position(ln.length, 0.0) - p))) for p in starts) < 0.5
         }
-        return allowed if allowed and len(allowed) < len(lanes) else None
+        return frozenset(allowed) if allowed and len(allowed) < len(lanes) else None
 
     def _obligatory_lane_change(self, lane, s: float, lane_id: int, allowed: set[int]) -> None:
         """Move one lane towards a lane the route needs when the gap is safe; wait before the end if not."""

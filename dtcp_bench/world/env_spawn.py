@@ -99,6 +99,7 @@ def sweep_background(road: TownRoad, town: Town) -> tuple[list[Any], int, int]:
     the town, after a crash or when stuck behind an obstacle; a walker after a crash."""
     keep = []
     removed = removed_walkers = 0
+    obstacles = [o for o in road.vehicles + road.objects if isinstance(o, StaticObstacle)]
     for v in road.vehicles:
         if isinstance(v, TownVehicle):
             info = town.edges.get((v.lane_index[0], v.lane_index[1]))
@@ -111,7 +112,7 @@ def sweep_background(road: TownRoad, town: Town) -> tuple[list[Any], int, int]:
             if (
                 at_sink
                 or (v.crash_time is not None and road.time - v.crash_time > CRASH_CLEAR_TIME)
-                or _stuck_behind_obstacle(road, v)
+                or _stuck_behind_obstacle(road, v, obstacles)
             ):
                 removed += 1
                 continue
@@ -126,11 +127,14 @@ def sweep_background(road: TownRoad, town: Town) -> tuple[list[Any], int, int]:
     return keep, removed, removed_walkers
 
 
-def _stuck_behind_obstacle(road: TownRoad, v: TownVehicle) -> bool:
+def _stuck_behind_obstacle(road: TownRoad, v: TownVehicle, obstacles: Sequence[StaticObstacle]) -> bool:
     """A background car queued behind a static obstacle turns off (is replaced elsewhere) after a while,
-    as leaderboard traffic never queues behind scenario props; only the ego has to get past them."""
+    as leaderboard traffic never queues behind scenario props; only the ego has to get past them.
+    ``obstacles``: the road's static obstacles (without one within 20 m the neighbour search is skipped)."""
     if v.stopped_time < STUCK_BEHIND_OBSTACLE_TIME:
         return False
+    if not any(np.linalg.norm(o.position - v.position) < 20.0 for o in obstacles):
+        return False  # queued at a light or behind cars: no obstacle can be the car in front within 20 m
     front, _ = road.neighbour_vehicles(v, v.target_lane_index)
     if not isinstance(front, StaticObstacle):
         return False

@@ -51,6 +51,8 @@ class TownRoad(FastRoadMixin, Road):
         self.occupants: dict[str, dict[EdgeKey, list[int]]] = {}
         self.approaching: dict[str, list[tuple[int, EdgeKey, float, float]]] = {}
         self._lane_floats: dict[int, tuple[Any, _LaneFloats | None]] = {}  # id(lane) -> (lane, floats)
+        # TownVehicle.allowed_lanes: (road from, to, next edge from, to) -> lane ids of the road, or None
+        self.allowed_lanes_cache: dict[tuple[str, str, str, str], frozenset[int] | None] = {}
 
     # ---------------------------------------------------------------- per-frame bookkeeping
     def act(self) -> None:

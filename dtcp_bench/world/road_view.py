@@ -31,6 +31,7 @@ class ActorRoad(Protocol):
     network: Any  # the town's TownNetwork (a highway-env RoadNetwork)
     np_random: np.random.RandomState
     vehicles: list[Any]
+    allowed_lanes_cache: dict[tuple[str, str, str, str], frozenset[int] | None]
 
     def neighbour_vehicles(self, vehicle: Any, lane_index: Any = None) -> tuple[Any, Any]: ...
 

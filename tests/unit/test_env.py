@@ -520,3 +520,32 @@ def test_leader_is_the_nearest_actor_in_the_corridor_by_definition(town):
                 checked += 1
                 found += want is not None
     assert checked > 1000 and found > 100  # the scenes do have leaders to find
+
+
+@pytest.mark.parametrize(
+    ("obstacle_ahead", "stopped_for", "swept"),
+    [(8.0, 6.0, True), (8.0, 4.0, False), (None, 60.0, False), (25.0, 60.0, False)],
+)
+def test_background_car_stuck_behind_an_obstacle_turns_off(obstacle_ahead, stopped_for, swept):
+    """A background car stopped 5 s or more with a static obstacle as the car in front, within 20 m, leaves
+    the road; one stopped less long, with nothing in front, or with the obstacle 25 m ahead stays."""
+    from dtcp_bench.world.actors import StaticObstacle
+    from dtcp_bench.world.env_spawn import sweep_background
+
+    env = lite_env(**QUIET)
+    env.reset(seed=0)
+    road = env.unwrapped.road
+    town = env.unwrapped.town
+    edge = next(e for e in sorted(town.road_edges()) if town.network.graph[e[0]][e[1]][0].length > 60)
+    lane = town.network.graph[edge[0]][edge[1]][0]
+    car = TownVehicle(
+        road, lane.position(10.0, 0.0), lane.heading_at(10.0), 0.0, target_lane_index=(*edge, 0)
+    )
+    car.route = [(*edge, 0)]
+    car.stopped_time = stopped_for
+    road.vehicles.append(car)
+    if obstacle_ahead is not None:
+        s = 10.0 + obstacle_ahead
+        road.objects.append(StaticObstacle(road, lane.position(s, 0.0), lane.heading_at(s)))
+    keep, removed, _ = sweep_background(road, town)
+    assert (car not in keep) is swept and removed == int(swept)
