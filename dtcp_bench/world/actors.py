@@ -100,7 +100,7 @@ class TownVehicle(IDMVehicle):
         self.follow_road()
         lane_from, lane_to, lane_id = self.target_lane_index
         lane = self.road.network.get_lane(self.target_lane_index)
-        s = lane.local_coordinates(self.position)[0]
+        s, lat = self.road.lane_coordinates(lane, self.position)
         self.lane_wait_at = None
         multi_lane = len(self.road.network.graph[lane_from][lane_to]) > 1
         on_road = self.road.town.edges.get((lane_from, lane_to)) is not None and (
@@ -120,9 +120,9 @@ class TownVehicle(IDMVehicle):
                 self.target_lane_index = (lane_from, lane_to, lane_id)  # never leave a lane the route needs
         if self.target_lane_index[2] != lane_id:
             lane = self.road.network.get_lane(self.target_lane_index)
-            s = lane.local_coordinates(self.position)[0]
+            s, lat = self.road.lane_coordinates(lane, self.position)
         self._next_lane_cache = self.next_route_lane()
-        steering = _clip(self.steering_control(self.target_lane_index), self.MAX_STEERING_ANGLE)
+        steering = _clip(self._steer(lane, s, lat), self.MAX_STEERING_ANGLE)
         acceleration = _clip(self.longitudinal(lane, s), self.ACC_MAX)
         self._next_lane_cache = None
         Vehicle.act(self, {"steering": steering, "acceleration": acceleration})
@@ -131,7 +131,10 @@ class TownVehicle(IDMVehicle):
         """highway-env's cascaded lane-keeping controller (ControlledVehicle.steering_control), same formula,
         written with scalar ``math`` instead of numpy calls on scalars (the probe's IDM ``act()`` cost)."""
         target_lane = self.road.network.get_lane(target_lane_index)
-        s, lat = target_lane.local_coordinates(self.position)
+        return self._steer(target_lane, *self.road.lane_coordinates(target_lane, self.position))
+
+    def _steer(self, target_lane, s: float, lat: float) -> float:
+        """``steering_control`` with the car's coordinates on ``target_lane`` already known."""
         future_heading = target_lane.heading_at(s + self.speed * self.TAU_PURSUIT)
         speed = _not_zero(self.speed)
         lateral_speed_command = -self.KP_LATERAL * lat

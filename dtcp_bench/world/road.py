@@ -74,6 +74,22 @@ class TownRoad(FastRoadMixin, Road):
             )
         return self._frame
 
+    def _floats_of(self, lane) -> _LaneFloats | None:
+        entry = self._lane_floats.get(id(lane))
+        if entry is None or entry[0] is not lane:
+            entry = self._lane_floats[id(lane)] = (lane, _LaneFloats.of(lane))
+        return entry[1]
+
+    def lane_coordinates(self, lane, position) -> tuple[float, float]:
+        """``lane.local_coordinates(position)`` in float arithmetic (straight and circular lanes; others
+        through highway-env): the town's own rules call it several times per car and step."""
+        g = self._floats_of(lane)
+        if g is None:
+            s, lat = lane.local_coordinates(position)
+            return float(s), float(lat)
+        s, lat, _ = g.lane_frame(float(position[0]), float(position[1]))
+        return s, lat
+
     def leader(self, vehicle, lane, s_from: float) -> tuple[Any, float]:
         """The nearest actor ahead of ``s_from`` on ``lane`` whose footprint overlaps the follower's corridor.
 
@@ -93,10 +109,7 @@ class TownRoad(FastRoadMixin, Road):
             return None, math.inf
         s_end = lane.length + vehicle.LENGTH / 2
         reach = vehicle.WIDTH / 2 + frame.max_extent + LEADER_CLEARANCE + BOX_MARGIN
-        entry = self._lane_floats.get(id(lane))
-        if entry is None or entry[0] is not lane:
-            entry = self._lane_floats[id(lane)] = (lane, _LaneFloats.of(lane))
-        g = entry[1]
+        g = self._floats_of(lane)
         box = None if g is None else g.corridor_box(s_from, s_end, reach)
         if box is None:
             candidates: Any = range(len(frame.objects))
@@ -158,7 +171,7 @@ class TownRoad(FastRoadMixin, Road):
                 if town.junctions[jid].kind == JunctionKind.TERMINAL:
                     continue
                 lane = self.network.get_lane(index)
-                dist = lane.length - lane.local_coordinates(v.position)[0]
+                dist = lane.length - self.lane_coordinates(lane, v.position)[0]
                 if dist > APPROACH_HORIZON:
                     continue
                 connector = self._planned_connector(v, node)
