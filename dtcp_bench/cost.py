@@ -42,14 +42,15 @@ class UnitCosts:
     source: str  # where they were measured
 
 
-# The quick study of the README (runs/study/quick, commit e69ef9c, idle 2-core machine), through calibrate()
+# The quick study of the README (runs/study/quick_s13, commit 35174ff, idle 2-core machine), through
+# calibrate(); the one before it (commit e69ef9c) gave 7.96, 9.03, 34.94, 0.00631 and 1644.0
 MEASURED = UnitCosts(
-    expert_s_per_km=7.96,
-    collect_s_per_km=9.03,
-    student_s_per_km=34.94,
-    train_s_per_sample=0.00631,
+    expert_s_per_km=6.54,
+    collect_s_per_km=6.29,
+    student_s_per_km=24.91,
+    train_s_per_sample=0.00582,
     frames_per_km=1644.0,
-    source="quick study, commit e69ef9c, idle 2-core machine (README)",
+    source="quick study, commit 35174ff, idle 2-core machine (README)",
 )
 
 
@@ -351,8 +352,8 @@ def render(
         f"{1000 * costs.train_s_per_sample:.2f} core-ms/sample ({1 / costs.train_s_per_sample:.0f} samples/s "
         f"per core), {costs.frames_per_km:.0f} frames/km.",
         "- A training sample costs what it cost in the calibrating study's recipe (network, batch, "
-        "precision): bench_train measured TCP's float32 batch-32 step 1.74x slower per sample than the "
-        "study's bfloat16 batch-64 one."
+        "precision): bench_train measured TCP's float32 batch-32 step 1.6-1.8x slower per sample than the "
+        "study recipe's own bfloat16 batch-64 epoch."
         " A student's km costs depend on how it drives (a weak one times out).",
         f"- The {ray_workers}-worker column prices route runs, episodes and training runs spread over "
         "one-core workers, as `study --backend ray` runs them on a cluster of that size (training runs "
