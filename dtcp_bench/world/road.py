@@ -50,7 +50,7 @@ class TownRoad(FastRoadMixin, Road):
         self._frame: _FrameActors | None = None
         self.occupants: dict[str, dict[EdgeKey, list[int]]] = {}
         self.approaching: dict[str, list[tuple[int, EdgeKey, float, float]]] = {}
-        self._lane_floats: dict[int, tuple[Any, _LaneFloats | None]] = {}  # id(lane) -> (lane, floats)
+        self._lane_floats: dict[Any, _LaneFloats | None] = {}  # lane (hashed by identity) -> its floats
         # TownVehicle.allowed_lanes: (road from, to, next edge from, to) -> lane ids of the road, or None
         self.allowed_lanes_cache: dict[tuple[str, str, str, str], frozenset[int] | None] = {}
 
@@ -75,10 +75,9 @@ class TownRoad(FastRoadMixin, Road):
         return self._frame
 
     def _floats_of(self, lane) -> _LaneFloats | None:
-        entry = self._lane_floats.get(id(lane))
-        if entry is None or entry[0] is not lane:
-            entry = self._lane_floats[id(lane)] = (lane, _LaneFloats.of(lane))
-        return entry[1]
+        if lane not in self._lane_floats:
+            self._lane_floats[lane] = _LaneFloats.of(lane)
+        return self._lane_floats[lane]
 
     def lane_coordinates(self, lane, position) -> tuple[float, float]:
         """``lane.local_coordinates(position)`` in float arithmetic (straight and circular lanes; others
