@@ -236,8 +236,8 @@ class _LaneTable:
 
 @dataclass
 class _NearLanes:
-    """The lanes near one grid cell, in the network's order, with their geometry as Python floats (a few
-    lanes are faster in a Python loop than through numpy's per-call overhead)."""
+    """The lanes near one grid cell, in the network's order, with their geometry packed for the compiled
+    query (a few lanes cost less in one compiled loop than through numpy's per-call overhead)."""
 
     indexes: list[LaneIndex]
     lanes: list[AbstractLane]
@@ -246,33 +246,11 @@ class _NearLanes:
     found: np.ndarray  # scratch for the compiled query's candidate rows
 
     def candidates(self, x: float, y: float, heading: float | None, slack: float) -> tuple[float, list[int]]:
-        """(the best approximate distance, the rows within ``slack`` of it), compiled: the same formulas
-        and bound as :meth:`approximate_list`."""
+        """(the best approximate distance, the rows within ``slack`` of it), compiled: the formulas and
+        bound of :meth:`_LaneTable.approximate_distances`, on these lanes."""
         h = 0.0 if heading is None else heading
         best, n = near_candidates(self.packed, x, y, h, heading is not None, slack, self.found)
         return best, self.found[:n].tolist()
-
-    def approximate_list(self, x: float, y: float, heading: float | None) -> list[float]:
-        """:meth:`_LaneTable.approximate_distances` of these lanes, in Python floats (same formulas, same
-        bound)."""
-        out = []
-        for row in self.rows:
-            if row[0] == 0.0:
-                _, sx, sy, ux, uy, nx, ny, length, lane_heading = row
-                dx, dy = x - sx, y - sy
-                s = dx * ux + dy * uy
-                d = abs(dx * nx + dy * ny) + max(s - length, 0.0) + max(-s, 0.0)
-            else:
-                _, cx, cy, radius, phase, direction, length = row
-                dx, dy = x - cx, y - cy
-                phi = phase + ((math.atan2(dy, dx) - phase + math.pi) % _TWO_PI - math.pi)
-                s = direction * (phi - phase) * radius
-                d = abs(direction * (radius - math.hypot(dx, dy))) + max(s - length, 0.0) + max(-s, 0.0)
-                lane_heading = direction * s / radius + phase + math.pi / 2 * direction
-            if heading is not None:
-                d += abs((heading - lane_heading + math.pi) % _TWO_PI - math.pi)
-            out.append(d)
-        return out
 
 
 def _lane_boxes(table: _LaneTable) -> np.ndarray | None:

@@ -138,11 +138,12 @@ def test_closest_lane_grid_scans_few_lanes_and_falls_back_far_from_roads():
 
 
 def test_compiled_near_lane_query_keeps_the_python_loops_candidates():
-    """The compiled query of a grid cell's lanes gives the best approximate distance of the Python loop
-    (to far below the tolerance) and the same candidate lanes, with and without a heading, on straight
-    lanes and roundabout arcs."""
+    """The compiled query of a grid cell's lanes gives the best approximate distance of the whole table's
+    numpy pass (to far below the tolerance) and the same candidate lanes, with and without a heading, on
+    straight lanes and roundabout arcs."""
     town = load_town("town06_ring")
     table = town_network(town).lane_table()
+    row_of = {index: row for row, index in enumerate(table.indexes)}
     checked = 0
     for k, (p, heading) in enumerate(_queries(town, 3000, seed=4)):
         x, y = float(p[0]), float(p[1])
@@ -151,7 +152,8 @@ def test_compiled_near_lane_query_keeps_the_python_loops_candidates():
             continue
         h = None if k % 2 else heading
         tol = table.tolerance(x, y, h)
-        listed = near.approximate_list(x, y, h)
+        every = table.approximate_distances(x, y, h)
+        listed = [float(every[row_of[index]]) for index in near.indexes]
         best, rows = near.candidates(x, y, h, 2 * tol)
         assert abs(best - min(listed)) < 1e-9
         assert rows == [k for k, d in enumerate(listed) if d <= min(listed) + 2 * tol]
