@@ -38,10 +38,26 @@ class TCPOutputs(NamedTuple):
     semantic: torch.Tensor | None = None  # (B, classes, *semantic_size) logits of the auxiliary head
 
 
+class RowStableLinear(nn.Linear):
+    """nn.Linear whose input width is zero-padded to a multiple of 8 in the forward pass: the same weights
+    and state-dict keys, the same sum (the padding adds exact zeros), but a row's result no longer depends on
+    its position in the batch. On an AVX2 CPU, torch's GEMM for a 9-wide input (TCP's speed, target point and
+    command) gave row 0 and row 2 of the same values results differing by 1e-7, so a route driven in
+    lockstep depended on which slot it had (README: *Drive with a student*, ``batch_width``)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        pad = -self.in_features % 8
+        if not pad:
+            return super().forward(x)
+        return nn.functional.linear(
+            nn.functional.pad(x, (0, pad)), nn.functional.pad(self.weight, (0, pad)), self.bias
+        )
+
+
 def _mlp(sizes: list[int], final_relu: bool = True) -> nn.Sequential:
     layers: list[nn.Module] = []
     for i, (n_in, n_out) in enumerate(itertools.pairwise(sizes)):
-        layers.append(nn.Linear(n_in, n_out))
+        layers.append(RowStableLinear(n_in, n_out))
         if final_relu or i < len(sizes) - 2:
             layers.append(nn.ReLU(inplace=True))
     return nn.Sequential(*layers)

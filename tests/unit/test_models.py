@@ -20,6 +20,7 @@ from dtcp_bench.models import (
     feature_diversity_loss,
     feature_map_size,
 )
+from dtcp_bench.models.tcp import RowStableLinear
 
 TINY = TCPConfig(
     image_size=(64, 64),
@@ -166,6 +167,39 @@ def test_forward_without_future_steps_keeps_step_zero() -> None:
     for name in ("waypoints", "alpha", "beta", "feature_map", "attention", "weighted_map", "speed"):
         assert torch.equal(getattr(full, name), getattr(short, name)), name
     assert short.future_alpha.shape == (3, 0, 2) and short.future_weighted_maps.shape == (3, 0, 64, 8, 8)
+
+
+def test_a_row_gives_the_same_outputs_in_any_slot_of_the_batch() -> None:
+    """Lockstep evaluation puts a route in whichever slot is free: its outputs must not depend on the slot.
+    On an AVX2 CPU the 9-wide measurement input broke this (1e-7) until RowStableLinear padded it."""
+    torch.manual_seed(0)
+    model = TCP(TCPConfig(image_size=(64, 64), base_width=8)).eval()
+    model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # as the agent runs it
+    args = (torch.randn(3, 3, 64, 64), torch.rand(3) * 8, torch.randn(3, 2) * 10, torch.eye(6)[[1, 3, 4]])
+    perm = [1, 2, 0]  # row 0 goes to slot 2
+    with torch.no_grad():
+        a = model(*(x.contiguous(memory_format=torch.channels_last) if x.dim() == 4 else x for x in args))
+        b = model(
+            *(
+                x[perm].contiguous(memory_format=torch.channels_last) if x.dim() == 4 else x[perm]
+                for x in args
+            )
+        )
+    compared = [name for name in a._fields if getattr(a, name) is not None]
+    assert {"waypoints", "alpha", "beta", "future_alpha", "feature_traj"} <= set(compared)
+    for name in compared:
+        assert torch.equal(getattr(a, name)[0], getattr(b, name)[2]), name
+
+
+def test_row_stable_linear_is_a_linear_with_the_same_weights() -> None:
+    torch.manual_seed(0)
+    plain = torch.nn.Linear(9, 16)
+    stable = RowStableLinear(9, 16)
+    stable.load_state_dict(plain.state_dict())  # the same keys and shapes: checkpoints load either way
+    x = torch.randn(5, 9)
+    torch.testing.assert_close(stable(x), plain(x), rtol=1e-6, atol=1e-6)
+    wide = RowStableLinear(16, 4)  # a multiple of 8 is nn.Linear itself
+    assert torch.equal(wide(torch.ones(2, 16)), torch.nn.Linear.forward(wide, torch.ones(2, 16)))
 
 
 def test_tcp_rejects_wrong_image_size() -> None:
