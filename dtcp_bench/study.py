@@ -932,9 +932,9 @@ def run_interpret(profile: StudyProfile, out: Path) -> dict[str, Any]:
     return {"out": str(out / "interpret"), "n_frames": summary.get("n_frames")}
 
 
-def paper_differences(profile: StudyProfile) -> list[str]:
+def paper_differences(profile: StudyProfile, out: Path | None = None) -> list[str]:
     """What this profile does differently from the paper (DTCP, ICCV 2025, on TCP's recipe): the report's
-    notes."""
+    notes. ``out``: the study folder, whose training runs say which precision ``bf16 = "auto"`` chose."""
     from dtcp_bench.models.config import TCPConfig
     from dtcp_bench.train import TrainConfig
 
@@ -985,6 +985,12 @@ def paper_differences(profile: StudyProfile) -> list[str]:
         + (", ".join(f"{k} = {v}" for k, v in changed.items()) if changed else "nothing else")
         + ". Every such setting is the same for TCP and DTCP."
     )
+    if config.bf16 == "auto":
+        notes.append(
+            "Precision: bf16 = auto, bfloat16 autocast where the device computes it natively (a CPU with "
+            "AMX or AVX512-BF16, a CUDA GPU), float32 elsewhere (emulated bfloat16 ran 12x slower)"
+            + (f"; these runs: {_run_precisions(profile, out)}." if out is not None else ".")
+        )
     if config.semantic_weight > 0:
         notes.append(
             "Auxiliary loss (not in TCP or DTCP): a semantic head on the layer-4 map trained on the "
@@ -1006,6 +1012,18 @@ def paper_differences(profile: StudyProfile) -> list[str]:
     return notes
 
 
+def _run_precisions(profile: StudyProfile, out: Path) -> str:
+    """The precision each training run of the study recorded (metrics.jsonl), e.g. "float32 (10 runs)"."""
+    from dtcp_bench.train.loop import read_metrics
+
+    counts: dict[str, int] = {}
+    for run, *_ in profile.runs():
+        rows = read_metrics(out / "train" / run)
+        precision = str(rows[-1].get("precision", "not recorded")) if rows else "not trained"
+        counts[precision] = counts.get(precision, 0) + 1
+    return ", ".join(f"{name} ({n} run{'s' if n != 1 else ''})" for name, n in sorted(counts.items()))
+
+
 def make_report(
     profile: StudyProfile, out: Path, eval_outputs: dict[str, Any], curve: dict[str, Any] | None = None
 ) -> dict[str, Any]:
@@ -1017,7 +1035,7 @@ def make_report(
     for run, model, _seed, lam in profile.runs():
         method = model if lam is None else f"dtcp_l{lam:g}"
         train_runs.setdefault(method, []).append(str(out / "train" / run))
-    diagnostics_info = {"train_runs": train_runs, "curve": curve, "notes": paper_differences(profile)}
+    diagnostics_info = {"train_runs": train_runs, "curve": curve, "notes": paper_differences(profile, out)}
     path = build_report(
         folders,
         out / "report",

@@ -87,7 +87,8 @@ class TrainConfig:
     num_workers: int = 0  # DataLoader worker processes
     device: str = "auto"  # "auto" (CUDA when present), "cpu", "cuda", "cuda:1", ...
     amp: bool = False  # float16 autocast + GradScaler, CUDA only
-    bf16: bool = False  # bfloat16 autocast on any device (weights and optimiser stay float32; not in TCP)
+    bf16: bool | Literal["auto"] = False  # bfloat16 autocast (weights and optimiser stay float32; not in
+    # TCP); "auto": on where the device computes bfloat16 natively (native_bf16), float32 elsewhere
     keep_top_k: int = 3  # checkpoints kept by validation loss
     keep_every_epochs: int = 0  # also keep checkpoints/every/epoch_NNN.pt every this many epochs (0: none),
     # whatever their validation loss: the points of a learning curve
@@ -199,6 +200,27 @@ def resolve_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     return torch.device(name)
+
+
+def native_bf16(device: torch.device) -> bool:
+    """Whether ``device`` computes bfloat16 natively: a CUDA GPU that supports it, or a CPU with AMX or
+    AVX512-BF16. Elsewhere (an AVX2-only CPU, e.g.) bfloat16 is emulated: the study's training step ran 12x
+    slower in bfloat16 than in float32 on an AVX2 AMD EPYC, and 1.4x faster on a CPU with AMX."""
+    if device.type == "cuda":
+        return bool(torch.cuda.is_bf16_supported())
+    if device.type != "cpu":
+        return False
+    checks = ("_is_amx_tile_supported", "_is_avx512_bf16_supported")  # torch.cpu's own, private in 2.13
+    return any(bool(getattr(torch.cpu, name, lambda: False)()) for name in checks)
+
+
+def resolve_bf16(setting: bool | str, device: torch.device) -> bool:
+    """``TrainConfig.bf16`` on ``device``: True or False as given, "auto" by :func:`native_bf16`."""
+    return native_bf16(device) if setting == "auto" else bool(setting)
+
+
+def _precision(bf16: bool) -> str:
+    return "bfloat16" if bf16 else "float32"
 
 
 def _epoch_seed(seed: int, epoch: int) -> int:
@@ -346,6 +368,7 @@ class _Run:
         self.last_path = self.ckpt_dir / LAST_CHECKPOINT
         self.device = resolve_device(config.device)
         self.use_amp = config.amp and self.device.type == "cuda"
+        self.bf16 = resolve_bf16(config.bf16, self.device)  # a resumed run keeps its own (resume)
         self.weights = LossWeights.for_model(config.model)
         if config.diversity_weight is not None:
             self.weights = replace(self.weights, diversity=config.diversity_weight)
@@ -447,7 +470,7 @@ class _Run:
             "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
             "scaler": self.scaler.state_dict(),
-            "state": {"top": self.top, "step": self.step, "split": self.split},
+            "state": {"top": self.top, "step": self.step, "split": self.split, "bf16": self.bf16},
         }
 
     def resume(self) -> bool:
@@ -474,6 +497,16 @@ class _Run:
         self.epoch = int(payload["epoch"])
         self.top = list(payload["state"]["top"])
         self.step = int(payload["state"]["step"])
+        saved_bf16 = payload["state"].get("bf16", self.config.bf16)  # absent: a run from before "auto"
+        if isinstance(saved_bf16, bool) and saved_bf16 != self.bf16:
+            log.warning(
+                "%s: the run trained in %s and goes on in it (bf16 = %s would choose %s on this device)",
+                self.last_path,
+                _precision(saved_bf16),
+                self.config.bf16,
+                _precision(self.bf16),
+            )
+            self.bf16 = saved_bf16
         log.info("resumed %s at epoch %d", self.last_path, self.epoch)
         return True
 
@@ -539,7 +572,7 @@ class _Run:
         image = self.augment(batch.image) if training else batch.image
         with (
             torch.autocast(self.device.type, dtype=torch.float16, enabled=self.use_amp),
-            torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.config.bf16),
+            torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16),
         ):
             outputs = self.model(image, speed, batch.target_point, batch.command)
         return type(outputs)(*(None if v is None else v.float() for v in outputs))
@@ -730,7 +763,8 @@ def train(config: TrainConfig, out: str | Path) -> Path:
                     train_terms = run.train_epoch(writer)
                     val_loss, figures = run.validate(writer)
                     run.epoch += 1
-                    run.save(val_loss)
+                    # the epoch's line first: a kill between the two leaves a line that the resumed run
+                    # rewrites, where the other order lost it (the checkpoint said the epoch was done)
                     _append_metrics(
                         out,
                         {
@@ -738,12 +772,14 @@ def train(config: TrainConfig, out: str | Path) -> Path:
                             "step": run.step,
                             "samples_seen": run.step * config.batch_size,
                             "lr": run.optimizer.param_groups[0]["lr"],
+                            "precision": _precision(run.bf16),
                             "val_metric": val_loss,
                             "train": train_terms,
                             **figures,
                             "wallclock": {"epoch_s": round(time.perf_counter() - started, 2)},
                         },
                     )
+                    run.save(val_loss)
                     log.info("epoch %d/%d: %s %.5f", run.epoch, config.epochs, config.val_metric, val_loss)
     if not run.top:
         raise TrainingError(f"{out}: no checkpoint was written")

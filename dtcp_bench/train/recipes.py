@@ -7,8 +7,9 @@
   cosine schedule at 1e-3 with warm-up, batch 64, one frame in two, standstill frames rebalanced (the
   inertia failure), speed-input noise, mild photometric augmentation, rare events drawn more often (by the
   rule-based expert's reasons), the auxiliary semantic loss (the network gets a semantic head; the data
-  needs ``collect --semantic``), TCP's own validation metric, bfloat16 autocast. Data: collect with
-  ``--perturb '{}' --semantic`` (recovery data and the class map).
+  needs ``collect --semantic``), TCP's own validation metric, bfloat16 autocast where the device computes
+  it natively (``bf16 = "auto"``; float32 elsewhere). Data: collect with ``--perturb '{}' --semantic``
+  (recovery data and the class map).
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ STUDY_RECIPE: dict[str, Any] = {
     "augment_prob": 0.2,
     "semantic_weight": 0.5,
     "reason_weights": {"passing": 3, "obstacle": 3, "pedestrian": 3, "cyclist": 2, "red": 2, "stop_sign": 2},
-    "bf16": True,
+    "bf16": "auto",  # bfloat16 where the device has it natively (12x slower emulated on an AVX2 CPU)
 }
 STUDY_NETWORK: dict[str, Any] = {"semantic_classes": 14}  # the auxiliary head (14 = len(SemanticClass))
 

@@ -458,3 +458,44 @@ def test_photometric_augment_touches_only_the_frames_it_fires_on() -> None:
     assert torch.equal(augment(images.clone()), first)
     touched = (first != images).flatten(1).any(dim=1)
     assert 0.40 < float(touched.float().mean()) < 0.58
+
+
+def test_bf16_auto_follows_the_device_and_a_resumed_run_keeps_its_precision(
+    data_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    cpu = torch.device("cpu")
+    assert loop.resolve_bf16(True, cpu) is True and loop.resolve_bf16(False, cpu) is False
+
+    def native(on: bool) -> None:  # what the CPU reports: AMX / AVX512-BF16
+        monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
+        monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: on)
+
+    native(False)
+    assert loop.resolve_bf16("auto", cpu) is False
+    native(True)
+    assert loop.resolve_bf16("auto", cpu) is True
+    with pytest.raises(CheckpointError, match=r"bf16"):  # neither a bool nor "auto"
+        TrainConfig.from_dict({**_config(data_root).to_dict(), "bf16": "yes"})
+
+    native(False)  # trained on a CPU without bfloat16: float32, recorded per epoch and in the checkpoint
+    config = _config(data_root, epochs=2, bf16="auto")
+    train(_config(data_root, epochs=2, bf16=False), tmp_path / "float32")
+    original_save = loop._Run.save
+
+    def save_then_die(self: Any, val_loss: float) -> None:
+        original_save(self, val_loss)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(loop._Run, "save", save_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        train(config, tmp_path / "auto")
+    monkeypatch.setattr(loop._Run, "save", original_save)
+    _, payload = load_checkpoint(tmp_path / "auto" / "checkpoints" / "last.pt")
+    assert payload["state"]["bf16"] is False and payload["train_config"]["bf16"] == "auto"
+
+    native(True)  # resumed where "auto" would choose bfloat16: the run goes on in float32, and says so
+    with caplog.at_level("WARNING"):
+        train(config, tmp_path / "auto")
+    assert "trained in float32 and goes on in it" in caplog.text
+    assert [r["precision"] for r in loop.read_metrics(tmp_path / "auto")] == ["float32", "float32"]
+    _assert_same(_weights(tmp_path / "float32"), _weights(tmp_path / "auto"))
