@@ -8,7 +8,8 @@ Run: ``python benchmarks/bench_student_eval.py [--steps 600] [--width 8] [--suit
 - *sequential*: one route at a time with today's agent (step 0 only, ``batch_width`` 1);
 - *lockstep*: ``--width`` routes in lockstep on one core, one batched forward per tick
   (``TCPAgent(batch_width=K)``, what ``evaluate`` does for such a spec); and the same with the forward pass in
-  bfloat16 (``bf16 = true``, fast on CPUs with AMX).
+  bfloat16 (``bf16 = true``, fast on CPUs with AMX; skipped on a CPU without native bfloat16, where it is
+  emulated and slow).
 
 The network is the default TCP at random initialisation (its cost does not depend on its weights); routes are
 the suite's first ones, with their traffic and scenarios, driven for ``--steps`` ticks each by the agent (a
@@ -33,6 +34,8 @@ import torch
 
 from dtcp_bench.data.dataset import command_one_hot
 from dtcp_bench.policy.agent import TCPAgent
+from dtcp_bench.train.loop import native_bf16
+from machine import describe, line  # the benchmarks folder is not a package: scripts run from it
 
 
 class BeforeAgent(TCPAgent):
@@ -130,6 +133,7 @@ def main() -> None:
     parser.add_argument("--suite", default="lav-quick")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
+    print(line(), flush=True)
     torch.set_num_threads(1)
     routes = list(load_suite(args.suite).routes)
     requests = [routes[k % len(routes)][1] for k in range(args.width)]
@@ -140,8 +144,11 @@ def main() -> None:
             ("before", BeforeAgent(ckpt), requests[:2], False),
             ("sequential", TCPAgent(ckpt), requests[:2], False),
             ("lockstep", TCPAgent(ckpt, batch_width=args.width), requests, True),
-            ("lockstep_bf16", TCPAgent(ckpt, batch_width=args.width, bf16=True), requests, True),
         ]
+        if native_bf16(torch.device("cpu")):
+            runs.append(("lockstep_bf16", TCPAgent(ckpt, batch_width=args.width, bf16=True), requests, True))
+        else:
+            print("lockstep_bf16: skipped (this CPU has no native bfloat16)", flush=True)
         for name, agent, reqs, lockstep in runs:
             ticks, seconds = drive(agent, reqs, args.steps, lockstep)
             figures[name] = ticks / seconds
@@ -149,11 +156,13 @@ def main() -> None:
                 f"{name:>10}: {ticks} route steps in {seconds:.1f} s = {figures[name]:.0f} steps/s",
                 flush=True,
             )
-    for name in ("sequential", "lockstep", "lockstep_bf16"):
+    for name in (n for n in ("sequential", "lockstep", "lockstep_bf16") if n in figures):
         print(f"{name} / before: {figures[name] / figures['before']:.2f}x (target for lockstep: >= 3x)")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"steps_per_s": figures, "width": args.width}, indent=2) + "\n")
+        args.json.write_text(
+            json.dumps({"steps_per_s": figures, "width": args.width, "machine": describe()}, indent=2) + "\n"
+        )
 
 
 if __name__ == "__main__":

@@ -6,10 +6,11 @@ Run: ``python benchmarks/bench_train.py [--data DIR] [--model dtcp] [--steps N] 
 - *before*: frames read one at a time (``__getitem__``) and collated, the network in the default memory
   layout, batch 32 (TCP's), float32;
 - *today*: the whole batch read at once (``FrameDataset.__getitems__``), channels-last, ``--batch``
-  (default 64, the study's), float32; and the same with bfloat16 autocast (``TrainConfig.bf16``; fast only
-  on a CPU with AVX512-BF16/AMX, like this one);
+  (default 64, the study's), float32; and the same with bfloat16 autocast (``TrainConfig.bf16 = true``;
+  fast only on a CPU with AMX or AVX512-BF16: 1.4x float32 with AMX, 12x slower than float32 on an AVX2-only
+  AMD EPYC, where the recipe's ``bf16 = "auto"`` trains in float32);
 - *recipe*: the product's own training step, ``dtcp-bench train --recipe study`` (``_Run.train_epoch``:
-  weighted sampling, speed noise, photometric augmentation, the semantic head and loss, bfloat16, the
+  weighted sampling, speed noise, photometric augmentation, the semantic head and loss, ``bf16 = "auto"``, the
   finite checks, Adam, TensorBoard scalars), the figure a study's training runs at.
 
 ``--processes 2`` runs that many independent copies at once, one torch thread each, as the study trains (two
@@ -35,6 +36,8 @@ from dtcp_bench.data.dataset import EXPERT_TARGETS, FrameDataset, FrameItem, col
 from dtcp_bench.data.schema import EpisodeMetadata, MissingFieldError
 from dtcp_bench.data.writer import DatasetRoot
 from dtcp_bench.models import TCP, LossWeights, TCPConfig, compute_losses
+
+from machine import describe, line  # the benchmarks folder is not a package: scripts run from it
 
 
 def synthetic(root: Path, episodes: int = 4, frames: int = 120) -> Path:
@@ -186,7 +189,8 @@ def main() -> None:
     parser.add_argument("--variants", default="before,today,today_bf16,recipe", help="comma-separated")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
-    figures: dict[str, dict[str, float]] = {}
+    print(line(), flush=True)
+    figures: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as tmp:
         root = str(args.data or synthetic(Path(tmp)))
         wanted = args.variants.split(",")
@@ -217,7 +221,7 @@ def main() -> None:
         print(f"{variant} / before: {ratio:.2f}x (target: >= 500 samples/s on 2 cores, loader < 5%)")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(figures, indent=2) + "\n")
+        args.json.write_text(json.dumps({**figures, "machine": describe()}, indent=2) + "\n")
 
 
 if __name__ == "__main__":

@@ -1,11 +1,14 @@
 """`make bench`: run every benchmark in turn; each prints its figures as ratios against a baseline measured in
-the same run. Figures also go to runs/bench/*.json."""
+the same run. Figures also go to runs/bench/*.json, and the machine they ran on to runs/bench/machine.json."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
+
+from machine import describe, line
 
 HERE = Path(__file__).resolve().parent
 OUT = HERE.parent / "runs" / "bench"
@@ -32,6 +35,8 @@ BENCHMARKS = [
 
 def main() -> int:
     OUT.mkdir(parents=True, exist_ok=True)
+    print(line(), flush=True)  # figures from another CPU are not comparable (ratios in one run are)
+    (OUT / "machine.json").write_text(json.dumps(describe(), indent=2) + "\n")
     failed = []
     for script, args in BENCHMARKS:
         print(f"\n=== {script} ===", flush=True)
