@@ -31,11 +31,11 @@ from typing import Any
 
 import numpy as np
 import torch
+from machine import describe, line  # the benchmarks folder is not a package: scripts run from it
 
 from dtcp_bench.data.dataset import command_one_hot
 from dtcp_bench.policy.agent import TCPAgent
 from dtcp_bench.train.loop import native_bf16
-from machine import describe, line  # the benchmarks folder is not a package: scripts run from it
 
 
 class BeforeAgent(TCPAgent):

@@ -30,14 +30,13 @@ from typing import Any
 
 import numpy as np
 import torch
+from machine import describe, line  # the benchmarks folder is not a package: scripts run from it
 from torch.utils.data import DataLoader, Dataset
 
 from dtcp_bench.data.dataset import EXPERT_TARGETS, FrameDataset, FrameItem, collate_frames
 from dtcp_bench.data.schema import EpisodeMetadata, MissingFieldError
 from dtcp_bench.data.writer import DatasetRoot
 from dtcp_bench.models import TCP, LossWeights, TCPConfig, compute_losses
-
-from machine import describe, line  # the benchmarks folder is not a package: scripts run from it
 
 
 def synthetic(root: Path, episodes: int = 4, frames: int = 120) -> Path:
