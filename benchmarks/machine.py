@@ -4,30 +4,17 @@ are not comparable; a benchmark's ratios against its own baseline, measured in t
 
 from __future__ import annotations
 
-import os
-import platform
-from pathlib import Path
 from typing import Any
 
 import torch
 
 
-def cpu_model() -> str:
-    """The CPU's model name from /proc/cpuinfo (Linux), else what platform reports."""
-    cpuinfo = Path("/proc/cpuinfo")
-    if cpuinfo.exists():
-        for line in cpuinfo.read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    return platform.processor() or platform.machine()
-
-
 def describe() -> dict[str, Any]:
+    from dtcp_bench.provenance import machine
     from dtcp_bench.train.loop import native_bf16
 
     return {
-        "cpu": cpu_model(),
-        "cores": os.cpu_count(),
+        **machine(),
         "torch": torch.__version__,
         "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
         "native_bf16": native_bf16(torch.device("cpu")),

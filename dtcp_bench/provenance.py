@@ -29,6 +29,27 @@ def package_versions(names: Sequence[str] = RESULT_PACKAGES) -> dict[str, str]:
     return out
 
 
+def cpu_model() -> str:
+    """The CPU's model name (Linux: /proc/cpuinfo), else what ``platform`` reports."""
+    cpuinfo = Path("/proc/cpuinfo")
+    try:
+        for line in cpuinfo.read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def machine() -> dict[str, Any]:
+    """The machine an output was made on, recorded beside it and never compared: the same seeds give the
+    same numbers on one CPU, but not bit for bit across CPUs (a GEMM's rounding, bfloat16 where it is
+    native; README, *Speed*)."""
+    import os
+
+    return {"cpu": cpu_model(), "cores": os.cpu_count(), "platform": platform.platform()}
+
+
 def git_sha() -> str | None:
     """``git rev-parse HEAD`` of the source tree, or None outside a git checkout (or without git)."""
     try:

@@ -40,6 +40,7 @@ from typing import Any
 from dtcp_bench.config import CONFIG, Real, build, pydantic_dataclass
 from dtcp_bench.errors import ConfigError, DtcpBenchError, UnknownNameError
 from dtcp_bench.fileio import atomic_write_bytes, atomic_write_text, sha256_file
+from dtcp_bench.provenance import machine
 
 log = logging.getLogger(__name__)
 
@@ -354,6 +355,7 @@ class Ledger:
             "inputs_hash": _hash(inputs),
             "outputs": outputs,
             "wall_s": round(seconds, 1),
+            "machine": machine(),  # a wall time means little without it (README, *Speed*)
         }
         self.save()
 

@@ -213,7 +213,16 @@ def build_summary(
     summary["n_completed"] = sum(1 for r in recs if r["status"] == STATUS_COMPLETED)
     summary["criteria"] = criteria_table_dict(criteria)
     summary["criteria_version"] = criteria.version
-    for key in ("agent", "suite", "env_config_hash", "seeds", "episode_seed_rule", "versions", "tags"):
+    for key in (
+        "agent",
+        "suite",
+        "env_config_hash",
+        "seeds",
+        "episode_seed_rule",
+        "versions",
+        "machine",
+        "tags",
+    ):
         if key in manifest:
             summary[key] = manifest[key]
     return summary

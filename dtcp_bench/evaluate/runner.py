@@ -53,7 +53,7 @@ from dtcp_bench.evaluate.results import (
     simulation_crashed,
     write_json,
 )
-from dtcp_bench.provenance import canonical_hash, package_versions
+from dtcp_bench.provenance import canonical_hash, machine, package_versions
 from dtcp_bench.rollout.agent_spec import AgentSpec, instantiate, load_agent_spec
 from dtcp_bench.rollout.drive import Drive, DriveResult, StepHook, crashed_score, drive, exception_detail
 from dtcp_bench.rollout.env import for_agent, make_env
@@ -547,6 +547,7 @@ def _manifest(
         "criteria_version": criteria.version,
         "criteria": criteria_table_dict(criteria),
         "versions": package_versions(),
+        "machine": machine(),  # informational: a resume on another machine is allowed
         "tags": dict(tags or {}),
     }
 

@@ -23,6 +23,7 @@ from dtcp_bench.errors import ConfigError, DtcpBenchError
 from dtcp_bench.fileio import atomic_write_bytes
 from dtcp_bench.models.config import TCPConfig
 from dtcp_bench.models.tcp import TCP
+from dtcp_bench.provenance import cpu_model
 
 CHECKPOINT_KEYS = frozenset(
     {
@@ -54,6 +55,7 @@ def versions() -> dict[str, str]:
         "torch": str(torch.__version__),
         "numpy": str(np.__version__),
         "python": platform.python_version(),
+        "cpu": cpu_model(),  # informational: the same seed trains the same weights on one CPU only
     }
 
 

@@ -79,6 +79,7 @@ def test_smoke_study_end_to_end_and_resume(tmp_path: Path) -> None:
         "report",
     }
     assert all(s["status"] == "done" for s in steps.values())
+    assert all(s["machine"]["cpu"] and s["machine"]["cores"] >= 1 for s in steps.values())  # beside wall_s
     # separate seeds, recorded
     assert ledger["seeds"] == {"collect": 0, "train": [0, 1], "select": [0], "eval": [0]}
     runs = ["tcp_s0", "tcp_s1", "dtcp_s0", "dtcp_s1"]

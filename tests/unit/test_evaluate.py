@@ -396,6 +396,10 @@ def test_records_are_written_before_and_after_each_run(tmp_path, suite):
     assert {"duration_game", "route_length", "km_driven", "odometer_km"} <= set(final["meta"])
     assert {"duration_system", "started_at", "finished_at"} == set(final["wallclock"])
     assert final["agent"]["spec_hash"] == load_agent_spec(spec).spec_hash
+    # where the run was made, recorded (never compared: a resume on another machine is allowed)
+    from dtcp_bench.provenance import cpu_model
+
+    assert summary["machine"]["cpu"] == cpu_model() and summary["machine"]["cores"] >= 1
 
 
 def test_resume_skips_finished_runs_and_refuses_a_different_run(tmp_path, suite):

@@ -114,7 +114,7 @@ def test_same_seed_gives_identical_weights(data_root: Path, tmp_path: Path) -> N
     _assert_same(_weights(tmp_path / "a"), _weights(tmp_path / "b"))
     _, payload = load_checkpoint(best)
     assert payload["epoch"] == 1 and payload["train_config"]["model"] == "dtcp"
-    assert {"torch", "dtcp_bench"} <= set(payload["versions"])
+    assert {"torch", "dtcp_bench", "cpu"} <= set(payload["versions"])
     assert (tmp_path / "a" / "tensorboard").is_dir()
 
 
