@@ -42,6 +42,7 @@ from dtcp_bench.experts.roach.agent import load_policy
 from dtcp_bench.experts.roach.train import FINAL_NAME, write_agent_spec
 
 NAME = "roach"
+REPO = Path(__file__).resolve().parents[1]
 OPTIMIZER_MEMBER = "policy.optimizer.pth"  # SB3's optimizer state in a saved model's zip
 DESCRIPTION = "Roach-style expert (BEV, Beta policy) cloned with DAgger{ppo}; see roach.json."
 
@@ -66,8 +67,19 @@ def scores(results: Path) -> dict[str, Any]:
         "infraction_penalty": float(record["score_penalty"]),
         "table": dict(zip(summary["labels"], summary["values"], strict=True)),
         "per_km_variant": summary["values_variant"],
-        "results_dir": str(results),
+        "results_dir": repo_relative(str(results)),
     }
+
+
+def repo_relative(path: str | None) -> str | None:
+    """``path`` relative to the repository when it lies inside it (runs/..., agents/...), else unchanged:
+    the JSON ships with the repository, where this machine's absolute paths mean nothing."""
+    if path is None or not Path(path).is_absolute():
+        return path
+    try:
+        return str(Path(path).resolve().relative_to(REPO))
+    except ValueError:
+        return path
 
 
 def lineage(meta: dict[str, Any]) -> list[dict[str, Any]]:
@@ -78,9 +90,9 @@ def lineage(meta: dict[str, Any]) -> list[dict[str, Any]]:
         config, bc = node["config"], node["config"].get("bc") or {}
         stages.append(
             {
-                "out": config["out"],
+                "out": repo_relative(config["out"]),
                 "seed": config["seed"],
-                "init_policy": config.get("init_policy"),
+                "init_policy": repo_relative(config.get("init_policy")),
                 "bc_steps": bc.get("steps", 0),
                 "dagger_rounds": bc.get("dagger_rounds", 0),
                 "dagger_steps": bc.get("dagger_steps", 0),
@@ -142,7 +154,8 @@ def main() -> None:
     spec = write_agent_spec(shipped, name=NAME, description=description)
     digest = hashlib.sha256(shipped.read_bytes()).hexdigest()
     git = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=False)
-    config = meta["config"]
+    config = {**meta["config"], "out": repo_relative(meta["config"]["out"])}
+    config["init_policy"] = repo_relative(config.get("init_policy"))
     stages = lineage(meta)
     info = {
         "name": NAME,
@@ -174,7 +187,7 @@ def main() -> None:
         "scores": {"train": train, "lav": lav, **({"heldout": heldout} if heldout else {})},
         "versions": meta["versions"],
         "git_sha": git.stdout.strip() or None,
-        "trained_from": str(args.run),
+        "trained_from": repo_relative(str(args.run)),
     }
     (args.out / f"{NAME}.json").write_text(json.dumps(info, indent=2) + "\n")
     verdict["agent"]["checkpoint"] = shipped.name

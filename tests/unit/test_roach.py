@@ -445,7 +445,9 @@ def test_the_shipped_expert_is_the_qualified_one_its_json_describes(roach_env) -
     assert info["scores"]["train"]["driving_score"] == verdict["global_ds"]
     assert {"train", "lav"} <= set(info["scores"]) and info["versions"]["stable-baselines3"]
     agent = RoachAgent(spec.checkpoint)
-    assert [s["out"] for s in info["stages"]][-1] == agent.meta["config"]["out"]
+    # the JSON names the run folders relative to the repository; the checkpoint, as its run recorded them
+    assert agent.meta["config"]["out"].endswith(info["stages"][-1]["out"])
+    assert not any(str(s["out"]).startswith("/") for s in info["stages"])
     roach_env.reset(seed=4)
     control = agent.act({"privileged": roach_env.env.unwrapped.privileged(bev=True)})
     assert np.all(control >= [0, 0, -1]) and np.all(control <= [1, 1, 1])
