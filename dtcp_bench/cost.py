@@ -50,7 +50,7 @@ MEASURED = UnitCosts(
     student_s_per_km=24.91,
     train_s_per_sample=0.00582,
     frames_per_km=1644.0,
-    source="quick study, commit 35174ff, idle 2-core machine (README)",
+    source="quick study, commit 35174ff, idle 2-core machine whose CPU has AMX (README)",
 )
 
 
@@ -355,6 +355,9 @@ def render(
         "precision): bench_train measured TCP's float32 batch-32 step 1.6-1.8x slower per sample than the "
         "study recipe's own bfloat16 batch-64 epoch."
         " A student's km costs depend on how it drives (a weak one times out).",
+        f"- This machine: {_this_machine()}. The default unit costs come from a CPU with native "
+        "bfloat16 (AMX); on a 2-core AMD EPYC without it, training ran 2.7x and route runs 1.2-1.7x "
+        "slower (README, *Speed*). `--calibrate DIR` re-prices from a study finished on this machine.",
         f"- The {ray_workers}-worker column prices route runs, episodes and training runs spread over "
         "one-core workers, as `study --backend ray` runs them on a cluster of that size (training runs "
         "stay one core each).",
@@ -363,6 +366,17 @@ def render(
         "is CPU-bound).",
     ]
     return "\n".join(lines)
+
+
+def _this_machine() -> str:
+    """The CPU the dry run runs on and whether it computes bfloat16 natively (what the recipe's "auto" picks)."""
+    import torch
+
+    from dtcp_bench.provenance import cpu_model
+    from dtcp_bench.train.loop import native_bf16
+
+    bf16 = "native bfloat16" if native_bf16(torch.device("cpu")) else "no native bfloat16 (trains in float32)"
+    return f"{cpu_model()}, {bf16}"
 
 
 def to_json(rows: Sequence[Estimate], costs: UnitCosts) -> dict[str, Any]:
