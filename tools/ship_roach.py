@@ -192,6 +192,9 @@ def main() -> None:
     (args.out / f"{NAME}.json").write_text(json.dumps(info, indent=2) + "\n")
     verdict["agent"]["checkpoint"] = shipped.name
     verdict["agent"]["spec_path"] = spec.name
+    verdict["results_dir"] = repo_relative(verdict.get("results_dir"))
+    if isinstance(verdict.get("heldout"), dict):
+        verdict["heldout"]["results_dir"] = repo_relative(verdict["heldout"].get("results_dir"))
     (shipped.with_name(shipped.name + QUALIFICATION_SUFFIX)).write_text(json.dumps(verdict, indent=2) + "\n")
     ds_train, ds_lav = train["driving_score"], lav["driving_score"]
     print(f"{spec}: DS {ds_train:.1f} on train, {ds_lav:.1f} on lav ({size_mb:.1f} MB)")
