@@ -369,7 +369,7 @@ def render(
 
 
 def _this_machine() -> str:
-    """The CPU the dry run runs on and whether it computes bfloat16 natively (what the recipe's "auto" picks)."""
+    """The CPU the dry run runs on, and whether it computes bfloat16 natively (the recipe's "auto")."""
     import torch
 
     from dtcp_bench.provenance import cpu_model
