@@ -497,8 +497,8 @@ class _Run:
         self.epoch = int(payload["epoch"])
         self.top = list(payload["state"]["top"])
         self.step = int(payload["state"]["step"])
-        saved_bf16 = payload["state"].get("bf16", self.config.bf16)  # absent: a run from before "auto"
-        if isinstance(saved_bf16, bool) and saved_bf16 != self.bf16:
+        saved_bf16 = payload["state"].get("bf16")  # None: a run from before "auto" (its bf16 was a bool)
+        if saved_bf16 is not None and saved_bf16 != self.bf16:
             log.warning(
                 "%s: the run trained in %s and goes on in it (bf16 = %s would choose %s on this device)",
                 self.last_path,

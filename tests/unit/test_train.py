@@ -100,6 +100,22 @@ def _assert_same(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> None
         assert torch.equal(a[name], b[name]), name
 
 
+def _train_killed_after_first_checkpoint(
+    config: TrainConfig, out: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Train ``config`` into ``out`` as a process killed right after epoch 1's checkpoint."""
+    original_save = loop._Run.save
+
+    def save_then_die(self: Any, val_loss: float) -> None:
+        original_save(self, val_loss)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(loop._Run, "save", save_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        train(config, out)
+    monkeypatch.setattr(loop._Run, "save", original_save)
+
+
 def test_split_is_seeded_and_disjoint() -> None:
     ids = [f"ep{i}" for i in range(10)]
     train_ids, val_ids = split_episodes(ids, 0.2, seed=1)
@@ -124,16 +140,7 @@ def test_resume_after_kill_equals_uninterrupted(
     config = _config(data_root, epochs=2)
     train(config, tmp_path / "full")
 
-    original_save = loop._Run.save
-
-    def save_then_die(self: Any, val_loss: float) -> None:
-        original_save(self, val_loss)
-        raise KeyboardInterrupt  # the process is killed right after epoch 1's checkpoint
-
-    monkeypatch.setattr(loop._Run, "save", save_then_die)
-    with pytest.raises(KeyboardInterrupt):
-        train(config, tmp_path / "killed")
-    monkeypatch.setattr(loop._Run, "save", original_save)
+    _train_killed_after_first_checkpoint(config, tmp_path / "killed", monkeypatch)
     _, payload = load_checkpoint(tmp_path / "killed" / "checkpoints" / "last.pt")
     assert payload["epoch"] == 1
 
@@ -480,16 +487,7 @@ def test_bf16_auto_follows_the_device_and_a_resumed_run_keeps_its_precision(
     native(False)  # trained on a CPU without bfloat16: float32, recorded per epoch and in the checkpoint
     config = _config(data_root, epochs=2, bf16="auto")
     train(_config(data_root, epochs=2, bf16=False), tmp_path / "float32")
-    original_save = loop._Run.save
-
-    def save_then_die(self: Any, val_loss: float) -> None:
-        original_save(self, val_loss)
-        raise KeyboardInterrupt
-
-    monkeypatch.setattr(loop._Run, "save", save_then_die)
-    with pytest.raises(KeyboardInterrupt):
-        train(config, tmp_path / "auto")
-    monkeypatch.setattr(loop._Run, "save", original_save)
+    _train_killed_after_first_checkpoint(config, tmp_path / "auto", monkeypatch)
     _, payload = load_checkpoint(tmp_path / "auto" / "checkpoints" / "last.pt")
     assert payload["state"]["bf16"] is False and payload["train_config"]["bf16"] == "auto"
 
