@@ -30,6 +30,17 @@ log = logging.getLogger("dtcp_bench")
 STUDENTS = ("tcp", "dtcp")  # the --model choices
 
 
+def _json_object(text: str, option: str) -> dict[str, Any]:
+    """The JSON object an option holds, or a ConfigError naming the option."""
+    try:
+        values = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ConfigError(None, option, "a JSON object", f"{text!r} ({exc})") from None
+    if not isinstance(values, dict):
+        raise ConfigError(None, option, "a JSON object", text)
+    return values
+
+
 def _fail(exc: DtcpBenchError) -> NoReturn:
     """Every refused input ends here: one line on stderr, exit status 2, no traceback."""
     typer.echo(f"error: {exc}", err=True)
@@ -339,21 +350,32 @@ def collect_cmd(
     backend: str = typer.Option(
         "local", help="local (a process pool of --workers) or ray (each episode a Ray task; same dataset)."
     ),
+    driver: Path | None = typer.Option(
+        None,
+        help="DAgger-style recovery data: this student (agent spec, e.g. a run's selected.toml) drives and "
+        "--agent takes over where they disagree; every frame keeps --agent's clean action. A root of its "
+        "own: join it to the expert's data with `dtcp-bench data merge`.",
+    ),
+    intervene: str = typer.Option(
+        "{}",
+        help="With --driver: a JSON object of InterventionConfig fields (steer_gap 0.2, brake_on 0.5, "
+        "min_speed 1.0, patience 0.3 s, takeover 4.0 s).",
+    ),
 ) -> None:
     """Record expert demonstrations (camera, measurements, expert actions and outputs) into a dataset."""
-    from dtcp_bench.data.collect import PerturbConfig, collect
+    from dtcp_bench.data.collect import InterventionConfig, PerturbConfig, collect
 
     try:
         check_out_dir(out)
         perturb_config = None
         if perturb is not None:
-            try:
-                values = json.loads(perturb)
-            except json.JSONDecodeError as exc:
-                raise ConfigError(None, "--perturb", "a JSON object", f"{perturb!r} ({exc})") from None
-            if not isinstance(values, dict):
-                raise ConfigError(None, "--perturb", "a JSON object", perturb)
-            perturb_config = build(PerturbConfig, values, "--perturb")
+            perturb_config = build(PerturbConfig, _json_object(perturb, "--perturb"), "--perturb")
+        intervene_config = None
+        if driver is not None:
+            values = {**_json_object(intervene, "--intervene"), "driver": str(driver)}
+            intervene_config = build(InterventionConfig, values, "--intervene")
+        elif intervene != "{}":
+            raise ConfigError(None, "--intervene", "--driver beside it", "no --driver")
         summary = collect(
             agent,
             suite,
@@ -365,6 +387,7 @@ def collect_cmd(
             progress=progress,
             perturb=perturb_config,
             backend=backend,
+            intervene=intervene_config,
         )
     except DtcpBenchError as exc:
         _fail(exc)
@@ -411,6 +434,26 @@ def data_import_minari_cmd(
     except DtcpBenchError as exc:
         _fail(exc)
     typer.echo(f"dataset: {path}")
+
+
+@data_app.command("merge")
+def data_merge_cmd(
+    sources: list[Path] = typer.Argument(..., help="Dataset roots to join (two or more)."),
+    out: Path = typer.Option(..., help="Merged dataset root (data/NAME); a re-run finishes a killed merge."),
+) -> None:
+    """Join dataset roots into one to train on (e.g. the expert's data and a `collect --driver` round):
+    episodes hard-linked, the provenance of every source kept."""
+    from dtcp_bench.data.merge import merge_datasets
+
+    try:
+        check_out_dir(out)
+        summary = merge_datasets(sources, out)
+    except DtcpBenchError as exc:
+        _fail(exc)
+    typer.echo(
+        f"{summary['linked']} episodes linked, {summary['skipped']} already there; "
+        f"dataset: {out} ({summary['episodes']} episodes, {summary['frames']} frames)"
+    )
 
 
 @data_app.command("verify")

@@ -13,6 +13,12 @@ Episodes end when the leaderboard scorer (:class:`~dtcp_bench.rollout.scorer.Rou
 is over (completed, deviated, blocked, timed out); the outcome status and DS go into each episode's metadata.
 The manifest's provenance (agent spec hash, suite hash, seed, env config hash, git SHA, package versions)
 must match for a re-run to write into the same root.
+
+Two kinds of recovery data label states the expert alone would not visit with its clean action: random
+steer offsets (:class:`PerturbConfig`, DART) and a trained student driving with the expert taking over
+where the two disagree (:class:`InterventionConfig`, DAgger with an automatic gate). The second kind goes
+into a root of its own (its provenance names the student); ``dtcp-bench data merge`` joins it to the
+expert's data for training.
 """
 
 from __future__ import annotations
@@ -34,7 +40,7 @@ from dtcp_bench.data.writer import DatasetRoot, load_episode
 from dtcp_bench.errors import ConfigError, DtcpBenchError
 from dtcp_bench.provenance import canonical_hash, git_sha, package_versions
 from dtcp_bench.rollout.agent_spec import load_agent, load_agent_spec
-from dtcp_bench.rollout.drive import drive
+from dtcp_bench.rollout.drive import check_action, drive
 from dtcp_bench.rollout.env import for_agent, make_env
 from dtcp_bench.rollout.workers import (
     check_backend,
@@ -119,6 +125,67 @@ class Perturber:
         return executed, True
 
 
+@pydantic_dataclass(frozen=True, config=CONFIG)
+class InterventionConfig:
+    """Recovery data from a student's own mistakes: DAgger (Ross et al. 2011) in HG-DAgger's form (Kelly et
+    al. 2019, an expert who takes the wheel), with the expert's disagreement as the gate in place of a
+    person's judgement. The student of the agent spec ``driver`` drives; when its action departs from the
+    expert's for ``patience`` seconds (steer apart by more than ``steer_gap`` while moving at
+    ``min_speed`` or more, or one of the two braking, brake >= ``brake_on``, while the other is not), the
+    expert drives for ``takeover`` seconds, then hands back. Every frame is labelled with the expert's clean
+    action; frames the student drove carry ``perturbed = 1``, so the dataset keeps the start of each
+    takeover (the frames whose 2 s of future waypoints are the expert's driving: the first ``takeover`` − 2
+    s), recorded from the states the student's errors led to. The student is asked on every tick, takeovers
+    included, so its controllers' state runs on as in evaluation."""
+
+    driver: str  # agent spec (e.g. a training run's selected.toml) of the student that drives
+    steer_gap: Real = 0.2  # [-] |student steer - expert steer| above this is a disagreement
+    brake_on: Real = 0.5  # [-] brake at or above this is braking
+    min_speed: Real = 1.0  # [m/s] below this, steer disagreements do not count (standing still)
+    patience: Real = 0.3  # [s] a disagreement this long starts a takeover
+    takeover: Real = 4.0  # [s] the expert drives this long, then hands back
+
+    def __post_init__(self) -> None:
+        for name in ("steer_gap", "brake_on", "min_speed", "patience", "takeover"):
+            value = getattr(self, name)
+            if not value >= 0:
+                raise ConfigError(None, f"intervene.{name}", "a non-negative number", value)
+        if not self.takeover > 0:
+            raise ConfigError(None, "intervene.takeover", "a number of seconds > 0", self.takeover)
+
+
+class Intervener:
+    """The gate of :class:`InterventionConfig` for one episode: who drives each tick."""
+
+    def __init__(self, config: InterventionConfig, dt: float) -> None:
+        self.config = config
+        self.patience = max(1, round(float(config.patience) / dt))  # [ticks] of disagreement
+        self.takeover = max(1, round(float(config.takeover) / dt))  # [ticks] the expert drives
+        self.disagreeing = 0  # consecutive ticks of disagreement while the student drives
+        self.remaining = 0  # ticks left of the current takeover
+        self.takeovers = 0
+        self.student_ticks = 0
+
+    def disagree(self, expert: np.ndarray, student: np.ndarray, speed: float) -> bool:
+        c = self.config
+        braking = (float(expert[1]) >= c.brake_on, float(student[1]) >= c.brake_on)
+        steer = speed >= c.min_speed and abs(float(expert[2]) - float(student[2])) > c.steer_gap
+        return steer or braking[0] != braking[1]
+
+    def __call__(self, expert: np.ndarray, student: np.ndarray, speed: float) -> tuple[np.ndarray, bool]:
+        """(executed action, whether the student drove this tick) for the two actions of this tick."""
+        if self.remaining > 0:
+            self.remaining -= 1
+            return expert, False
+        self.disagreeing = self.disagreeing + 1 if self.disagree(expert, student, speed) else 0
+        if self.disagreeing >= self.patience:  # the expert takes over from this tick on
+            self.disagreeing, self.remaining = 0, self.takeover - 1
+            self.takeovers += 1
+            return expert, False
+        self.student_ticks += 1
+        return student, True
+
+
 @dataclass(frozen=True)
 class EpisodeTask:
     k: int
@@ -142,11 +209,14 @@ class Collector:
         seed: int,
         semantic: bool | str,
         perturb: PerturbConfig | None = None,
+        intervene: InterventionConfig | None = None,
     ) -> None:
         self.spec, self.agent = load_agent(spec_path)
         self.root = root
         self.seed = seed
         self.perturb = perturb
+        self.intervene = intervene
+        self.driver = None if intervene is None else load_agent(intervene.driver)
         self.dataset = DatasetRoot(root)  # provenance already written by the parent
         self.recorder = RecordingWrapper(
             make_env(), root, agent=self.agent, semantic=semantic, agent_name=self.spec.name
@@ -164,12 +234,28 @@ class Collector:
         recorder.begin(task.episode_id, task.route_id, seeds, extra={"route_index": task.route_index})
         try:
             execute = None
+            hz = float(recorder.unwrapped.config["policy_frequency"])  # type: ignore[attr-defined]
             if self.perturb is not None:
-                hz = float(recorder.unwrapped.config["policy_frequency"])  # type: ignore[attr-defined]
                 perturber = Perturber(self.perturb, task.episode_seed, 1.0 / hz)
 
                 def execute(label: np.ndarray, obs: Any) -> np.ndarray:
-                    executed, on = perturber(label, float(np.asarray(obs["speed"]).reshape(-1)[0]))
+                    executed, on = perturber(label, _speed(obs))
+                    recorder.label_next(label, perturbed=on)
+                    return executed
+
+            gate = None
+            if self.intervene is not None and self.driver is not None:
+                driver_spec, driver = self.driver
+                driver.reset(seed=task.episode_seed)
+                gate = Intervener(self.intervene, 1.0 / hz)
+
+                def execute(label: np.ndarray, obs: Any) -> np.ndarray:
+                    assert gate is not None
+                    student = np.asarray(driver.act(obs), dtype=np.float64)
+                    problem = check_action(student)
+                    if problem is not None:
+                        raise CollectionError(f"driver {driver_spec.path}: {problem}")
+                    executed, on = gate(label, student, _speed(obs))
                     recorder.label_next(label, perturbed=on)
                     return executed
 
@@ -188,12 +274,19 @@ class Collector:
                 step, message = result.failure["step"], result.failure["message"]
                 raise CollectionError(f"episode {task.episode_id}, step {step}: {message}")
             score = result.score
-            path = recorder.end_episode(score.status, score.ds, extra={"route_completion": score.rc})
+            extra: dict[str, Any] = {"route_completion": score.rc}
+            if gate is not None:  # how much the student drove, and how often the expert took over
+                extra["intervention"] = {"takeovers": gate.takeovers, "driver_ticks": gate.student_ticks}
+            path = recorder.end_episode(score.status, score.ds, extra=extra)
         except BaseException:
             recorder.discard()
             raise
         self.dataset.update_manifest()
         return _episode_row(load_episode(path).record, written=True)
+
+
+def _speed(obs: Any) -> float:
+    return float(np.asarray(obs["speed"]).reshape(-1)[0])
 
 
 def _episode_row(record: dict[str, Any], written: bool) -> dict[str, Any]:
@@ -218,12 +311,17 @@ _WORKER_ERROR: Exception | None = None
 
 
 def _init_worker(
-    spec_path: str, root: str, seed: int, semantic: bool | str, perturb: PerturbConfig | None
+    spec_path: str,
+    root: str,
+    seed: int,
+    semantic: bool | str,
+    perturb: PerturbConfig | None,
+    intervene: InterventionConfig | None,
 ) -> None:
     global _WORKER, _WORKER_ERROR
     os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
     try:
-        _WORKER = Collector(spec_path, Path(root), seed, semantic, perturb)
+        _WORKER = Collector(spec_path, Path(root), seed, semantic, perturb, intervene)
     except Exception as exc:  # raised from the first task instead: a failing initializer respawns forever
         _WORKER_ERROR = exc
 
@@ -241,7 +339,12 @@ def _run_in_worker(task: EpisodeTask) -> dict[str, Any]:
 
 
 def provenance(
-    spec: Any, suite: Any, seed: int, semantic: bool | str, perturb: PerturbConfig | None = None
+    spec: Any,
+    suite: Any,
+    seed: int,
+    semantic: bool | str,
+    perturb: PerturbConfig | None = None,
+    intervene: InterventionConfig | None = None,
 ) -> dict[str, Any]:
     """What the dataset is, for the manifest; a re-run must produce the same to write into the same root."""
     from dtcp_bench.world.env import resolve_config
@@ -261,9 +364,16 @@ def provenance(
         "env_config_hash": canonical_hash(resolve_config({})),
         "semantic": semantic if isinstance(semantic, str) else bool(semantic),
         **({} if perturb is None else {"perturb": dataclasses.asdict(perturb)}),
+        **({} if intervene is None else {"intervene": _intervene_provenance(intervene)}),
         "git_sha": git_sha(),
         "versions": versions,
     }
+
+
+def _intervene_provenance(intervene: InterventionConfig) -> dict[str, Any]:
+    """The gate's settings and the student that drove (its spec and checkpoint hash, not only the path)."""
+    driver = load_agent_spec(intervene.driver)
+    return {**dataclasses.asdict(intervene), "driver_agent": driver.identity()}
 
 
 def stratified_order(towns: list[str]) -> list[int]:
@@ -305,6 +415,7 @@ def collect(
     progress: bool = True,
     perturb: PerturbConfig | None = None,
     backend: str = "local",
+    intervene: InterventionConfig | None = None,
 ) -> dict[str, Any]:
     """Record ``episodes`` episodes of the agent of ``agent_spec`` on ``suite`` into the dataset ``out``.
 
@@ -314,6 +425,9 @@ def collect(
     Resumes: finished episodes of the same plan are skipped and half-written ones removed first. Returns a
     summary: counts (requested, written now, skipped), frames, mean DS and one row per planned episode.
     ``perturb``: record recovery data (:class:`PerturbConfig`); it is part of the dataset's provenance.
+    ``intervene``: a student drives and the agent takes over where the two disagree
+    (:class:`InterventionConfig`); the student's spec and checkpoint hash join the provenance. Not with
+    ``perturb``.
     ``semantic``: also record the camera's semantic class map (True), and its instance ids ("instance").
     """
     from tqdm import tqdm
@@ -327,12 +441,16 @@ def collect(
     if workers < 1:
         raise ConfigError(None, "workers", "an integer >= 1", workers)
     check_backend(backend)
+    if perturb is not None and intervene is not None:
+        raise ConfigError(None, "perturb / intervene", "one kind of recovery data", "both")
     spec = load_agent_spec(agent_spec)
+    if intervene is not None:
+        load_agent_spec(intervene.driver)  # a bad driver spec is refused before any episode
     loaded = load_suite(suite)
     if not loaded.routes:
         raise ConfigError(loaded.path, "routes", "at least one route", "none")
     root = Path(out)
-    dataset = DatasetRoot(root, provenance(spec, loaded, seed, semantic, perturb))
+    dataset = DatasetRoot(root, provenance(spec, loaded, seed, semantic, perturb, intervene))
     removed = dataset.cleanup()
     if removed:
         log.warning("removed %d unfinished episode write(s) from a previous run", len(removed))
@@ -345,7 +463,7 @@ def collect(
     rows: dict[str, dict[str, Any]] = {}
     bar = tqdm(total=len(todo), unit="episode", desc=f"collect {spec.name}", disable=not progress)
     try:
-        for row in _run(todo, spec.path, root, seed, semantic, workers, perturb, backend):
+        for row in _run(todo, spec.path, root, seed, semantic, workers, perturb, backend, intervene):
             rows[row["episode_id"]] = row
             bar.update(1)
             ds = row["driving_score"]
@@ -385,14 +503,16 @@ def _run(
     workers: int,
     perturb: PerturbConfig | None,
     backend: str = "local",
+    intervene: InterventionConfig | None = None,
 ) -> Iterable[dict[str, Any]]:
     if not todo:
         return
     if backend == "ray":
-        yield from collect_on_ray(todo, str(spec_path), str(root), seed, semantic, perturb, workers)
+        args = (str(spec_path), str(root), seed, semantic, perturb, intervene)
+        yield from collect_on_ray(todo, *args, workers=workers)
         return
     if workers == 1 or len(todo) == 1:
-        collector = Collector(spec_path, root, seed, semantic, perturb)
+        collector = Collector(spec_path, root, seed, semantic, perturb, intervene)
         try:
             for task in todo:
                 yield collector.run(task)
@@ -400,7 +520,9 @@ def _run(
             collector.close()
         return
     pool = single_threaded_pool(
-        min(workers, len(todo)), _init_worker, (str(spec_path), str(root), seed, semantic, perturb)
+        min(workers, len(todo)),
+        _init_worker,
+        (str(spec_path), str(root), seed, semantic, perturb, intervene),
     )
     with pool:
         yield from pool.imap_unordered(_run_in_worker, todo, chunksize=1)
@@ -410,9 +532,11 @@ class _CollectWorker:
     """One Ray worker of ``collect --backend ray``: the expert loaded once; episodes written where the
     dataset is (a path every node sees)."""
 
-    def __init__(self, spec_path: str, root: str, seed: int, semantic: Any, perturb: Any) -> None:
+    def __init__(
+        self, spec_path: str, root: str, seed: int, semantic: Any, perturb: Any, intervene: Any = None
+    ) -> None:
         os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
-        self.collector = Collector(spec_path, Path(root), seed, semantic, perturb)
+        self.collector = Collector(spec_path, Path(root), seed, semantic, perturb, intervene)
         limit_threads()
 
     def run(self, task: Any) -> dict[str, Any]:
@@ -426,6 +550,8 @@ def collect_on_ray(
     seed: int,
     semantic: Any,
     perturb: Any,
+    intervene: Any = None,
+    *,
     workers: int,
 ) -> Iterator[dict[str, Any]]:
     """Every collection episode a Ray task, each row yielded as it finishes; an episode whose worker died
@@ -442,4 +568,5 @@ def collect_on_ray(
             "written": False,
         }
 
-    yield from iter_on_actors(_CollectWorker, (spec_path, root, seed, semantic, perturb), todo, workers, lost)
+    args = (spec_path, root, seed, semantic, perturb, intervene)
+    yield from iter_on_actors(_CollectWorker, args, todo, workers, lost)

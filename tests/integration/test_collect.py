@@ -12,10 +12,11 @@ from typer.testing import CliRunner
 from dtcp_bench.cli import app
 from dtcp_bench.data import collect as collect_module
 from dtcp_bench.data import verify
-from dtcp_bench.data.collect import collect, collect_episode_seed, episode_id
+from dtcp_bench.data.collect import PerturbConfig, collect, collect_episode_seed, episode_id
 from dtcp_bench.data.dataset import EXPERT_TARGETS, FrameDataset
 from dtcp_bench.data.schema import TEMP_PREFIX
 from dtcp_bench.data.writer import DatasetRoot, finished_episodes
+from dtcp_bench.errors import ConfigError
 
 REPO = Path(__file__).resolve().parents[2]
 SMOKE = REPO / "routes" / "smoke.toml"
@@ -213,3 +214,65 @@ def test_recovery_data_records_the_clean_expert_action_and_flags_the_offsets(tmp
     dataset = FrameDataset(out)
     kept = {int(f) for _, f in dataset.frame_index}
     assert not kept & set(np.flatnonzero(flags).tolist())
+
+
+def test_a_driver_collects_the_experts_takeovers_from_its_own_states(tmp_path: Path) -> None:
+    """DAgger-style recovery data: the blind route follower drives, the rule-based expert takes over where
+    it would not (lights, walkers, the obstacle), and only the takeovers' clean frames are trained on."""
+    from dtcp_bench.data.collect import InterventionConfig
+
+    driver = tmp_path / "follower.toml"
+    driver.write_text(f'name = "follower"\nentry_point = "{SCRIPTED}:RouteFollower"\nprivileged = true\n')
+    out = tmp_path / "dagger"
+    gate = InterventionConfig(driver=str(driver), patience=0.3, takeover=3.0)
+    summary = collect(RULE_BASED, SMOKE, 1, seed=1, out=out, progress=False, intervene=gate)
+    (episode,) = finished_episodes(out)
+    flags = np.asarray(episode.array("perturbed")).astype(bool)
+    record = episode.record["metadata"]["extra"]["intervention"]
+    assert record["driver_ticks"] == int(flags.sum()) and record["takeovers"] >= 1
+    assert 0 < flags.sum() < len(flags) == summary["frames"]
+    # every takeover is 3 s = 30 ticks (the last may be cut by the episode's end), the student drove
+    # at least 2 ticks before each (the third tick of a disagreement is the expert's)
+    edges = np.flatnonzero(np.diff(np.r_[1, flags.astype(int), 1]))
+    expert_runs = [int(b - a) for a, b in zip(edges[::2], edges[1::2], strict=True)]
+    assert len(expert_runs) == record["takeovers"]
+    assert all(n == 30 for n in expert_runs[:-1]) and 0 < expert_runs[-1] <= 30
+    manifest = json.loads((out / "manifest.json").read_text())
+    provenance = manifest["provenance"]["intervene"]
+    assert provenance["takeover"] == 3.0 and provenance["driver_agent"]["name"] == "follower"
+    assert len(provenance["driver_agent"]["spec_hash"]) == 64
+    kept = {int(f) for _, f in FrameDataset(out).frame_index}
+    assert kept and not kept & set(np.flatnonzero(flags).tolist())  # the expert's driving only
+    with pytest.raises(ConfigError, match="one kind of recovery data"):
+        collect(
+            RULE_BASED, SMOKE, 1, 1, tmp_path / "b", progress=False, intervene=gate, perturb=PerturbConfig()
+        )
+
+
+def test_cli_driver_options_and_data_merge(tmp_path: Path) -> None:
+    runner = CliRunner()
+    help_text = runner.invoke(app, ["collect", "--help"]).output
+    assert "--driver" in help_text and "--intervene" in help_text
+    base = ["collect", "--agent", str(RULE_BASED), "--suite", str(SMOKE), "--episodes", "1", "--no-progress"]
+    result = runner.invoke(app, [*base, "--out", str(tmp_path / "x"), "--intervene", '{"takeover": 2}'])
+    assert result.exit_code == 2 and "--driver" in result.output  # gate settings without a student
+    missing = ["--driver", str(tmp_path / "nope.toml"), "--out", str(tmp_path / "y")]
+    result = runner.invoke(app, [*base, *missing])
+    assert result.exit_code == 2 and "nope.toml" in result.output and "Traceback" not in result.output
+    driver = tmp_path / "follower.toml"
+    driver.write_text(f'name = "follower"\nentry_point = "{SCRIPTED}:RouteFollower"\nprivileged = true\n')
+    bad = ["--driver", str(driver), "--intervene", '{"patience": -1}', "--out", str(tmp_path / "z")]
+    result = runner.invoke(app, [*base, *bad])
+    assert result.exit_code == 2 and "patience" in result.output
+
+    clean, dagger = tmp_path / "clean", tmp_path / "dagger"
+    assert runner.invoke(app, [*base, "--out", str(clean)]).exit_code == 0
+    result = runner.invoke(app, [*base, "--seed", "1", "--driver", str(driver), "--out", str(dagger)])
+    assert result.exit_code == 0, result.output
+    merged = tmp_path / "merged"
+    result = runner.invoke(app, ["data", "merge", str(clean), str(dagger), "--out", str(merged)])
+    assert result.exit_code == 0, result.output
+    assert "2 episodes linked" in result.output and len(finished_episodes(merged)) == 2
+    assert verify(merged) == []
+    result = runner.invoke(app, ["data", "merge", str(clean), str(clean), "--out", str(tmp_path / "w")])
+    assert result.exit_code == 2 and "also in" in result.output

@@ -22,7 +22,7 @@ from dtcp_bench.data import (
     verify,
 )
 from dtcp_bench.data.schema import EPISODES_DIR, TEMP_PREFIX, derive_future, ego_frame
-from dtcp_bench.errors import UnknownNameError
+from dtcp_bench.errors import ConfigError, UnknownNameError
 from dtcp_bench.types import RoadOption
 
 H, W = 32, 32
@@ -451,3 +451,63 @@ def test_recovery_frames_whose_future_runs_through_an_offset_are_dropped(tmp_pat
     ds = FrameDataset(root)
     kept = [int(f) for _, f in ds.frame_index]
     assert kept == list(range(0, 10)) + list(range(33, 40))  # and future_valid ends at frame 39
+
+
+def test_intervener_hands_over_after_patience_for_the_takeover_and_back() -> None:
+    from dtcp_bench.data.collect import Intervener, InterventionConfig
+
+    config = InterventionConfig(driver="unused.toml", patience=0.3, takeover=0.5)  # 3 and 5 ticks at 10 Hz
+    gate = Intervener(config, dt=0.1)
+    expert = np.array([0.5, 0.0, 0.0])
+    agree, veer = np.array([0.4, 0.0, 0.15]), np.array([0.4, 0.0, 0.3])  # |Δsteer| 0.15 / 0.3, gap 0.2
+    students = [agree, agree, veer, veer, veer, veer, veer, veer, veer, veer, agree, veer]
+    driven = [gate(expert, s, speed=5.0) for s in students]
+    # ticks 0-3 the student drives (the 3rd disagreement, tick 4, hands over); 4-8 the expert; 9 the
+    # student again (its disagreements count afresh), 10 agrees, 11 disagrees once
+    assert [on for _, on in driven] == [True] * 4 + [False] * 5 + [True] * 3
+    assert all(a is expert for a, on in driven if not on) and driven[0][0] is agree
+    assert (gate.takeovers, gate.student_ticks) == (1, 7)
+
+    still = Intervener(config, dt=0.1)  # steer does not count at a standstill; braking does
+    assert all(still(expert, veer, speed=0.5)[1] for _ in range(10))
+    braking = np.array([0.0, 1.0, 0.0])
+    assert [still(braking, agree, speed=0.5)[1] for _ in range(3)] == [True, True, False]
+    with pytest.raises(ConfigError, match="takeover"):
+        InterventionConfig(driver="x.toml", takeover=0.0)
+
+
+def test_merge_links_every_episode_keeps_each_provenance_and_resumes(tmp_path: Path) -> None:
+    from dtcp_bench.data.dataset import FrameDataset
+    from dtcp_bench.data.merge import merge_datasets
+
+    expert, dagger = tmp_path / "expert", tmp_path / "dagger"
+    DatasetRoot(expert, PROVENANCE)
+    DatasetRoot(dagger, {**PROVENANCE, "intervene": {"driver": "s.toml"}})
+    write_episode(expert, "a", make_frames(40, 0))
+    write_episode(expert, "b", make_frames(30, 1))
+    flagged = make_frames(50, 2)
+    for i, frame in enumerate(flagged):
+        frame["perturbed"] = np.uint8(i >= 25)  # the student drove from frame 25 on
+    write_episode(dagger, "c", flagged)
+    out = tmp_path / "merged"
+    summary = merge_datasets([expert, dagger], out)
+    assert (summary["linked"], summary["skipped"], summary["episodes"]) == (3, 0, 3)
+    assert summary["frames"] == 120
+    source = expert / EPISODES_DIR / "a" / "image.npy"
+    assert os.stat(out / EPISODES_DIR / "a" / "image.npy").st_ino == os.stat(source).st_ino  # a hard link
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert [s["provenance"] for s in manifest["provenance"]["sources"]] == [
+        PROVENANCE,
+        {**PROVENANCE, "intervene": {"driver": "s.toml"}},
+    ]
+    assert verify(out) == []
+    # the merged root trains on the clean frames of both: 40 + 30 with full futures, and c's frames 0..4
+    # (frame 5's 2 s of future reach frame 25, the student's first)
+    counts = {"a": 20, "b": 10, "c": 5}  # future_valid: the last 20 frames of each lack a full future
+    ds = FrameDataset(out)
+    assert len(ds) == sum(counts.values())
+    assert merge_datasets([expert, dagger], out)["skipped"] == 3  # a re-run links nothing new
+    with pytest.raises(DatasetError, match="also in"):
+        merge_datasets([expert, out], tmp_path / "twice")
+    with pytest.raises(DatasetError, match="must not be one of its sources"):
+        merge_datasets([expert, out], out)
