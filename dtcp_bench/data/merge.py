@@ -12,13 +12,12 @@ from __future__ import annotations
 
 import os
 import shutil
-import uuid
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from dtcp_bench.data.schema import EPISODES_DIR, MANIFEST_FILE, TEMP_PREFIX, DatasetError
-from dtcp_bench.data.writer import DatasetRoot, finished_episodes, read_json_file
+from dtcp_bench.data.schema import EPISODES_DIR, MANIFEST_FILE, DatasetError
+from dtcp_bench.data.writer import DatasetRoot, finished_episodes, read_json_file, temp_episode_dir
 
 
 def merge_provenance(sources: Sequence[Path]) -> dict[str, Any]:
@@ -74,7 +73,7 @@ def merge_datasets(sources: Sequence[str | Path], out: str | Path) -> dict[str, 
         if episode.episode_id in done:
             continue
         final = out / EPISODES_DIR / episode.episode_id
-        tmp = final.with_name(f"{TEMP_PREFIX}{episode.episode_id}.{os.getpid()}.{uuid.uuid4().hex[:8]}")
+        tmp = temp_episode_dir(final.parent, episode.episode_id)
         _link_tree(Path(episode.path), tmp)
         os.replace(tmp, final)
         linked += 1

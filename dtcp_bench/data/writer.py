@@ -64,6 +64,12 @@ def read_json_file(path: Path, expected: str = "a JSON object") -> dict[str, Any
     return data
 
 
+def temp_episode_dir(episodes: Path, episode_id: str) -> Path:
+    """Where an episode is assembled before one ``os.replace`` puts it in place: unique to this process and
+    call, and named so that :meth:`DatasetRoot.cleanup` removes it if the write never finishes."""
+    return episodes / f"{TEMP_PREFIX}{episode_id}.{os.getpid()}.{uuid.uuid4().hex[:8]}"
+
+
 def _is_count(value: Any) -> bool:
     return isinstance(value, int) and not isinstance(value, bool) and value >= 0
 
@@ -195,7 +201,7 @@ class EpisodeWriter:
         arrays = {**logged, **derive_future(logged, metadata.frame_rate_hz)}
         episodes = self.root / EPISODES_DIR
         episodes.mkdir(parents=True, exist_ok=True)
-        tmp = episodes / f"{TEMP_PREFIX}{self.episode_id}.{os.getpid()}.{uuid.uuid4().hex[:8]}"
+        tmp = temp_episode_dir(episodes, self.episode_id)
         tmp.mkdir()
         files: dict[str, dict[str, Any]] = {}
         for name in sorted(arrays):
