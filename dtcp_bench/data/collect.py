@@ -345,8 +345,10 @@ def provenance(
     semantic: bool | str,
     perturb: PerturbConfig | None = None,
     intervene: InterventionConfig | None = None,
+    driver: Any = None,
 ) -> dict[str, Any]:
-    """What the dataset is, for the manifest; a re-run must produce the same to write into the same root."""
+    """What the dataset is, for the manifest; a re-run must produce the same to write into the same root.
+    ``driver``: the loaded spec of ``intervene.driver`` where the caller has it (loaded here otherwise)."""
     from dtcp_bench.world.env import resolve_config
     from dtcp_bench.world.suite import suite_hash
 
@@ -364,15 +366,16 @@ def provenance(
         "env_config_hash": canonical_hash(resolve_config({})),
         "semantic": semantic if isinstance(semantic, str) else bool(semantic),
         **({} if perturb is None else {"perturb": dataclasses.asdict(perturb)}),
-        **({} if intervene is None else {"intervene": _intervene_provenance(intervene)}),
+        **({} if intervene is None else {"intervene": _intervene_provenance(intervene, driver)}),
         "git_sha": git_sha(),
         "versions": versions,
     }
 
 
-def _intervene_provenance(intervene: InterventionConfig) -> dict[str, Any]:
+def _intervene_provenance(intervene: InterventionConfig, driver: Any = None) -> dict[str, Any]:
     """The gate's settings and the student that drove (its spec and checkpoint hash, not only the path)."""
-    driver = load_agent_spec(intervene.driver)
+    if driver is None:
+        driver = load_agent_spec(intervene.driver)
     return {**dataclasses.asdict(intervene), "driver_agent": driver.identity()}
 
 
@@ -444,13 +447,13 @@ def collect(
     if perturb is not None and intervene is not None:
         raise ConfigError(None, "perturb / intervene", "one kind of recovery data", "both")
     spec = load_agent_spec(agent_spec)
-    if intervene is not None:
-        load_agent_spec(intervene.driver)  # a bad driver spec is refused before any episode
+    # a bad driver spec is refused before any episode
+    driver = None if intervene is None else load_agent_spec(intervene.driver)
     loaded = load_suite(suite)
     if not loaded.routes:
         raise ConfigError(loaded.path, "routes", "at least one route", "none")
     root = Path(out)
-    dataset = DatasetRoot(root, provenance(spec, loaded, seed, semantic, perturb, intervene))
+    dataset = DatasetRoot(root, provenance(spec, loaded, seed, semantic, perturb, intervene, driver))
     removed = dataset.cleanup()
     if removed:
         log.warning("removed %d unfinished episode write(s) from a previous run", len(removed))

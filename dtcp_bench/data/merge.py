@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from dtcp_bench.data.schema import EPISODES_DIR, MANIFEST_FILE, DatasetError
-from dtcp_bench.data.writer import DatasetRoot, finished_episodes, read_json_file, temp_episode_dir
+from dtcp_bench.data.writer import DatasetRoot, finished_episodes, read_manifest, temp_episode_dir
 
 
 def merge_provenance(sources: Sequence[Path]) -> dict[str, Any]:
@@ -27,7 +27,7 @@ def merge_provenance(sources: Sequence[Path]) -> dict[str, Any]:
         path = source / MANIFEST_FILE
         if not path.is_file():
             raise DatasetError(f"{path}: missing; expected a dataset root to merge")
-        stored = read_json_file(path, "a dataset manifest (a JSON object)")
+        stored = read_manifest(path)
         rows.append({"root": str(source.resolve()), "provenance": stored.get("provenance", {})})
     return {"kind": "merged", "sources": rows}
 

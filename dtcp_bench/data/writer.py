@@ -302,6 +302,16 @@ def finished_episodes(root: str | Path) -> list[Episode]:
     ]
 
 
+def read_manifest(path: Path) -> dict[str, Any]:
+    """A dataset root's manifest file, read and checked (without making the root, as DatasetRoot does)."""
+    data = read_json_file(path, "a dataset manifest (a JSON object)")
+    if not isinstance(data.get("provenance", {}), dict):
+        raise dataset_error(path, "provenance", "a table", data.get("provenance"))
+    if not isinstance(data.get("resumed_with", []), list):
+        raise dataset_error(path, "resumed_with", "a list", data.get("resumed_with"))
+    return data
+
+
 class DatasetRoot:
     """A dataset folder: its finished episodes, its manifest and the provenance every writer must share.
 
@@ -373,14 +383,7 @@ class DatasetRoot:
         return removed
 
     def read_manifest(self) -> dict[str, Any] | None:
-        if not self.manifest_path.is_file():
-            return None
-        data = read_json_file(self.manifest_path, "a dataset manifest (a JSON object)")
-        if not isinstance(data.get("provenance", {}), dict):
-            raise dataset_error(self.manifest_path, "provenance", "a table", data.get("provenance"))
-        if not isinstance(data.get("resumed_with", []), list):
-            raise dataset_error(self.manifest_path, "resumed_with", "a list", data.get("resumed_with"))
-        return data
+        return read_manifest(self.manifest_path) if self.manifest_path.is_file() else None
 
     def update_manifest(self) -> dict[str, Any]:
         """Rescan the finished episodes (from any number of writers) and rewrite the manifest atomically."""
