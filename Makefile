@@ -106,7 +106,7 @@ train:  ## train MODEL (tcp or dtcp) on TRAIN_DATA with TRAIN_SEED into TRAIN_OU
 	$(BIN)/dtcp-bench train --model $(MODEL) --data $(TRAIN_DATA) --seed $(TRAIN_SEED) --out $(TRAIN_OUT) \
 		--recipe $(RECIPE) --epochs $(TRAIN_EPOCHS) $(TRAIN_FLAGS)
 
-compare:  ## the TCP vs DTCP study, quick profile (54 min measured on 2 AMX cores; README): expert -> data -> 5 seeds x 2 -> report
+compare:  ## the TCP vs DTCP study, quick profile (54-70 min measured on 2 cores; README): expert -> data -> 5 seeds x 2 -> report
 	SDL_VIDEODRIVER=dummy $(BIN)/dtcp-bench study --profile quick --out runs/study/quick --workers $(WORKERS)
 
 study:  ## the study of PROFILE (smoke, quick or paper) into STUDY_OUT
