@@ -511,3 +511,11 @@ def test_merge_links_every_episode_keeps_each_provenance_and_resumes(tmp_path: P
         merge_datasets([expert, out], tmp_path / "twice")
     with pytest.raises(DatasetError, match="must not be one of its sources"):
         merge_datasets([expert, out], out)
+    bad = tmp_path / "bad"
+    DatasetRoot(bad, PROVENANCE)
+    write_episode(bad, "d", make_frames(10, 3))
+    manifest_path = bad / "manifest.json"
+    stored = json.loads(manifest_path.read_text())
+    manifest_path.write_text(json.dumps({**stored, "provenance": ["not", "a", "table"]}))
+    with pytest.raises(DatasetError, match=r"bad/manifest.json.*'provenance'.*a table"):
+        merge_datasets([expert, bad], tmp_path / "refused")
