@@ -14,8 +14,8 @@ TCP's agent returns zero control on its first tick; so does this one (``warmup_s
 After every ``act`` the agent's :attr:`debug` holds what interpretability needs: the image it saw, the
 layer-4 feature map (C, H', W'), the control branch's attention maps, both branches' steer and the fused
 control. Agent spec: ``agents/tcp.toml`` / ``agents/dtcp.toml``; ``kwargs`` are ``mode``, ``device``,
-``warmup_steps``, ``blind`` and any :class:`~.controllers.ControllerConfig` field under
-``[kwargs.controller]``.
+``warmup_steps``, ``blind``, ``batch_width``, ``bf16``, ``traced`` and any
+:class:`~.controllers.ControllerConfig` field under ``[kwargs.controller]``.
 
 ``blind = true`` is the camera ablation: the same network and controllers, with every image replaced by the
 normalisation mean (an all-zero input tensor), so the drive shows what speed, command and target point alone
@@ -24,16 +24,19 @@ are worth; the study reports it beside each method.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 import torch
+from torch import nn
 
 from dtcp_bench.data.dataset import Normalisation, command_one_hot_batch
 from dtcp_bench.errors import ConfigError
 from dtcp_bench.models.checkpoint import load_checkpoint
+from dtcp_bench.models.tcp import TCP, TCPOutputs
 from dtcp_bench.policy.controllers import (
     ControllerConfig,
     CreepRule,
@@ -63,6 +66,42 @@ class _Slot:
         self.debug: dict[str, Any] = {}
 
 
+class _DriveForward(nn.Module):
+    """TCP's forward as the agent runs it: ``future=False`` and, with ``bf16``, under bfloat16 autocast with
+    the outputs back in float32. Every output but the semantic logits (None without the future steps), as a
+    tuple, so that it can be traced."""
+
+    def __init__(self, model: TCP, device_type: str, bf16: bool) -> None:
+        super().__init__()
+        self.model = model
+        self.device_type = device_type
+        self.bf16 = bf16
+
+    def forward(
+        self, image: torch.Tensor, speed: torch.Tensor, target: torch.Tensor, command: torch.Tensor
+    ) -> tuple[torch.Tensor, ...]:
+        with torch.autocast(self.device_type, dtype=torch.bfloat16, enabled=self.bf16):
+            out = self.model(image, speed, target, command, future=False)
+        fields = tuple(out)[: len(TCPOutputs._fields) - 1]  # semantic (last) is None without future steps
+        return tuple(t.float() for t in fields) if self.bf16 else fields
+
+
+def trace_drive_forward(forward: _DriveForward, example: tuple[torch.Tensor, ...]) -> torch.jit.ScriptModule:
+    """``forward`` as a frozen TorchScript graph for inputs shaped like ``example``: the same kernels in the
+    same order, so the same outputs bit for bit (``optimize_numerics=False`` keeps batch norm unfolded),
+    without the Python of ~140 module calls per pass (1.25-1.5x faster on a 2-core CPU at 4-8 rows).
+
+    torch 2.13 (the locked release) warns that TorchScript is deprecated in favour of ``torch.compile``,
+    which on this model took 16 s per process with a warm cache, gained 1.18x and changed the outputs in the
+    last bits; the agent's ``traced = false`` is the way out should a release drop ``torch.jit``."""
+    with torch.inference_mode(), warnings.catch_warnings():
+        # TCP.forward's feature-map size check reads a shape: a constant here, as every call has these shapes
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        warnings.filterwarnings("ignore", r"`torch\.jit\.\w+` is deprecated", DeprecationWarning)
+        graph = torch.jit.trace(forward.eval(), example, check_trace=False)
+        return torch.jit.freeze(graph, optimize_numerics=False)
+
+
 class TCPAgent:
     """A trained TCP or DTCP checkpoint driving from the camera (see the module docstring).
 
@@ -73,6 +112,10 @@ class TCPAgent:
     width keeps a route's drive independent of which routes share the batch, of the number of workers and
     of :meth:`act` (one episode, padded) versus :meth:`act_batch`. It is part of the agent spec, so results of
     two widths are never mixed.
+
+    ``traced`` (default): the forward pass runs as a TorchScript graph traced once at load for that width
+    (:func:`trace_drive_forward`); its outputs are bit for bit those of the eager module (a test checks it),
+    so it is a speed setting only. ``traced = false`` runs the module eagerly.
     """
 
     privileged = False
@@ -88,10 +131,11 @@ class TCPAgent:
         blind: bool = False,
         batch_width: int = 1,
         bf16: bool = False,
+        traced: bool = True,
     ) -> None:
         if mode not in MODES:
             raise ConfigError(None, "kwargs.mode", f"one of {list(MODES)}", mode)
-        for key, flag in (("blind", blind), ("bf16", bf16)):
+        for key, flag in (("blind", blind), ("bf16", bf16), ("traced", traced)):
             if not isinstance(flag, bool):
                 raise ConfigError(None, f"kwargs.{key}", "true or false", flag)
         if not isinstance(batch_width, int) or isinstance(batch_width, bool) or batch_width < 1:
@@ -112,6 +156,10 @@ class TCPAgent:
         self.batch_width = batch_width
         self.slots = [_Slot(self.controller_config) for _ in range(batch_width)]
         self.model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # as it trained
+        self.traced = traced
+        self._forward: nn.Module | torch.jit.ScriptModule = _DriveForward(self.model, self.device.type, bf16)
+        if traced:
+            self._forward = trace_drive_forward(self._forward, self._inputs([]))
         self.reset()
 
     # slot 0 is the one act() drives; these keep the single-episode attributes working
@@ -140,13 +188,18 @@ class TCPAgent:
         return self.predict_batch([obs])
 
     @torch.inference_mode()
-    def predict_batch(self, observations: Sequence[dict[str, Any]]) -> Any:
-        """The network's outputs (a :class:`~dtcp_bench.models.TCPOutputs`) of ``batch_width`` rows: one per
-        observation, then zero rows up to the width."""
+    def predict_batch(self, observations: Sequence[dict[str, Any]]) -> TCPOutputs:
+        """The network's outputs (a :class:`~dtcp_bench.models.TCPOutputs`, no future steps) of
+        ``batch_width`` rows: one per observation, then zero rows up to the width."""
         if not 1 <= len(observations) <= self.batch_width:
             raise ValueError(
                 f"{len(observations)} observations for an agent of batch_width {self.batch_width}"
             )
+        return TCPOutputs(*self._forward(*self._inputs(observations)))
+
+    def _inputs(self, observations: Sequence[dict[str, Any]]) -> tuple[torch.Tensor, ...]:
+        """The forward pass's (image, speed, target point, command) tensors of ``batch_width`` rows, on the
+        agent's device: one row per observation, the rest zero (LANEFOLLOW)."""
         expected = tuple(self.model.config.image_size)
         width = self.batch_width
         images = np.zeros((width, *expected, 3), dtype=np.uint8)
@@ -169,15 +222,12 @@ class TCPAgent:
         pixels = self.normalise.batch(images)
         if self.blind:  # the ablation: every pixel at the normalisation mean, i.e. zero input
             pixels = torch.zeros_like(pixels)
-        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16):
-            out = self.model(
-                pixels.to(self.device),
-                torch.from_numpy(speeds).to(self.device),
-                torch.from_numpy(targets).to(self.device),
-                command_one_hot_batch(commands).to(self.device),
-                future=False,  # the future control steps only train; driving uses step 0
-            )
-        return type(out)(*(None if v is None else v.float() for v in out)) if self.bf16 else out
+        return (
+            pixels.to(self.device),
+            torch.from_numpy(speeds).to(self.device),
+            torch.from_numpy(targets).to(self.device),
+            command_one_hot_batch(commands).to(self.device),
+        )
 
     def act(self, obs: dict[str, Any]) -> np.ndarray:
         return self.act_batch([obs], [0])[0]

@@ -12,6 +12,7 @@ import pytest
 import torch
 from conftest import tiny_student_checkpoint
 
+from dtcp_bench.errors import ConfigError
 from dtcp_bench.models.checkpoint import CheckpointError, save_atomic
 from dtcp_bench.policy.controllers import (
     ControllerConfig,
@@ -280,6 +281,28 @@ def test_creep_rule_drives_off_after_a_long_standstill_then_listens_again() -> N
     assert not any(moving.apply(hold, speed=2.0)[1] for _ in range(50))  # only standstill counts
     off = CreepRule(ControllerConfig())
     assert not any(off.apply(hold, speed=0.0)[1] for _ in range(500))  # off by default (TCP has none)
+
+
+def test_traced_forward_gives_the_eager_outputs_bit_for_bit(tmp_path: Path) -> None:
+    """The agent's default TorchScript graph is a speed setting only: every output the same, in float32 and
+    under bfloat16 autocast, with padding rows and with the camera blinded."""
+    from dtcp_bench.policy.agent import TCPAgent
+
+    path = _checkpoint(tmp_path)
+    rng = np.random.default_rng(2)
+    observations = [_obs(rng) for _ in range(2)]
+    observations[1]["speed"] = np.array([7.5], dtype=np.float32)
+    for kwargs in ({}, {"bf16": True}, {"blind": True}):
+        eager = TCPAgent(path, batch_width=3, traced=False, **kwargs)
+        traced = TCPAgent(path, batch_width=3, **kwargs)
+        assert isinstance(traced._forward, torch.jit.ScriptModule) and traced.traced
+        a, b = eager.predict_batch(observations), traced.predict_batch(observations)
+        assert b.semantic is None and b.future_alpha.shape == (3, 0, 2)
+        for name, x, y in zip(a._fields[:-1], a[:-1], b[:-1], strict=True):
+            assert x.dtype == y.dtype == torch.float32 and torch.equal(x, y), (kwargs, name)
+        assert not torch.equal(a.waypoints[0], a.waypoints[1])  # rows differ: the comparison sees them
+    with pytest.raises(ConfigError, match=r"kwargs\.traced"):
+        TCPAgent(path, traced="yes")  # type: ignore[arg-type]
 
 
 def test_batched_agent_lanes_are_independent_and_bf16_is_close(tmp_path: Path) -> None:
