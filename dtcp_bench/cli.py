@@ -198,7 +198,7 @@ def check_profile(profile: Any) -> None:
             load_agent_spec(spec)
         except DtcpBenchError as exc:
             raise ConfigError(None, f"--set {key}", "an agent spec that loads", f"{exc}") from None
-    from dtcp_bench.models.config import TCPConfig
+    from dtcp_bench.models.config import TCPConfig, model_config_values
 
     known = {f.name for f in dataclasses.fields(TCPConfig)}
     for key in profile.network:
@@ -210,10 +210,7 @@ def check_profile(profile: Any) -> None:
                 key,
                 did_you_mean(key, known),
             )
-    network = dict(profile.network)
-    for key in ("image_size", "semantic_size"):  # JSON has lists; the config's sizes are tuples
-        if isinstance(network.get(key), list):
-            network[key] = tuple(network[key])
+    network = model_config_values(profile.network)
     try:
         TCPConfig(**network)
     except (DtcpBenchError, TypeError, ValueError) as exc:
@@ -515,7 +512,7 @@ def train_cmd(
         _at_least(workers, 0, "--workers")
         if model not in STUDENTS:  # named by its own option, not as a --set key
             raise ConfigError(None, "--model", "'tcp' or 'dtcp'", model, did_you_mean(model, STUDENTS))
-        from dtcp_bench.models.config import TCPConfig
+        from dtcp_bench.models.config import TCPConfig, model_config_values
 
         base, network = named_recipe(recipe)
         extra = parse_overrides(set_)
@@ -525,9 +522,7 @@ def train_cmd(
                     None, "--set network", "a JSON object of TCPConfig fields", extra["network"]
                 )
             network.update(extra.pop("network"))
-        for key in ("image_size", "semantic_size"):
-            if isinstance(network.get(key), list):
-                network[key] = tuple(network[key])
+        network = model_config_values(network)
         values = {
             "data": data,
             "model": model,

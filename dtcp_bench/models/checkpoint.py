@@ -21,7 +21,7 @@ import dtcp_bench
 from dtcp_bench.config import build
 from dtcp_bench.errors import ConfigError, DtcpBenchError
 from dtcp_bench.fileio import atomic_write_bytes
-from dtcp_bench.models.config import TCPConfig
+from dtcp_bench.models.config import TCPConfig, model_config_values
 from dtcp_bench.models.tcp import TCP
 from dtcp_bench.provenance import cpu_model
 
@@ -61,15 +61,6 @@ def versions() -> dict[str, str]:
 
 def model_config_to_dict(config: TCPConfig) -> dict[str, Any]:
     return asdict(config)
-
-
-def model_config_values(data: dict[str, Any]) -> dict[str, Any]:
-    """A recorded ``model_config`` as TCPConfig values: its (JSON) lists made tuples again."""
-    values = dict(data)
-    for key in ("image_size", "semantic_size"):
-        if isinstance(values.get(key), list):
-            values[key] = tuple(values[key])
-    return values
 
 
 def model_config_from_dict(data: dict[str, Any], path: str | Path) -> TCPConfig:

@@ -7,7 +7,7 @@ and keeps an 8×8 map at 128×128 so it trains on a CPU.
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import Literal, get_args
+from typing import Any, Literal, get_args
 
 from dtcp_bench.config import CONFIG, Real, pydantic_dataclass
 from dtcp_bench.errors import ConfigError, UnknownNameError
@@ -42,6 +42,10 @@ class TCPConfig:
     # classes at semantic_size, trained with the camera's exact class map; 0 classes: no head
     semantic_classes: int = 0  # [-] e.g. 14 = len(SemanticClass)
     semantic_size: tuple[int, int] = (32, 32)  # (H, W) [cells] of the predicted map (image_size / 4)
+    # (H, W) [cells] the head's 3x3 refine conv runs at before the bilinear upsampling to semantic_size; None:
+    # at semantic_size (the first head: its refine conv at 32x32 cost 5.6 GFLOP per batch of 64, more than
+    # half the rest of the network's 9.9). The layer-4 map's size (8, 8) makes it ~1 GFLOP
+    semantic_refine_size: tuple[int, int] | None = None
 
     def __post_init__(self) -> None:
         if self.resnet_depth not in (10, 18, 34):
@@ -61,11 +65,30 @@ class TCPConfig:
             raise ConfigError(
                 None, "semantic_size", f"a divisor of image_size {self.image_size}", self.semantic_size
             )
+        refine = self.semantic_refine_size
+        if refine is not None and not all(
+            1 <= r <= s for r, s in zip(refine, self.semantic_size, strict=True)
+        ):
+            raise ConfigError(
+                None,
+                "semantic_refine_size",
+                f"None or (H, W) within semantic_size {self.semantic_size}",
+                refine,
+            )
 
     @property
     def state_dim(self) -> int:
         """Measurement vector: speed/12 (1), target point x, y [m] (2), command one-hot."""
         return 1 + 2 + self.num_commands
+
+
+SIZE_FIELDS = ("image_size", "semantic_size", "semantic_refine_size")  # tuples here, lists in JSON
+
+
+def model_config_values(data: dict[str, Any]) -> dict[str, Any]:
+    """TCPConfig values read from JSON or TOML (a checkpoint's ``model_config``, a profile's ``network``,
+    ``--set network``): a copy with the size lists made tuples again."""
+    return {k: tuple(v) if k in SIZE_FIELDS and isinstance(v, list) else v for k, v in data.items()}
 
 
 @pydantic_dataclass(frozen=True, config=CONFIG)

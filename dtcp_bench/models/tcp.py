@@ -76,12 +76,16 @@ def _head(in_dim: int, hidden: int, out_dim: int, dropout: float) -> nn.Sequenti
 
 
 class SemanticHead(nn.Module):
-    """The auxiliary decoder: layer-4 map → per-cell class logits at ``size`` (conv, ReLU, bilinear ×2 steps
-    until the size, 1×1 conv). It only trains the encoder; driving never reads it."""
+    """The auxiliary decoder: layer-4 map → per-cell class logits at ``size``: a 3×3 conv and ReLU, bilinear
+    resizing to ``refine_size``, a second 3×3 conv and ReLU, bilinear resizing to ``size``, a 1×1 conv
+    (``refine_size`` None: ``size``, one resizing). It only trains the encoder; driving never reads it."""
 
-    def __init__(self, channels: int, classes: int, size: tuple[int, int]) -> None:
+    def __init__(
+        self, channels: int, classes: int, size: tuple[int, int], refine_size: tuple[int, int] | None = None
+    ) -> None:
         super().__init__()
-        self.size = size
+        self.size = tuple(size)
+        self.refine_size = tuple(refine_size or size)
         hidden = max(channels // 2, classes)
         self.reduce = nn.Sequential(nn.Conv2d(channels, hidden, 3, padding=1), nn.ReLU(inplace=True))
         self.refine = nn.Sequential(nn.Conv2d(hidden, hidden, 3, padding=1), nn.ReLU(inplace=True))
@@ -89,8 +93,12 @@ class SemanticHead(nn.Module):
 
     def forward(self, feature_map: torch.Tensor) -> torch.Tensor:
         x = self.reduce(feature_map)
-        x = nn.functional.interpolate(x, size=self.size, mode="bilinear", align_corners=False)
-        return self.classify(self.refine(x))
+        if tuple(x.shape[2:]) != self.refine_size:
+            x = nn.functional.interpolate(x, size=self.refine_size, mode="bilinear", align_corners=False)
+        x = self.refine(x)
+        if self.refine_size != self.size:
+            x = nn.functional.interpolate(x, size=self.size, mode="bilinear", align_corners=False)
+        return self.classify(x)
 
 
 class TCP(nn.Module):
@@ -135,7 +143,9 @@ class TCP(nn.Module):
         self.merge = _mlp([feat + channels, joint, feat], final_relu=False)
         self.semantic_head: nn.Module | None = None
         if cfg.semantic_classes:
-            self.semantic_head = SemanticHead(channels, cfg.semantic_classes, cfg.semantic_size)
+            self.semantic_head = SemanticHead(
+                channels, cfg.semantic_classes, cfg.semantic_size, cfg.semantic_refine_size
+            )
 
     def state(self, speed: torch.Tensor, target_point: torch.Tensor, command: torch.Tensor) -> torch.Tensor:
         """The 9-d measurement vector: [speed / speed_scale, target x, target y, command one-hot]."""

@@ -34,11 +34,11 @@ from dtcp_bench.models.checkpoint import (
     CheckpointError,
     load_state_strict,
     model_config_to_dict,
-    model_config_values,
     read_checkpoint,
     save_atomic,
     versions,
 )
+from dtcp_bench.models.config import model_config_values
 from dtcp_bench.models.losses import actions_to_controls, decode_beta_actions, tcp_val_loss
 
 log = logging.getLogger(__name__)

@@ -157,6 +157,34 @@ def test_tcp_output_shapes_default_config() -> None:
     torch.testing.assert_close(out.weighted_map, out.feature_map * out.attention[:, None])
 
 
+def test_semantic_head_refines_at_its_refine_size_and_keeps_the_first_head_by_default() -> None:
+    """refine_size None is the first head, op for op (a checkpoint trained with it loads to the same
+    function); (8, 8) runs the refine conv on the layer-4 map's own grid, then one resizing to the output."""
+    from torch.nn import functional
+
+    from dtcp_bench.errors import ConfigError
+    from dtcp_bench.models.tcp import SemanticHead
+
+    torch.manual_seed(0)
+    first = SemanticHead(32, 14, (16, 16))
+    cheap = SemanticHead(32, 14, (16, 16), refine_size=(8, 8))
+    cheap.load_state_dict(first.state_dict())  # the same modules and keys: only where the resizing sits
+    fmap = torch.randn(2, 32, 8, 8)
+    seen: list[tuple[int, ...]] = []
+    cheap.refine.register_forward_hook(lambda _m, args, _out: seen.append(tuple(args[0].shape)))
+    up = functional.interpolate(first.reduce(fmap), size=(16, 16), mode="bilinear", align_corners=False)
+    torch.testing.assert_close(first(fmap), first.classify(first.refine(up)), rtol=0, atol=0)
+    out = cheap(fmap)
+    assert seen == [(2, 16, 8, 8)] and out.shape == (2, 14, 16, 16)
+    refined = cheap.refine(cheap.reduce(fmap))
+    up = functional.interpolate(refined, size=(16, 16), mode="bilinear", align_corners=False)
+    torch.testing.assert_close(out, cheap.classify(up), rtol=0, atol=0)
+    model = TCP(TCPConfig(semantic_classes=14, semantic_refine_size=(8, 8)))
+    assert model.semantic_head is not None and model.semantic_head.refine_size == (8, 8)
+    with pytest.raises(ConfigError, match="semantic_refine_size"):
+        TCPConfig(semantic_classes=14, semantic_refine_size=(64, 8))
+
+
 def test_forward_without_future_steps_keeps_step_zero() -> None:
     """The agent's forward skips the future control steps; what it acts on is unchanged, bit for bit."""
     torch.manual_seed(0)
