@@ -137,6 +137,13 @@ def _study_recipe(**changes: Any) -> dict[str, Any]:
     return {**fields, **changes}
 
 
+def _study_network() -> dict[str, Any]:
+    """The ``study`` recipe's TCPConfig fields (the auxiliary semantic head)."""
+    from dtcp_bench.train.recipes import STUDY_NETWORK
+
+    return dict(STUDY_NETWORK)
+
+
 PROFILES: dict[str, StudyProfile] = {
     "smoke": StudyProfile(
         name="smoke",
@@ -181,7 +188,7 @@ PROFILES: dict[str, StudyProfile] = {
         batch_size=64,
         lr=1e-3,
         keep_top_k=2,
-        network={"semantic_classes": 14},
+        network=_study_network(),
         train=_study_recipe(samples_per_epoch=15_000, warmup_steps=200),
         blind_seeds=2,
         curve_every_epochs=2,
@@ -245,13 +252,10 @@ def get_profile(name: str, overrides: dict[str, Any] | None = None) -> StudyProf
 
 def train_config(profile: StudyProfile, out: Path, run: str, model: str, seed: int, lam: float | None) -> Any:
     """The TrainConfig of one of the study's training runs."""
-    from dtcp_bench.models.config import TCPConfig
+    from dtcp_bench.models.config import TCPConfig, model_config_values
     from dtcp_bench.train import TrainConfig
 
-    network = dict(profile.network)
-    for key in ("image_size", "semantic_size"):  # JSON has lists; the config's sizes are tuples
-        if isinstance(network.get(key), list):
-            network[key] = tuple(network[key])
+    network = model_config_values(profile.network)
     extra = dict(profile.train)
     for name in ("data", "model", "seed", "epochs", "batch_size", "lr", "keep_top_k", "device", "network"):
         if name in extra:
@@ -994,8 +998,10 @@ def paper_differences(profile: StudyProfile, out: Path | None = None) -> list[st
             + (f"; these runs: {_run_precisions(profile, out)}." if out is not None else ".")
         )
     if config.semantic_weight > 0:
+        size, refine = net.semantic_size, net.semantic_refine_size or net.semantic_size
         notes.append(
-            "Auxiliary loss (not in TCP or DTCP): a semantic head on the layer-4 map trained on the "
+            "Auxiliary loss (not in TCP or DTCP): a semantic head on the layer-4 map (3×3 convs, the second "
+            f"at {refine[0]}×{refine[1]}, logits at {size[0]}×{size[1]}) trained on the "
             f"camera's exact class map (weight {config.semantic_weight:g}); it stands in for TCP's feature "
             "loss, which needs an RL expert's latent, and only trains the encoder (driving never reads it)."
         )

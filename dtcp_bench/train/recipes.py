@@ -35,7 +35,9 @@ STUDY_RECIPE: dict[str, Any] = {
     "reason_weights": {"passing": 3, "obstacle": 3, "pedestrian": 3, "cyclist": 2, "red": 2, "stop_sign": 2},
     "bf16": "auto",  # bfloat16 where the device has it natively (12x slower emulated on an AVX2 CPU)
 }
-STUDY_NETWORK: dict[str, Any] = {"semantic_classes": 14}  # the auxiliary head (14 = len(SemanticClass))
+# the auxiliary head (14 = len(SemanticClass)), its refine conv on the layer-4 map's 8x8 grid: 1.16x the
+# training step of the first head (refine at 32x32) with the same open-loop metrics and DS (README)
+STUDY_NETWORK: dict[str, Any] = {"semantic_classes": 14, "semantic_refine_size": (8, 8)}
 
 RECIPES: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
     "tcp": ({}, {}),
