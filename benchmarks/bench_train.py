@@ -1,7 +1,7 @@
 """Student training speed on this machine: samples/s of the default TCP/DTCP network and the share of each
 step spent waiting for data, for the training step before issue 14 and today's, measured in the same run.
 
-Run: ``python benchmarks/bench_train.py [--data DIR] [--model dtcp] [--steps N] [--threads 2]``.
+Run: ``python benchmarks/bench_train.py [--data DIR] [--model dtcp] [--steps N] [--rounds 3] [--threads 2]``.
 
 - *before*: frames read one at a time (``__getitem__``) and collated, the network in the default memory
   layout, batch 32 (TCP's), float32;
@@ -11,10 +11,15 @@ Run: ``python benchmarks/bench_train.py [--data DIR] [--model dtcp] [--steps N] 
   AMD EPYC, where the recipe's ``bf16 = "auto"`` trains in float32);
 - *recipe*: the product's own training step, ``dtcp-bench train --recipe study`` (``_Run.train_epoch``:
   weighted sampling, speed noise, photometric augmentation, the semantic head and loss, ``bf16 = "auto"``, the
-  finite checks, Adam, TensorBoard scalars), the figure a study's training runs at.
+  finite checks, Adam, TensorBoard scalars), the figure a study's training runs at; *recipe_first_head*: the
+  same with the semantic head as it was first (``semantic_refine_size = None``: its refine conv at the 32x32
+  output, 5.6 GFLOP per batch of 64 against ~1 at the layer-4 map's 8x8).
 
-``--processes 2`` runs that many independent copies at once, one torch thread each, as the study trains (two
-runs at a time on two cores), and sums their samples/s. Without ``--data`` it writes a small synthetic dataset
+The variants run in ``--rounds`` alternating rounds and each figure is the median of its rounds: this
+machine's speed swings 2x within a minute, so a variant measured once, after the others, could read a slow
+spell as its own cost. ``--processes 2`` runs that many independent copies at once, one torch thread each,
+as the study trains (two runs at a time on two cores), and sums their samples/s. Without ``--data`` it
+writes a small synthetic dataset
 (128x128 frames with every expert field) to a temp folder.
 """
 
@@ -130,8 +135,11 @@ def measure(
     return {"samples_per_s": samples / (wait + compute), "loader_share": wait / (wait + compute)}
 
 
-def measure_recipe(root: str, model_kind: str, batch: int, steps: int, threads: int) -> dict[str, float]:
-    """samples/s and the loader's share of ``steps`` optimiser steps of the study recipe's training epoch."""
+def measure_recipe(
+    root: str, model_kind: str, batch: int, steps: int, threads: int, first_head: bool = False
+) -> dict[str, float]:
+    """samples/s and the loader's share of ``steps`` optimiser steps of the study recipe's training epoch;
+    ``first_head``: with the semantic head as it was first (its refine conv at the 32x32 output)."""
     from torch.utils.tensorboard import SummaryWriter
 
     from dtcp_bench.train import TrainConfig
@@ -140,6 +148,8 @@ def measure_recipe(root: str, model_kind: str, batch: int, steps: int, threads: 
 
     torch.set_num_threads(threads)
     fields, network = recipe("study")
+    if first_head:
+        network = {**network, "semantic_refine_size": None}
     wait = [0.0]
     with tempfile.TemporaryDirectory() as out:
         config = TrainConfig(
@@ -172,9 +182,12 @@ def measure_recipe(root: str, model_kind: str, batch: int, steps: int, threads: 
 
 def _measure(args: tuple[str, str, str, int, int, int]) -> dict[str, float]:
     root, model_kind, variant, batch, steps, threads = args
-    if variant == "recipe":
-        return measure_recipe(root, model_kind, batch, steps, threads)
+    if variant in ("recipe", "recipe_first_head"):
+        return measure_recipe(root, model_kind, batch, steps, threads, variant == "recipe_first_head")
     return measure(*args)
+
+
+VARIANTS = ("before", "today", "today_bf16", "recipe", "recipe_first_head")
 
 
 def main() -> None:
@@ -185,7 +198,8 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=64, help="today's batch size (before: TCP's 32)")
     parser.add_argument("--threads", type=int, default=2, help="torch threads per process")
     parser.add_argument("--processes", type=int, default=1, help="independent copies at once, summed")
-    parser.add_argument("--variants", default="before,today,today_bf16,recipe", help="comma-separated")
+    parser.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated")
+    parser.add_argument("--rounds", type=int, default=3, help="alternating rounds of every variant (median)")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
     print(line(), flush=True)
@@ -193,31 +207,51 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         root = str(args.data or synthetic(Path(tmp)))
         wanted = args.variants.split(",")
-        unknown = sorted(set(wanted) - {"before", "today", "today_bf16", "recipe"})
+        unknown = sorted(set(wanted) - set(VARIANTS))
         if unknown:
-            parser.error(f"--variants: unknown {unknown}; choose from before, today, today_bf16, recipe")
-        for variant in wanted:
-            batch = 32 if variant == "before" else args.batch
-            job = (root, args.model, variant, batch, args.steps, args.threads)
-            if args.processes == 1:
-                results = [_measure(job)]
-            else:
-                with mp.get_context("spawn").Pool(args.processes) as pool:
-                    results = pool.map(_measure, [job] * args.processes)
+            parser.error(f"--variants: unknown {unknown}; choose from {', '.join(VARIANTS)}")
+        rounds: dict[str, list[dict[str, float]]] = {v: [] for v in wanted}
+        for round_ in range(args.rounds):  # alternating: a slow spell of the machine hits every variant
+            for variant in wanted:
+                batch = 32 if variant == "before" else args.batch
+                job = (root, args.model, variant, batch, args.steps, args.threads)
+                if args.processes == 1:
+                    results = [_measure(job)]
+                else:
+                    with mp.get_context("spawn").Pool(args.processes) as pool:
+                        results = pool.map(_measure, [job] * args.processes)
+                rounds[variant].append(
+                    {
+                        "samples_per_s": sum(r["samples_per_s"] for r in results),
+                        "loader_share": float(np.mean([r["loader_share"] for r in results])),
+                    }
+                )
+                f = rounds[variant][-1]
+                print(
+                    f"round {round_ + 1} {variant:>10} (batch {batch}, {args.processes} process(es) x "
+                    f"{args.threads} thread(s)): {f['samples_per_s']:.0f} samples/s, data loading "
+                    f"{100 * f['loader_share']:.1f}% of a step",
+                    flush=True,
+                )
+        for variant, values in rounds.items():
             figures[variant] = {
-                "samples_per_s": sum(r["samples_per_s"] for r in results),
-                "loader_share": float(np.mean([r["loader_share"] for r in results])),
-                "batch": batch,
+                "samples_per_s": float(np.median([r["samples_per_s"] for r in values])),
+                "loader_share": float(np.median([r["loader_share"] for r in values])),
+                "batch": 32 if variant == "before" else args.batch,
+                "rounds": values,
             }
             f = figures[variant]
             print(
-                f"{variant:>10} (batch {batch}, {args.processes} process(es) x {args.threads} thread(s)): "
-                f"{f['samples_per_s']:.0f} samples/s, data loading {100 * f['loader_share']:.1f}% of a step",
+                f"median of {args.rounds} {variant:>10}: {f['samples_per_s']:.0f} samples/s, data loading "
+                f"{100 * f['loader_share']:.1f}% of a step",
                 flush=True,
             )
-    for variant in (v for v in ("today", "today_bf16", "recipe") if v in figures and "before" in figures):
+    for variant in (v for v in VARIANTS[1:] if v in figures and "before" in figures):
         ratio = figures[variant]["samples_per_s"] / figures["before"]["samples_per_s"]
         print(f"{variant} / before: {ratio:.2f}x (target: >= 500 samples/s on 2 cores, loader < 5%)")
+    if {"recipe", "recipe_first_head"} <= figures.keys():
+        head = figures["recipe"]["samples_per_s"] / figures["recipe_first_head"]["samples_per_s"]
+        print(f"recipe / recipe_first_head: {head:.2f}x (the semantic head's refine conv at 8x8)")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({**figures, "machine": describe()}, indent=2) + "\n")
