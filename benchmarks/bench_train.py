@@ -15,9 +15,10 @@ Run: ``python benchmarks/bench_train.py [--data DIR] [--model dtcp] [--steps N] 
   same with the semantic head as it was first (``semantic_refine_size = None``: its refine conv at the 32x32
   output, 5.6 GFLOP per batch of 64 against ~1 at the layer-4 map's 8x8).
 
-The variants run in ``--rounds`` alternating rounds and each figure is the median of its rounds: this
-machine's speed swings 2x within a minute, so a variant measured once, after the others, could read a slow
-spell as its own cost. ``--processes 2`` runs that many independent copies at once, one torch thread each,
+The variants run in ``--rounds`` alternating rounds; each figure is the median of its rounds and each ratio
+the median of the rounds' ratios (variants of one round run next to each other in time): this machine's
+speed swings 2x within a minute, so a variant measured once, after the others, could read a slow spell as
+its own cost. ``--processes 2`` runs that many independent copies at once, one torch thread each,
 as the study trains (two runs at a time on two cores), and sums their samples/s. Without ``--data`` it
 writes a small synthetic dataset
 (128x128 frames with every expert field) to a temp folder.
@@ -246,15 +247,29 @@ def main() -> None:
                 f"{100 * f['loader_share']:.1f}% of a step",
                 flush=True,
             )
+
+    def paired(a: str, b: str) -> float:
+        """The median over rounds of a's samples/s over b's in the same round (adjacent in time)."""
+        pairs = zip(rounds[a], rounds[b], strict=True)
+        return float(np.median([x["samples_per_s"] / y["samples_per_s"] for x, y in pairs]))
+
+    ratios = {}
     for variant in (v for v in VARIANTS[1:] if v in figures and "before" in figures):
-        ratio = figures[variant]["samples_per_s"] / figures["before"]["samples_per_s"]
-        print(f"{variant} / before: {ratio:.2f}x (target: >= 500 samples/s on 2 cores, loader < 5%)")
+        ratios[f"{variant}/before"] = paired(variant, "before")
+        print(
+            f"{variant} / before: {ratios[f'{variant}/before']:.2f}x, median of the rounds' ratios "
+            "(target: >= 500 samples/s on 2 cores, loader < 5%)"
+        )
     if {"recipe", "recipe_first_head"} <= figures.keys():
-        head = figures["recipe"]["samples_per_s"] / figures["recipe_first_head"]["samples_per_s"]
-        print(f"recipe / recipe_first_head: {head:.2f}x (the semantic head's refine conv at 8x8)")
+        ratios["recipe/recipe_first_head"] = paired("recipe", "recipe_first_head")
+        print(
+            f"recipe / recipe_first_head: {ratios['recipe/recipe_first_head']:.2f}x, median of the rounds' "
+            "ratios (the semantic head's refine conv at 8x8)"
+        )
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({**figures, "machine": describe()}, indent=2) + "\n")
+        record = {**figures, "ratios": ratios, "machine": describe()}
+        args.json.write_text(json.dumps(record, indent=2) + "\n")
 
 
 if __name__ == "__main__":
