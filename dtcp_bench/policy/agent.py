@@ -115,7 +115,9 @@ class TCPAgent:
 
     ``traced`` (default): the forward pass runs as a TorchScript graph traced once at load for that width
     (:func:`trace_drive_forward`); its outputs are bit for bit those of the eager module (a test checks it),
-    so it is a speed setting only. ``traced = false`` runs the module eagerly.
+    so it is a speed setting only. ``traced = false`` runs the module eagerly. The graph holds a frozen
+    copy of the weights and runs no module hooks: changing ``self.model`` after load, or hooking it, takes
+    ``traced = false``.
     """
 
     privileged = False
