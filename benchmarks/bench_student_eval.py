@@ -109,7 +109,6 @@ class Drive:
             agent.reset_slot(k if lockstep else 0, seed=k)
         self.ticks_of = [0] * len(self.envs)  # ticks stepped per route
         self.current = 0  # the route a sequential drive is on
-        self.ticks = 0
         self.seconds = 0.0
 
     def _live(self, k: int) -> bool:
@@ -121,20 +120,23 @@ class Drive:
         self.ticks_of[k] += 1
 
     @property
+    def ticks(self) -> int:
+        """Route steps driven so far, over every route."""
+        return sum(self.ticks_of)
+
+    @property
     def finished(self) -> bool:
         return not any(self._live(k) for k in range(len(self.envs)))
 
     def advance(self, seconds: float) -> None:
         """Drive on for about ``seconds`` (whole lockstep ticks), timed."""
         start = time.perf_counter()
-        done = 0
         while time.perf_counter() - start < seconds and not self.finished:
             if self.lockstep:
                 live = [k for k in range(len(self.envs)) if self._live(k)]
                 actions = self.agent.act_batch([self.obs[k] for k in live], live)
                 for k, action in zip(live, actions, strict=True):
                     self._step(k, action)
-                done += len(live)
             else:
                 k = self.current
                 if not self._live(k):
@@ -142,9 +144,7 @@ class Drive:
                     self.agent.reset(seed=self.current)
                     continue
                 self._step(k, self.agent.act(self.obs[k]))
-                done += 1
         self.seconds += time.perf_counter() - start
-        self.ticks += done
 
 
 def main() -> None:
