@@ -317,23 +317,44 @@ class FastNetworkMixin(RoadNetwork):
         position: np.ndarray | None = None,
         np_random: Any = np.random,
     ) -> LaneIndex:
-        """Upstream's ``next_lane`` without its geometry where the answer does not depend on it: the route
-        names the next road and it has as many lanes as the current one, so upstream keeps the lane id (or
-        the route's) and discards the distance it computes (4 in 5 calls in a town). The route is popped as
-        upstream pops it. Any other case is upstream's own code."""
-        if not self.fast_paths or not route or position is None:
+        """Upstream's ``next_lane`` without its geometry where the answer cannot depend on it; the route is
+        popped as upstream pops it, and any other case is upstream's own code (its warning and errors too).
+
+        - The route names the next road and it has as many lanes as the current one: upstream keeps the lane
+          id (or the route's) and discards the distance it computes (4 in 5 calls in a town).
+        - It names a next road of one lane, after a road of more: upstream's closest lane is the only one.
+        - No next road is known and the current one ends where the network does: upstream returns the
+          current lane (its ``KeyError`` on the missing node, caught).
+        """
+        if not self.fast_paths or position is None or getattr(position, "shape", None) != (2,):
             return super().next_lane(current_index, route, position, np_random)
         _from, _to, _id = current_index
-        drop = route[0][:2] == current_index[:2]  # upstream: "we just finished the first step", popped
-        ahead = route[1] if drop and len(route) > 1 else (None if drop else route[0])
-        if ahead is None or ahead[0] != _to:
-            return super().next_lane(current_index, route, position, np_random)
+        here = self.graph.get(_from, {}).get(_to)
+        if here is None or not isinstance(_id, (int, np.integer)) or not 0 <= _id < len(here):
+            return super().next_lane(current_index, route, position, np_random)  # upstream's errors
+        # upstream: "we just finished the first step of the route, drop it" (popped below, as upstream does)
+        drop = bool(route) and route[0][:2] == current_index[:2]
+        ahead = (route[1] if len(route) > 1 else None) if drop else (route[0] if route else None)
+        if ahead is None:
+            if _to in self.graph:  # upstream picks the closest lane over the roads after this one
+                return super().next_lane(current_index, route, position, np_random)
+            if drop:
+                route.pop(0)
+            return current_index
         _, next_to, next_id = ahead
-        here, there = self.graph.get(_from, {}).get(_to), self.graph.get(_to, {}).get(next_to)
-        lane_id = _id if next_id is None else next_id
-        same_count = here is not None and there is not None and len(here) == len(there)
-        if not same_count or not (0 <= _id < len(here) and 0 <= lane_id < len(there)):  # type: ignore[arg-type]
-            return super().next_lane(current_index, route, position, np_random)  # upstream's errors too
+        if ahead[0] != _to or not next_to:  # upstream warns, or takes a falsy node for an unknown one
+            return super().next_lane(current_index, route, position, np_random)
+        there = self.graph.get(_to, {}).get(next_to)
+        if there is None:
+            return super().next_lane(current_index, route, position, np_random)
+        if len(here) == len(there):
+            lane_id = _id if next_id is None else next_id
+            if not 0 <= lane_id < len(there):
+                return super().next_lane(current_index, route, position, np_random)  # upstream's errors
+        elif len(there) == 1:
+            lane_id = 0
+        else:  # the closest of several lanes: geometry decides
+            return super().next_lane(current_index, route, position, np_random)
         if drop:
             route.pop(0)
         return _to, next_to, lane_id

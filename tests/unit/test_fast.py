@@ -176,13 +176,14 @@ def test_next_lane_matches_stock_and_pops_the_route_as_stock_does(town_name):
         for _to, lanes in to_dict.items():
             for _id, lane in enumerate(lanes):
                 position = lane.position(rng.uniform(0, lane.length), rng.uniform(-1.5, 1.5))
-                routes: list[list] = [[], [(_from, _to, _id)], [("nowhere", "else", None)]]
+                routes: list[list | None] = [None, [], [(_from, _to, _id)], [("nowhere", "else", None)]]
                 for next_to, next_lanes in net.graph.get(_to, {}).items():
                     for next_id in (None, 0, len(next_lanes) - 1, len(next_lanes)):
                         routes.append([(_to, next_to, next_id)])
                         routes.append([(_from, _to, _id), (_to, next_to, next_id), (next_to, "x", None)])
                 for route in routes:
-                    fast_route, stock_route = list(route), list(route)
+                    fast_route = None if route is None else list(route)
+                    stock_route = None if route is None else list(route)
                     try:
                         want: object = RoadNetwork.next_lane(net, (_from, _to, _id), stock_route, position)
                     except (KeyError, IndexError) as exc:
@@ -194,6 +195,47 @@ def test_next_lane_matches_stock_and_pops_the_route_as_stock_does(town_name):
                     assert got == want and fast_route == stock_route, (route, got, want)
                     checked += 1
     assert checked > 500
+
+
+def test_next_lane_answers_without_upstream_only_where_geometry_cannot_matter(monkeypatch):
+    """Two lanes narrowing to one, then a dead end; and one lane widening to two. The speed layer answers the
+    first two itself (the one lane, the current lane) and asks upstream where the closest of two lanes
+    decides; every answer and route is upstream's."""
+    net = FastRoadNetwork()
+    for k in range(2):
+        net.add_lane("a", "b", StraightLane([0.0, 4.0 * k], [50.0, 4.0 * k]))
+    net.add_lane("b", "c", StraightLane([50.0, 2.0], [90.0, 2.0]))  # one lane after two
+    net.add_lane("c", "d", StraightLane([90.0, 2.0], [120.0, 2.0]))  # then "d": a dead end
+    for k in range(2):
+        net.add_lane("d2", "e", StraightLane([0.0, 100.0 + 4.0 * k], [50.0, 100.0 + 4.0 * k]))
+    net.add_lane("f", "d2", StraightLane([-40.0, 100.5], [0.0, 100.5]))  # one lane before two: nearer 0
+    net.add_lane("g", "d2", StraightLane([-40.0, 103.5], [0.0, 103.5]))  # nearer lane 1
+    upstream_calls = []
+    stock_next_lane = RoadNetwork.next_lane
+
+    def counted(self, *args, **kwargs):
+        upstream_calls.append(args[0])
+        return stock_next_lane(self, *args, **kwargs)
+
+    cases = [
+        (("a", "b", 1), [("a", "b", 1), ("b", "c", None)], np.array([49.0, 4.0]), ("b", "c", 0), False),
+        (("a", "b", 0), [("b", "c", 1)], np.array([49.0, 0.0]), ("b", "c", 0), False),  # route's id ignored
+        (("c", "d", 0), [("c", "d", 0)], np.array([119.0, 2.0]), ("c", "d", 0), False),  # popped, dead end
+        (("c", "d", 0), None, np.array([119.0, 2.0]), ("c", "d", 0), False),
+        (("f", "d2", 0), [("d2", "e", None)], np.array([-1.0, 100.0]), ("d2", "e", 0), True),  # geometry
+        (("g", "d2", 0), [("d2", "e", None)], np.array([-1.0, 104.0]), ("d2", "e", 1), True),
+    ]
+    for current, route, position, expected, asks_upstream in cases:
+        stock_route = None if route is None else list(route)
+        want = stock_next_lane(net, current, stock_route, position)
+        assert want == expected
+        monkeypatch.setattr(RoadNetwork, "next_lane", counted)
+        upstream_calls.clear()
+        fast_route = None if route is None else list(route)
+        got = net.next_lane(current, fast_route, position)
+        monkeypatch.setattr(RoadNetwork, "next_lane", stock_next_lane)
+        assert got == want and fast_route == stock_route, (current, route)
+        assert bool(upstream_calls) == asks_upstream, (current, route)
 
 
 def test_closest_lane_grid_leaves_out_only_lanes_beyond_the_margin(monkeypatch):
