@@ -97,10 +97,8 @@ class TownVehicle(IDMVehicle):
         if self.crashed:
             return
         self._extend_route()
-        self.follow_road()
+        lane, s, lat = self._follow_road()
         lane_from, lane_to, lane_id = self.target_lane_index
-        lane = self.road.network.get_lane(self.target_lane_index)
-        s, lat = self.road.lane_coordinates(lane, self.position)
         self.lane_wait_at = None
         multi_lane = len(self.road.network.graph[lane_from][lane_to]) > 1
         on_road = self.road.town.edges.get((lane_from, lane_to)) is not None and (
@@ -126,6 +124,25 @@ class TownVehicle(IDMVehicle):
         acceleration = _clip(self.longitudinal(lane, s), self.ACC_MAX)
         self._next_lane_cache = None
         Vehicle.act(self, {"steering": steering, "acceleration": acceleration})
+
+    def _follow_road(self) -> tuple[Any, float, float]:
+        """``follow_road`` (at the end of the target lane, switch to the next one), then the target lane and
+        the car's coordinates on it. With the speed layer the end test reuses those coordinates (the same
+        answer as upstream's, :meth:`TownRoad.after_end`) instead of computing them once more in numpy."""
+        network = self.road.network
+        if not self.road.fast_paths:
+            self.follow_road()
+            lane = network.get_lane(self.target_lane_index)
+            return lane, *self.road.lane_coordinates(lane, self.position)
+        lane = network.get_lane(self.target_lane_index)
+        ends, s, lat = self.road.after_end(lane, self.position)
+        if not ends:
+            return lane, s, lat
+        self.target_lane_index = network.next_lane(
+            self.target_lane_index, route=self.route, position=self.position, np_random=self.road.np_random
+        )
+        lane = network.get_lane(self.target_lane_index)
+        return lane, *self.road.lane_coordinates(lane, self.position)
 
     def steering_control(self, target_lane_index) -> float:
         """highway-env's cascaded lane-keeping controller (ControlledVehicle.steering_control), same formula,

@@ -25,6 +25,8 @@ APPROACH_HORIZON = 60.0  # [m] vehicles this close to a junction are "approachin
 RING_YIELD_TIME = 4.0  # [s] ring traffic this close in time to the merge point has priority
 CROSSING_CLEAR_DISTANCE = 14.0  # [m] at unsignalised crosswalks walkers wait while a vehicle is this close
 BOX_MARGIN = 1e-3  # [m] added to the corridor box: covers float rounding of its corners, never matters else
+AFTER_END_SLACK = 1e-9  # relative: within this of a lane's end, upstream's own after_end decides (rounding)
+BRANCH_CUT_SLACK = 1e-9  # [rad] an arc's points this close to the wrapped angle's ±π go to upstream too
 
 
 class TownRoad(FastRoadMixin, Road):
@@ -88,6 +90,25 @@ class TownRoad(FastRoadMixin, Road):
             return float(s), float(lat)
         s, lat, _ = g.lane_frame(float(position[0]), float(position[1]))
         return s, lat
+
+    def after_end(self, lane, position) -> tuple[bool, float, float]:
+        """(``lane.after_end(position)``, and the position's ``lane_coordinates`` on the lane).
+
+        The test is decided on the float coordinates, which differ from upstream's numpy ones by a few units
+        in the last place (``np.dot`` may fuse a multiply-add, ``np.arctan2`` may round otherwise); only
+        where that could tip it (within :data:`AFTER_END_SLACK` of the end, or an arc's point near the
+        angle's branch cut) does upstream's own test decide. So the answer is always upstream's.
+        """
+        g = self._floats_of(lane)
+        if g is None:
+            s, lat = self.lane_coordinates(lane, position)
+            return bool(lane.after_end(position)), s, lat
+        x, y = float(position[0]), float(position[1])
+        s, lat, _ = g.lane_frame(x, y)
+        end = lane.length - lane.VEHICLE_LENGTH / 2
+        if abs(s - end) <= g.slack(x, y) or g.near_branch_cut(x, y):
+            return bool(lane.after_end(position)), s, lat
+        return s > end, s, lat
 
     def leader(self, vehicle, lane, s_from: float) -> tuple[Any, float]:
         """The nearest actor ahead of ``s_from`` on ``lane`` whose footprint overlaps the follower's corridor.
@@ -374,6 +395,23 @@ class _LaneFloats:
         ya, yb = self.a[1] + self.d[1] * s_from, self.a[1] + self.d[1] * s_end
         wx, wy = abs(self.lat[0]) * reach, abs(self.lat[1]) * reach
         return min(xa, xb) - wx, min(ya, yb) - wy, max(xa, xb) + wx, max(ya, yb) + wy
+
+    def slack(self, x: float, y: float) -> float:
+        """[m] a bound, with a wide margin, on how far :meth:`lane_frame`'s longitudinal coordinate can lie
+        from highway-env's numpy one (away from an arc's branch cut): both subtract the same floats, then
+        round a two-term sum (straight) or an arctangent (arc) differently by a few ulps."""
+        ex, ey = abs(x - self.a[0]), abs(y - self.a[1])
+        if self.straight:
+            return AFTER_END_SLACK * (1.0 + ex + ey)
+        return AFTER_END_SLACK * (1.0 + ex + ey + self.radius * (1.0 + abs(self.start_phase)))
+
+    def near_branch_cut(self, x: float, y: float) -> bool:
+        """An arc's point whose angle from the lane's start phase is within rounding of ±π, where the
+        wrapped angle (and so the longitudinal coordinate) can land on either branch."""
+        if self.straight:
+            return False
+        t = (math.atan2(y - self.a[1], x - self.a[0]) - self.start_phase + math.pi) % (2 * math.pi)
+        return t < BRANCH_CUT_SLACK or t > 2 * math.pi - BRANCH_CUT_SLACK
 
     def lane_frame(self, x: float, y: float) -> tuple[float, float, float]:
         """(longitudinal, lateral, heading of the lane there) of the point (x, y)."""

@@ -10,6 +10,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
+from highway_env.road.lane import AbstractLane, CircularLane
 
 from dtcp_bench.errors import ConfigError
 from dtcp_bench.sensors.camera import ACTOR_REACH
@@ -520,6 +521,54 @@ def test_leader_is_the_nearest_actor_in_the_corridor_by_definition(town):
                 checked += 1
                 found += want is not None
     assert checked > 1000 and found > 100  # the scenes do have leaders to find
+
+
+@pytest.mark.parametrize("town", ["town05_mixed", "town06_ring"])  # straight lanes and roundabout arcs
+def test_after_end_is_upstreams_at_every_lane_end_and_branch_cut(town, monkeypatch):
+    """For every lane of a town, at points around its end (exactly at upstream's threshold too), around
+    its start and, for arcs, on both sides of the wrapped angle's branch cut: ``TownRoad.after_end`` gives
+    highway-env's ``after_end`` and the road's ``lane_coordinates``; only the close calls ask upstream."""
+    env = lite_env(town=town, **QUIET)
+    env.reset(seed=0)
+    road = env.unwrapped.road
+    asked = []
+    stock_after_end = AbstractLane.after_end
+
+    def counted(lane, position, *args):
+        asked.append(1)
+        return stock_after_end(lane, position, *args)
+
+    monkeypatch.setattr(AbstractLane, "after_end", counted)
+    rng = np.random.default_rng(0)
+    checked = arcs = close_asked = 0
+    for lanes in (lanes for to in road.network.graph.values() for lanes in to.values()):
+        for lane in lanes:
+            end = lane.length - lane.VEHICLE_LENGTH / 2
+            far = [lane.position(end + ds, rng.uniform(-2, 2)) for ds in (-3.0, -1e-3, 1e-3, 2.0)]
+            far += [lane.position(s, 0.0) for s in (-0.5, 0.0, 0.3)]
+            close = [lane.position(s, 0.0) for s in (end, np.nextafter(end, 0.0), np.nextafter(end, 1e9))]
+            if isinstance(lane, CircularLane):  # the far side of the circle, where the angle wraps
+                arcs += 1
+                cut = lane.start_phase + math.pi
+                for d_phi, points in (
+                    (-1e-3, far),
+                    (-1e-12, close),
+                    (0.0, close),
+                    (1e-12, close),
+                    (1e-3, far),
+                ):
+                    angle = cut + d_phi
+                    points.append(lane.center + lane.radius * np.array([math.cos(angle), math.sin(angle)]))
+            for is_close, p in [(False, p) for p in far] + [(True, p) for p in close]:
+                asked.clear()
+                got, s, lat = road.after_end(lane, p)
+                assert got == stock_after_end(lane, p), (lane, p)
+                assert (s, lat) == road.lane_coordinates(lane, p)
+                assert is_close or not asked, (lane, p)  # a clear call is the float test's own
+                close_asked += bool(asked)
+                checked += 1
+    assert checked > 1000 and arcs > 10
+    assert close_asked > 300  # the close calls do go upstream
 
 
 @pytest.mark.parametrize(
