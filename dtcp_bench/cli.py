@@ -616,7 +616,7 @@ def select_cmd(
 @app.command("study")
 def study_cmd(
     profile: str = typer.Option(
-        "quick", help="smoke (CI, minutes), quick (2 cores, about 76 minutes measured) or paper."
+        "quick", help="smoke (CI, minutes), quick (2 cores, 54-70 minutes measured) or paper."
     ),
     out: Path | None = typer.Option(
         None, help="Study folder (default runs/study/PROFILE); re-running resumes."
