@@ -130,17 +130,19 @@ class TownVehicle(IDMVehicle):
         the car's coordinates on it. With the speed layer the end test reuses those coordinates (the same
         answer as upstream's, :meth:`TownRoad.after_end`) instead of computing them once more in numpy."""
         network = self.road.network
-        if not self.road.fast_paths:
-            self.follow_road()
+        if self.road.fast_paths:
             lane = network.get_lane(self.target_lane_index)
-            return lane, *self.road.lane_coordinates(lane, self.position)
-        lane = network.get_lane(self.target_lane_index)
-        ends, s, lat = self.road.after_end(lane, self.position)
-        if not ends:
-            return lane, s, lat
-        self.target_lane_index = network.next_lane(
-            self.target_lane_index, route=self.route, position=self.position, np_random=self.road.np_random
-        )
+            ends, s, lat = self.road.after_end(lane, self.position)
+            if not ends:
+                return lane, s, lat
+            self.target_lane_index = network.next_lane(
+                self.target_lane_index,
+                route=self.route,
+                position=self.position,
+                np_random=self.road.np_random,
+            )
+        else:
+            self.follow_road()
         lane = network.get_lane(self.target_lane_index)
         return lane, *self.road.lane_coordinates(lane, self.position)
 

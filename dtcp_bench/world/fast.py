@@ -326,38 +326,45 @@ class FastNetworkMixin(RoadNetwork):
         - No next road is known and the current one ends where the network does: upstream returns the
           current lane (its ``KeyError`` on the missing node, caught).
         """
-        if not self.fast_paths or position is None or getattr(position, "shape", None) != (2,):
-            return super().next_lane(current_index, route, position, np_random)
+        if self.fast_paths and position is not None and getattr(position, "shape", None) == (2,):
+            answer = self._next_lane_without_geometry(current_index, route)
+            if answer is not None:
+                return answer
+        return super().next_lane(current_index, route, position, np_random)
+
+    def _next_lane_without_geometry(self, current_index: LaneIndex, route: Any) -> LaneIndex | None:
+        """:meth:`next_lane`'s answer where it cannot depend on the geometry, the route popped as upstream
+        pops it; None (the route untouched): upstream's code decides, warns or raises."""
         _from, _to, _id = current_index
         here = self.graph.get(_from, {}).get(_to)
         if here is None or not isinstance(_id, (int, np.integer)) or not 0 <= _id < len(here):
-            return super().next_lane(current_index, route, position, np_random)  # upstream's errors
+            return None  # upstream's errors
         # upstream: "we just finished the first step of the route, drop it" (popped below, as upstream does)
         drop = bool(route) and route[0][:2] == current_index[:2]
         ahead = (route[1] if len(route) > 1 else None) if drop else (route[0] if route else None)
         if ahead is None:
             if _to in self.graph:  # upstream picks the closest lane over the roads after this one
-                return super().next_lane(current_index, route, position, np_random)
-            if drop:
-                route.pop(0)
-            return current_index
-        _, next_to, next_id = ahead
-        if ahead[0] != _to or not next_to:  # upstream warns, or takes a falsy node for an unknown one
-            return super().next_lane(current_index, route, position, np_random)
-        there = self.graph.get(_to, {}).get(next_to)
-        if there is None:
-            return super().next_lane(current_index, route, position, np_random)
-        if len(here) == len(there):
-            lane_id = _id if next_id is None else next_id
-            if not 0 <= lane_id < len(there):
-                return super().next_lane(current_index, route, position, np_random)  # upstream's errors
-        elif len(there) == 1:
-            lane_id = 0
-        else:  # the closest of several lanes: geometry decides
-            return super().next_lane(current_index, route, position, np_random)
+                return None
+            answer = current_index
+        else:
+            _, next_to, next_id = ahead
+            if ahead[0] != _to or not next_to:  # upstream warns, or takes a falsy node for an unknown one
+                return None
+            there = self.graph.get(_to, {}).get(next_to)
+            if there is None:
+                return None
+            if len(here) == len(there):
+                lane_id = _id if next_id is None else next_id
+                if not 0 <= lane_id < len(there):
+                    return None  # upstream's errors
+            elif len(there) == 1:
+                lane_id = 0
+            else:  # the closest of several lanes: geometry decides
+                return None
+            answer = (_to, next_to, lane_id)
         if drop:
             route.pop(0)
-        return _to, next_to, lane_id
+        return answer
 
     def get_closest_lane_index(self, position: np.ndarray, heading: float | None = None) -> LaneIndex:
         if not self.fast_paths:

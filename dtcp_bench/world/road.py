@@ -100,13 +100,13 @@ class TownRoad(FastRoadMixin, Road):
         angle's branch cut) does upstream's own test decide. So the answer is always upstream's.
         """
         g = self._floats_of(lane)
-        if g is None:
+        if g is None:  # the coordinates are upstream's own: its test on them
             s, lat = self.lane_coordinates(lane, position)
-            return bool(lane.after_end(position)), s, lat
+            return bool(lane.after_end(position, s)), s, lat
         x, y = float(position[0]), float(position[1])
         s, lat, _ = g.lane_frame(x, y)
         end = lane.length - lane.VEHICLE_LENGTH / 2
-        if abs(s - end) <= g.slack(x, y) or g.near_branch_cut(x, y):
+        if abs(s - end) <= g.slack(x, y) or g.near_branch_cut(s):
             return bool(lane.after_end(position)), s, lat
         return s > end, s, lat
 
@@ -405,13 +405,11 @@ class _LaneFloats:
             return AFTER_END_SLACK * (1.0 + ex + ey)
         return AFTER_END_SLACK * (1.0 + ex + ey + self.radius * (1.0 + abs(self.start_phase)))
 
-    def near_branch_cut(self, x: float, y: float) -> bool:
-        """An arc's point whose angle from the lane's start phase is within rounding of ±π, where the
-        wrapped angle (and so the longitudinal coordinate) can land on either branch."""
-        if self.straight:
-            return False
-        t = (math.atan2(y - self.a[1], x - self.a[0]) - self.start_phase + math.pi) % (2 * math.pi)
-        return t < BRANCH_CUT_SLACK or t > 2 * math.pi - BRANCH_CUT_SLACK
+    def near_branch_cut(self, s: float) -> bool:
+        """Whether an arc's point at :meth:`lane_frame`'s longitudinal ``s`` has its angle from the start
+        phase (``s / radius`` up to sign, wrapped into [-π, π)) within rounding of ±π, where the wrapped
+        angle, and so the longitudinal coordinate, can land on either branch."""
+        return not self.straight and abs(s) / self.radius > math.pi - BRANCH_CUT_SLACK
 
     def lane_frame(self, x: float, y: float) -> tuple[float, float, float]:
         """(longitudinal, lateral, heading of the lane there) of the point (x, y)."""
