@@ -11,7 +11,7 @@ from dtcp_bench.models.config import (
     ModelKind,
     TCPConfig,
 )
-from dtcp_bench.models.losses import compute_losses, feature_diversity_loss
+from dtcp_bench.models.losses import compute_losses, feature_diversity_loss, feature_diversity_loss_torch
 from dtcp_bench.models.resnet import ResNetEncoder, feature_map_size
 from dtcp_bench.models.tcp import TCP, TCPOutputs
 
@@ -27,5 +27,6 @@ __all__ = [
     "TCPOutputs",
     "compute_losses",
     "feature_diversity_loss",
+    "feature_diversity_loss_torch",
     "feature_map_size",
 ]

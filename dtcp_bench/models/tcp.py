@@ -78,7 +78,10 @@ def _head(in_dim: int, hidden: int, out_dim: int, dropout: float) -> nn.Sequenti
 class SemanticHead(nn.Module):
     """The auxiliary decoder: layer-4 map → per-cell class logits at ``size``: a 3×3 conv and ReLU, bilinear
     resizing to ``refine_size``, a second 3×3 conv and ReLU, bilinear resizing to ``size``, a 1×1 conv
-    (``refine_size`` None: ``size``, one resizing). It only trains the encoder; driving never reads it."""
+    (``refine_size`` None: ``size``, one resizing). It only trains the encoder; driving never reads it.
+
+    The 1×1 conv runs before the last resizing: both are linear and the bilinear weights of each output
+    cell sum to 1, so the order gives the same logits (to rounding) at 14 channels instead of 64 resized."""
 
     def __init__(
         self, channels: int, classes: int, size: tuple[int, int], refine_size: tuple[int, int] | None = None
@@ -95,10 +98,10 @@ class SemanticHead(nn.Module):
         x = self.reduce(feature_map)
         if tuple(x.shape[2:]) != self.refine_size:
             x = nn.functional.interpolate(x, size=self.refine_size, mode="bilinear", align_corners=False)
-        x = self.refine(x)
-        if self.refine_size != self.size:
-            x = nn.functional.interpolate(x, size=self.size, mode="bilinear", align_corners=False)
-        return self.classify(x)
+        logits = self.classify(self.refine(x))
+        if self.refine_size != self.size:  # after the 1x1 conv, the same: bilinear weights sum to 1
+            logits = nn.functional.interpolate(logits, size=self.size, mode="bilinear", align_corners=False)
+        return logits
 
 
 class TCP(nn.Module):

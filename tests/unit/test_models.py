@@ -18,6 +18,7 @@ from dtcp_bench.models import (
     TCPConfig,
     compute_losses,
     feature_diversity_loss,
+    feature_diversity_loss_torch,
     feature_map_size,
 )
 from dtcp_bench.models.tcp import RowStableLinear
@@ -177,8 +178,12 @@ def test_semantic_head_refines_at_its_refine_size_and_keeps_the_first_head_by_de
     out = cheap(fmap)
     assert seen == [(2, 16, 8, 8)] and out.shape == (2, 14, 16, 16)
     refined = cheap.refine(cheap.reduce(fmap))
+    logits = functional.interpolate(
+        cheap.classify(refined), size=(16, 16), mode="bilinear", align_corners=False
+    )
+    torch.testing.assert_close(out, logits, rtol=0, atol=0)  # the 1x1 conv before the last resizing...
     up = functional.interpolate(refined, size=(16, 16), mode="bilinear", align_corners=False)
-    torch.testing.assert_close(out, cheap.classify(up), rtol=0, atol=0)
+    torch.testing.assert_close(out, cheap.classify(up), rtol=1e-5, atol=1e-6)  # ...gives the logits of after
     model = TCP(TCPConfig(semantic_classes=14, semantic_refine_size=(8, 8)))
     assert model.semantic_head is not None and model.semantic_head.refine_size == (8, 8)
     with pytest.raises(ConfigError, match="semantic_refine_size"):
@@ -257,6 +262,42 @@ def test_diversity_loss_bounds() -> None:
     assert -16.0 <= float(feature_diversity_loss(random_maps)) <= -1.0
     with pytest.raises(ValueError, match="B, C, H, W"):
         feature_diversity_loss(torch.rand(2, 3, 4))
+
+
+@pytest.mark.parametrize(
+    "case", ["random", "channels_last", "ties", "zeros", "float64_future_steps", "strided_slice"]
+)
+def test_compiled_diversity_loss_matches_torch(case: str) -> None:
+    """The CPU path (compiled max and backward) gives torch's value and gradient: on layer-4-like maps, in
+    channels-last memory, where every channel ties (torch's max sends the gradient to the first), on all-zero
+    maps (the eps denominators), and on a non-contiguous step of a future stack."""
+    gen = torch.Generator().manual_seed(0)
+    maps = {
+        "random": lambda: torch.relu(torch.randn(16, 128, 8, 8, generator=gen)),
+        "channels_last": lambda: torch.relu(torch.randn(16, 128, 8, 8, generator=gen)).to(
+            memory_format=torch.channels_last
+        ),
+        "ties": lambda: torch.rand(3, 1, 8, 8, generator=gen).expand(3, 16, 8, 8),
+        "zeros": lambda: torch.zeros(2, 4, 3, 3),
+        "float64_future_steps": lambda: (
+            torch.relu(torch.randn(4, 4, 32, 8, 8, generator=gen)).double().flatten(0, 1)
+        ),
+        "strided_slice": lambda: torch.relu(torch.randn(4, 4, 32, 8, 8, generator=gen))[:, 1],
+    }[case]()
+    fast, reference = maps.clone().requires_grad_(), maps.clone().requires_grad_()
+    value, expected = feature_diversity_loss(fast), feature_diversity_loss_torch(reference)
+    value.backward()
+    expected.backward()
+    assert value.dtype == maps.dtype
+    torch.testing.assert_close(value, expected)
+    assert fast.grad is not None and reference.grad is not None
+    torch.testing.assert_close(fast.grad, reference.grad, rtol=1e-5, atol=1e-9)
+
+
+def test_compiled_diversity_loss_gradient_is_the_derivative() -> None:
+    gen = torch.Generator().manual_seed(1)
+    maps = torch.relu(torch.randn(2, 5, 3, 3, generator=gen, dtype=torch.float64)).requires_grad_()
+    assert torch.autograd.gradcheck(feature_diversity_loss, (maps,))
 
 
 def test_kl_zero_when_prediction_equals_target() -> None:
