@@ -30,15 +30,21 @@ def diversity_forward(
     """``out[r] = v`` of each row. ``p``: (R, C, N) softmax over N; ``means``: (R, C) channel means.
 
     Writes ``arg`` (R, N): a(n), and ``top`` (R,): the channel of the largest mean (first of equals, as
-    torch's ``max``)."""
+    torch's ``max``). A row with a NaN or infinite value (its channel's mean is not finite) gets NaN, as in
+    torch, where the maximum propagates it."""
     rows, channels, positions = p.shape
     scale = np.empty(channels, dtype=p.dtype)
     for r in range(rows):
-        best, first = means[r, 0], 0
-        for c in range(1, channels):
+        best, first, finite = means[r, 0], 0, True
+        for c in range(channels):
+            finite = finite and np.isfinite(means[r, c])
             if means[r, c] > best:
                 best, first = means[r, c], c
         top[r] = first
+        if not finite:
+            arg[r, :] = 0
+            out[r] = np.nan
+            continue
         denominator = best + eps
         for c in range(channels):
             scale[c] = means[r, c] / denominator

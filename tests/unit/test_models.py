@@ -294,6 +294,13 @@ def test_compiled_diversity_loss_matches_torch(case: str) -> None:
     torch.testing.assert_close(fast.grad, reference.grad, rtol=1e-5, atol=1e-9)
 
 
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_compiled_diversity_loss_is_nan_where_torchs_is(bad: float) -> None:
+    maps = torch.rand(3, 4, 3, 3, generator=torch.Generator().manual_seed(2))
+    maps[1, 2, 0, 0] = bad  # one value of one channel of one row
+    assert torch.isnan(feature_diversity_loss_torch(maps)) and torch.isnan(feature_diversity_loss(maps))
+
+
 def test_compiled_diversity_loss_gradient_is_the_derivative() -> None:
     gen = torch.Generator().manual_seed(1)
     maps = torch.relu(torch.randn(2, 5, 3, 3, generator=gen, dtype=torch.float64)).requires_grad_()
