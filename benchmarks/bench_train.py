@@ -13,7 +13,9 @@ Run: ``python benchmarks/bench_train.py [--data DIR] [--model dtcp] [--steps N] 
   weighted sampling, speed noise, photometric augmentation, the semantic head and loss, ``bf16 = "auto"``, the
   finite checks, Adam, TensorBoard scalars), the figure a study's training runs at; *recipe_first_head*: the
   same with the semantic head as it was first (``semantic_refine_size = None``: its refine conv at the 32x32
-  output, 5.6 GFLOP per batch of 64 against ~1 at the layer-4 map's 8x8).
+  output, 5.6 GFLOP per batch of 64 against ~1 at the layer-4 map's 8x8); *recipe_torch_diversity*: the
+  recipe with DTCP's diversity loss in torch operations (``feature_diversity_loss_torch``) instead of its
+  compiled CPU path (``--model dtcp``, the default; TCP has no diversity loss).
 
 The variants run in ``--rounds`` alternating rounds; each figure is the median of its rounds and each ratio
 the median of the rounds' ratios (variants of one round run next to each other in time): this machine's
@@ -137,10 +139,31 @@ def measure(
 
 
 def measure_recipe(
-    root: str, model_kind: str, batch: int, steps: int, threads: int, first_head: bool = False
+    root: str,
+    model_kind: str,
+    batch: int,
+    steps: int,
+    threads: int,
+    first_head: bool = False,
+    torch_diversity: bool = False,
 ) -> dict[str, float]:
     """samples/s and the loader's share of ``steps`` optimiser steps of the study recipe's training epoch;
-    ``first_head``: with the semantic head as it was first (its refine conv at the 32x32 output)."""
+    ``first_head``: with the semantic head as it was first (its refine conv at the 32x32 output);
+    ``torch_diversity``: with the diversity loss in torch operations."""
+    from dtcp_bench.models import losses
+
+    compiled = losses.feature_diversity_loss
+    if torch_diversity:
+        losses.feature_diversity_loss = losses.feature_diversity_loss_torch  # compute_losses looks it up here
+    try:
+        return _measure_recipe(root, model_kind, batch, steps, threads, first_head)
+    finally:
+        losses.feature_diversity_loss = compiled
+
+
+def _measure_recipe(
+    root: str, model_kind: str, batch: int, steps: int, threads: int, first_head: bool
+) -> dict[str, float]:
     from torch.utils.tensorboard import SummaryWriter
 
     from dtcp_bench.train import TrainConfig
@@ -183,12 +206,13 @@ def measure_recipe(
 
 def _measure(args: tuple[str, str, str, int, int, int]) -> dict[str, float]:
     root, model_kind, variant, batch, steps, threads = args
-    if variant in ("recipe", "recipe_first_head"):
-        return measure_recipe(root, model_kind, batch, steps, threads, variant == "recipe_first_head")
+    if variant.startswith("recipe"):
+        first_head, torch_diversity = variant == "recipe_first_head", variant == "recipe_torch_diversity"
+        return measure_recipe(root, model_kind, batch, steps, threads, first_head, torch_diversity)
     return measure(*args)
 
 
-VARIANTS = ("before", "today", "today_bf16", "recipe", "recipe_first_head")
+VARIANTS = ("before", "today", "today_bf16", "recipe", "recipe_first_head", "recipe_torch_diversity")
 
 
 def main() -> None:
@@ -265,6 +289,12 @@ def main() -> None:
         print(
             f"recipe / recipe_first_head: {ratios['recipe/recipe_first_head']:.2f}x, median of the rounds' "
             "ratios (the semantic head's refine conv at 8x8)"
+        )
+    if {"recipe", "recipe_torch_diversity"} <= figures.keys():
+        ratios["recipe/recipe_torch_diversity"] = paired("recipe", "recipe_torch_diversity")
+        print(
+            f"recipe / recipe_torch_diversity: {ratios['recipe/recipe_torch_diversity']:.2f}x, median of the "
+            f"rounds' ratios (the diversity loss compiled; --model {args.model})"
         )
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
