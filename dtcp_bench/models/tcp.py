@@ -77,11 +77,13 @@ def _head(in_dim: int, hidden: int, out_dim: int, dropout: float) -> nn.Sequenti
 
 class SemanticHead(nn.Module):
     """The auxiliary decoder: layer-4 map → per-cell class logits at ``size``: a 3×3 conv and ReLU, bilinear
-    resizing to ``refine_size``, a second 3×3 conv and ReLU, bilinear resizing to ``size``, a 1×1 conv
-    (``refine_size`` None: ``size``, one resizing). It only trains the encoder; driving never reads it.
+    resizing to ``refine_size``, a second 3×3 conv and ReLU, a 1×1 conv to the classes, bilinear resizing to
+    ``size`` (``refine_size`` None: ``size``, one resizing). It only trains the encoder; driving never reads
+    it.
 
-    The 1×1 conv runs before the last resizing: both are linear and the bilinear weights of each output
-    cell sum to 1, so the order gives the same logits (to rounding) at 14 channels instead of 64 resized."""
+    The 1×1 conv comes before the last resizing (it used to come after). Both are linear and the bilinear
+    weights of each output cell sum to 1, so the order gives the same logits to rounding, with 14 channels
+    resized instead of 64."""
 
     def __init__(
         self, channels: int, classes: int, size: tuple[int, int], refine_size: tuple[int, int] | None = None
