@@ -9,7 +9,9 @@ fixed training batches (no augmentation, float32), this prints:
   meet) of the diversity terms (unweighted) and of every other term together, their cosine, and the
   diversity term's share of the encoder gradient, λ‖∇L_div‖ / ‖∇L_rest‖, for the paper's λ and for λ scaled
   to this map's range (5e-5 × 232 / 64);
-- the λ at which the diversity gradient would be 10 % of the rest's.
+- the λ at which the diversity gradient would be 10 % of the rest's;
+- the same norms and share on the attention MLPs (``init_att`` and ``wp_att``), which the diversity terms
+  also reach through the attention-weighted maps (``attention`` in the JSON).
 
     .venv/bin/python tools/diversity_share.py runs/exp/long_dtcp --batches 4 --out runs/exp/long_dtcp/div.json
 """
@@ -89,6 +91,8 @@ def measure(run_dir: Path, batches: int, batch_size: int, seed: int) -> dict[str
             if isinstance(module, torch.nn.Dropout):
                 module.eval()
         params = [p for p in model.perception.parameters() if p.requires_grad]
+        attention = [p for m in (model.init_att, model.wp_att) for p in m.parameters() if p.requires_grad]
+        a_div_sum = a_rest_sum = None
         g_div_sum = g_rest_sum = None
         l_div, l_fut, totals = [], [], []
         for batch in fixed:
@@ -100,11 +104,16 @@ def measure(run_dir: Path, batches: int, batch_size: int, seed: int) -> dict[str
             g_rest = _flat_grad(rest, params)
             g_div_sum = g_div if g_div_sum is None else g_div_sum + g_div
             g_rest_sum = g_rest if g_rest_sum is None else g_rest_sum + g_rest
+            a_div, a_rest = _flat_grad(div, attention), _flat_grad(rest, attention)
+            a_div_sum = a_div if a_div_sum is None else a_div_sum + a_div
+            a_rest_sum = a_rest if a_rest_sum is None else a_rest_sum + a_rest
             l_div.append(float(feature_diversity_loss(outputs.weighted_map.detach())))
             l_fut.append(float(terms["future_diversity"].detach()))
             totals.append(float(rest.detach()))
         assert g_div_sum is not None and g_rest_sum is not None
+        assert a_div_sum is not None and a_rest_sum is not None
         n_div, n_rest = float(g_div_sum.norm() / batches), float(g_rest_sum.norm() / batches)
+        a_n_div, a_n_rest = float(a_div_sum.norm() / batches), float(a_rest_sum.norm() / batches)
         cosine = float(torch.nn.functional.cosine_similarity(g_div_sum, g_rest_sum, dim=0))
         row = {
             "checkpoint": str(path.relative_to(run_dir)),
@@ -118,13 +127,21 @@ def measure(run_dir: Path, batches: int, batch_size: int, seed: int) -> dict[str
             "share_paper": DTCP_DIVERSITY_WEIGHT * n_div / n_rest,
             "share_scaled": scaled * n_div / n_rest,
             "lambda_for_10pct": 0.1 * n_rest / n_div if n_div > 0 else float("inf"),
+            "attention": {
+                "grad_div": a_n_div,
+                "grad_rest": a_n_rest,
+                "cosine": float(torch.nn.functional.cosine_similarity(a_div_sum, a_rest_sum, dim=0)),
+                "share_paper": DTCP_DIVERSITY_WEIGHT * a_n_div / a_n_rest,
+                "lambda_for_10pct": 0.1 * a_n_rest / a_n_div if a_n_div > 0 else float("inf"),
+            },
         }
         out["checkpoints"].append(row)  # type: ignore[union-attr]
         print(
             f"{row['checkpoint']:>22}  L_div {row['l_div']:+.3f}  future {row['l_future_div']:+.3f}  "
             f"|g_div| {n_div:.3e}  |g_rest| {n_rest:.3e}  cos {cosine:+.3f}  "
             f"share λ=5e-5 {row['share_paper']:.2e}  λ={scaled:.2e} {row['share_scaled']:.2e}  "
-            f"λ for 10 % {row['lambda_for_10pct']:.2e}",
+            f"λ for 10 % {row['lambda_for_10pct']:.2e}; attention: share λ=5e-5 "
+            f"{DTCP_DIVERSITY_WEIGHT * a_n_div / a_n_rest:.2e}",
             flush=True,
         )
     return out
