@@ -11,7 +11,11 @@ fixed training batches (no augmentation, float32), this prints:
   to this map's range (5e-5 × 232 / 64);
 - the λ at which the diversity gradient would be 10 % of the rest's;
 - the same norms and share on the attention MLPs (``init_att`` and ``wp_att``), which the diversity terms
-  also reach through the attention-weighted maps (``attention`` in the JSON).
+  also reach through the attention-weighted maps (``attention`` in the JSON);
+- the shares of Adam's step (``adam_share``, encoder and attention): Adam divides each gradient element by
+  the root of its running second moment, so a term that is small in norm can still move the elements the
+  other terms leave nearly still. With the checkpoint's own optimizer state (bias-corrected ``v``), the
+  share is ``λ‖g_div / (√v + ε)‖ / ‖g_rest / (√v + ε)‖``.
 
     .venv/bin/python tools/diversity_share.py runs/exp/long_dtcp --batches 4 --out runs/exp/long_dtcp/div.json
 """
@@ -42,6 +46,25 @@ def _flat_grad(loss: torch.Tensor, params: list[torch.nn.Parameter]) -> torch.Te
     return torch.cat(
         [(g if g is not None else torch.zeros_like(p)).flatten() for g, p in zip(grads, params, strict=True)]
     )
+
+
+def _adam_scale(
+    model: torch.nn.Module, payload: dict, params: list[torch.nn.Parameter]
+) -> torch.Tensor | None:
+    """1 / (√v̂ + ε) of Adam's state in the checkpoint for ``params``, flattened (None: no optimizer state)."""
+    optimizer = payload.get("optimizer")
+    if not optimizer or not optimizer.get("state"):
+        return None
+    group = optimizer["param_groups"][0]
+    beta2, eps = group["betas"][1], group["eps"]
+    index = {id(p): i for i, p in enumerate(model.parameters())}  # the optimiser's order (one group)
+    scales = []
+    for param in params:
+        state = optimizer["state"][index[id(param)]]
+        step = float(state["step"])
+        v_hat = state["exp_avg_sq"] / (1.0 - beta2**step)
+        scales.append((1.0 / (v_hat.sqrt() + eps)).flatten())
+    return torch.cat(scales)
 
 
 def measure(run_dir: Path, batches: int, batch_size: int, seed: int) -> dict[str, object]:
@@ -112,6 +135,15 @@ def measure(run_dir: Path, batches: int, batch_size: int, seed: int) -> dict[str
             totals.append(float(rest.detach()))
         assert g_div_sum is not None and g_rest_sum is not None
         assert a_div_sum is not None and a_rest_sum is not None
+        adam_share: dict[str, float] | None = None
+        scale_enc, scale_att = _adam_scale(model, payload, params), _adam_scale(model, payload, attention)
+        if scale_enc is not None and scale_att is not None:
+            adam_share = {
+                "encoder": DTCP_DIVERSITY_WEIGHT
+                * float((g_div_sum * scale_enc).norm() / (g_rest_sum * scale_enc).norm()),
+                "attention": DTCP_DIVERSITY_WEIGHT
+                * float((a_div_sum * scale_att).norm() / (a_rest_sum * scale_att).norm()),
+            }
         n_div, n_rest = float(g_div_sum.norm() / batches), float(g_rest_sum.norm() / batches)
         a_n_div, a_n_rest = float(a_div_sum.norm() / batches), float(a_rest_sum.norm() / batches)
         cosine = float(torch.nn.functional.cosine_similarity(g_div_sum, g_rest_sum, dim=0))
@@ -134,6 +166,7 @@ def measure(run_dir: Path, batches: int, batch_size: int, seed: int) -> dict[str
                 "share_paper": DTCP_DIVERSITY_WEIGHT * a_n_div / a_n_rest,
                 "lambda_for_10pct": 0.1 * a_n_rest / a_n_div if a_n_div > 0 else float("inf"),
             },
+            "adam_share": adam_share,
         }
         out["checkpoints"].append(row)  # type: ignore[union-attr]
         print(
@@ -141,7 +174,13 @@ def measure(run_dir: Path, batches: int, batch_size: int, seed: int) -> dict[str
             f"|g_div| {n_div:.3e}  |g_rest| {n_rest:.3e}  cos {cosine:+.3f}  "
             f"share λ=5e-5 {row['share_paper']:.2e}  λ={scaled:.2e} {row['share_scaled']:.2e}  "
             f"λ for 10 % {row['lambda_for_10pct']:.2e}; attention: share λ=5e-5 "
-            f"{DTCP_DIVERSITY_WEIGHT * a_n_div / a_n_rest:.2e}",
+            f"{DTCP_DIVERSITY_WEIGHT * a_n_div / a_n_rest:.2e}"
+            + (
+                ""
+                if adam_share is None
+                else f"; of Adam's step: encoder {adam_share['encoder']:.2e}, attention "
+                f"{adam_share['attention']:.2e}"
+            ),
             flush=True,
         )
     return out
