@@ -9,6 +9,7 @@ fixed training batches (no augmentation, float32), this prints:
   meet) of the diversity terms (unweighted) and of every other term together, their cosine, and the
   diversity term's share of the encoder gradient, λ‖∇L_div‖ / ‖∇L_rest‖, for the paper's λ and for λ scaled
   to this map's range (5e-5 × 232 / 64);
+- the same share at the run's own λ_div (``share_run``), where the run set one (``diversity_weight``);
 - the λ at which the diversity gradient would be 10 % of the rest's;
 - the same norms and share on the attention MLPs (``init_att`` and ``wp_att``), which the diversity terms
   also reach through the attention-weighted maps (``attention`` in the JSON);
@@ -46,6 +47,23 @@ def _flat_grad(loss: torch.Tensor, params: list[torch.nn.Parameter]) -> torch.Te
     return torch.cat(
         [(g if g is not None else torch.zeros_like(p)).flatten() for g, p in zip(grads, params, strict=True)]
     )
+
+
+def _group_figures(
+    g_div: torch.Tensor, g_rest: torch.Tensor, batches: int, lambda_run: float | None
+) -> dict[str, float]:
+    """Gradient norms (mean over batches), cosine and shares of one parameter group."""
+    n_div, n_rest = float(g_div.norm() / batches), float(g_rest.norm() / batches)
+    figures = {
+        "grad_div": n_div,
+        "grad_rest": n_rest,
+        "cosine": float(torch.nn.functional.cosine_similarity(g_div, g_rest, dim=0)),
+        "share_paper": DTCP_DIVERSITY_WEIGHT * n_div / n_rest,
+        "lambda_for_10pct": 0.1 * n_rest / n_div if n_div > 0 else float("inf"),
+    }
+    if lambda_run is not None:
+        figures["share_run"] = lambda_run * n_div / n_rest
+    return figures
 
 
 def _adam_scale(
@@ -96,6 +114,7 @@ def measure(run_dir: Path, batches: int, batch_size: int, seed: int) -> dict[str
     _, c, h, w = shape.weighted_map.shape
     span = min(c, h * w)  # L_div spans [−span, −1] on this network
     scaled = DTCP_DIVERSITY_WEIGHT * PAPER_RANGE / span
+    lambda_run = config_data.get("diversity_weight")  # None: the preset's (5e-5 for DTCP, 0 for TCP)
     out: dict[str, object] = {
         "run": str(run_dir),
         "batches": batches,
@@ -103,6 +122,7 @@ def measure(run_dir: Path, batches: int, batch_size: int, seed: int) -> dict[str
         "seed": seed,
         "lambda_paper": DTCP_DIVERSITY_WEIGHT,
         "lambda_scaled": scaled,
+        "lambda_run": lambda_run,
         "map_shape": [c, h, w],
         "l_div_span": [-span, -1],
         "checkpoints": [],
@@ -113,9 +133,14 @@ def measure(run_dir: Path, batches: int, batch_size: int, seed: int) -> dict[str
         for module in model.modules():
             if isinstance(module, torch.nn.Dropout):
                 module.eval()
-        params = [p for p in model.perception.parameters() if p.requires_grad]
-        attention = [p for m in (model.init_att, model.wp_att) for p in m.parameters() if p.requires_grad]
-        a_div_sum = a_rest_sum = None
+        groups = {
+            "encoder": [p for p in model.perception.parameters() if p.requires_grad],
+            "attention": [
+                p for m in (model.init_att, model.wp_att) for p in m.parameters() if p.requires_grad
+            ],
+        }
+        params = [p for group in groups.values() for p in group]
+        sizes = [sum(p.numel() for p in group) for group in groups.values()]
         g_div_sum = g_rest_sum = None
         l_div, l_fut, totals = [], [], []
         for batch in fixed:
@@ -123,58 +148,44 @@ def measure(run_dir: Path, batches: int, batch_size: int, seed: int) -> dict[str
             terms = compute_losses(outputs, batch, replace(weights, diversity=1.0))
             div = terms["diversity"] + terms["future_diversity"]
             rest = torch.stack([v for k, v in terms.items() if k not in (*DIVERSITY_TERMS, "total")]).sum()
-            g_div = _flat_grad(div, params)
-            g_rest = _flat_grad(rest, params)
+            g_div, g_rest = _flat_grad(div, params), _flat_grad(rest, params)
             g_div_sum = g_div if g_div_sum is None else g_div_sum + g_div
             g_rest_sum = g_rest if g_rest_sum is None else g_rest_sum + g_rest
-            a_div, a_rest = _flat_grad(div, attention), _flat_grad(rest, attention)
-            a_div_sum = a_div if a_div_sum is None else a_div_sum + a_div
-            a_rest_sum = a_rest if a_rest_sum is None else a_rest_sum + a_rest
             l_div.append(float(feature_diversity_loss(outputs.weighted_map.detach())))
             l_fut.append(float(terms["future_diversity"].detach()))
             totals.append(float(rest.detach()))
         assert g_div_sum is not None and g_rest_sum is not None
-        assert a_div_sum is not None and a_rest_sum is not None
+        split = {
+            name: (d, r)
+            for name, d, r in zip(groups, g_div_sum.split(sizes), g_rest_sum.split(sizes), strict=True)
+        }
+        figures = {name: _group_figures(d, r, batches, lambda_run) for name, (d, r) in split.items()}
+        scales = {name: _adam_scale(model, payload, group) for name, group in groups.items()}
         adam_share: dict[str, float] | None = None
-        scale_enc, scale_att = _adam_scale(model, payload, params), _adam_scale(model, payload, attention)
-        if scale_enc is not None and scale_att is not None:
+        if all(scale is not None for scale in scales.values()):
             adam_share = {
-                "encoder": DTCP_DIVERSITY_WEIGHT
-                * float((g_div_sum * scale_enc).norm() / (g_rest_sum * scale_enc).norm()),
-                "attention": DTCP_DIVERSITY_WEIGHT
-                * float((a_div_sum * scale_att).norm() / (a_rest_sum * scale_att).norm()),
+                name: DTCP_DIVERSITY_WEIGHT * float((d * scales[name]).norm() / (r * scales[name]).norm())
+                for name, (d, r) in split.items()
             }
-        n_div, n_rest = float(g_div_sum.norm() / batches), float(g_rest_sum.norm() / batches)
-        a_n_div, a_n_rest = float(a_div_sum.norm() / batches), float(a_rest_sum.norm() / batches)
-        cosine = float(torch.nn.functional.cosine_similarity(g_div_sum, g_rest_sum, dim=0))
+        enc, att = figures["encoder"], figures["attention"]
         row = {
             "checkpoint": str(path.relative_to(run_dir)),
             "epoch": int(payload.get("epoch", 0)),
             "l_div": float(np.mean(l_div)),
             "l_future_div": float(np.mean(l_fut)),
             "loss_rest": float(np.mean(totals)),
-            "grad_div": n_div,
-            "grad_rest": n_rest,
-            "cosine": cosine,
-            "share_paper": DTCP_DIVERSITY_WEIGHT * n_div / n_rest,
-            "share_scaled": scaled * n_div / n_rest,
-            "lambda_for_10pct": 0.1 * n_rest / n_div if n_div > 0 else float("inf"),
-            "attention": {
-                "grad_div": a_n_div,
-                "grad_rest": a_n_rest,
-                "cosine": float(torch.nn.functional.cosine_similarity(a_div_sum, a_rest_sum, dim=0)),
-                "share_paper": DTCP_DIVERSITY_WEIGHT * a_n_div / a_n_rest,
-                "lambda_for_10pct": 0.1 * a_n_rest / a_n_div if a_n_div > 0 else float("inf"),
-            },
+            **enc,
+            "share_scaled": scaled * enc["grad_div"] / enc["grad_rest"],
+            "attention": att,
             "adam_share": adam_share,
         }
         out["checkpoints"].append(row)  # type: ignore[union-attr]
         print(
             f"{row['checkpoint']:>22}  L_div {row['l_div']:+.3f}  future {row['l_future_div']:+.3f}  "
-            f"|g_div| {n_div:.3e}  |g_rest| {n_rest:.3e}  cos {cosine:+.3f}  "
-            f"share λ=5e-5 {row['share_paper']:.2e}  λ={scaled:.2e} {row['share_scaled']:.2e}  "
-            f"λ for 10 % {row['lambda_for_10pct']:.2e}; attention: share λ=5e-5 "
-            f"{DTCP_DIVERSITY_WEIGHT * a_n_div / a_n_rest:.2e}"
+            f"|g_div| {enc['grad_div']:.3e}  |g_rest| {enc['grad_rest']:.3e}  cos {enc['cosine']:+.3f}  "
+            f"share λ=5e-5 {enc['share_paper']:.2e}  λ={scaled:.2e} {row['share_scaled']:.2e}  "
+            + (f"λ={lambda_run:.2e} (the run's) {enc['share_run']:.2e}  " if "share_run" in enc else "")
+            + f"λ for 10 % {enc['lambda_for_10pct']:.2e}; attention: share λ=5e-5 {att['share_paper']:.2e}"
             + (
                 ""
                 if adam_share is None
