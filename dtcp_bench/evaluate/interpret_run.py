@@ -43,6 +43,7 @@ TABLE_FILES = {
     "shared_interest": "table3_shared_interest.csv",
     "concepts": "table_concepts.csv",
     "correlation": "table4_correlation.csv",
+    "methods": "table_methods.csv",  # over training seeds; header only when no method has two agents
 }
 FIGURE_FILE = "eigencam.png"
 DRIVERS = ("own", "rule_based", "first")
@@ -164,6 +165,7 @@ def interpret(
         "shared_interest": metrics.table_shared_interest(summary),
         "concepts": metrics.table_concepts(summary),
         "correlation": metrics.table_correlation(summary, config.statistic),
+        "methods": metrics.table_methods(summary, config.statistic),
     }
     driver_info = (
         {"mode": "own"}
@@ -172,10 +174,13 @@ def interpret(
     )
     run = {"seeds": seeds, "max_steps": max_steps, "stride": stride, "env_config": env_resolved}
     result = _result(config, students, driver_info, loaded_suite, len(routes), run, table, summary, rows)
+    result["methods"] = tables["methods"].to_dict("records")  # NaN written as null
     write_json(out / INTERPRET_FILE, result)
     table.to_csv(out / FRAMES_FILE, index=False)
     for key, df in tables.items():
-        df.to_csv(out / TABLE_FILES[key], index=False)
+        (df if len(df.columns) else pd.DataFrame(columns=["metric"])).to_csv(
+            out / TABLE_FILES[key], index=False
+        )
     (out / TABLES_MD).write_text(render_tables(tables, config, driver) + "\n")
     _write_figure(out / FIGURE_FILE, _pick(figure, figure_frames), names, config)
     return result
@@ -448,6 +453,20 @@ def render_tables(tables: dict[str, pd.DataFrame], config: InterpretConfig, driv
         "",
         metrics.to_markdown(tables["correlation"]),
     ]
+    if not tables["methods"].empty:
+        methods = tables["methods"]
+        sizes = ", ".join(f"{c[2:]} {int(methods[c].max())}" for c in methods.columns if c.startswith("n "))
+        parts += [
+            "",
+            "## Over training seeds: each method's mean, and each method against the first",
+            "",
+            f"{saliency} Units: the agents ({sizes}); an agent's value is its mean over its frames, all "
+            f"towns (Tables 3 and 4). SD over agents; the difference of means with a 95 % bootstrap CI "
+            f"({metrics.METHODS_N_BOOT:,} draws, each method's agents resampled on their own) and the "
+            f"two-sided Mann–Whitney p. Table 4's statistic: {config.statistic}.",
+            "",
+            metrics.to_markdown(tables["methods"]),
+        ]
     return "\n".join(parts)
 
 

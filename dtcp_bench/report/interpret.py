@@ -10,6 +10,7 @@ written down in :data:`DEFINITIONS` (copied into ``interpret.json``).
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any, Literal, NamedTuple
@@ -673,6 +674,112 @@ def table_correlation(summary: Mapping[str, Any], statistic: str | None = None) 
                     row[f"z {pair}"] = c["z"]
                     row[f"p {pair}"] = c["p"]
             records.append(row)
+    return pd.DataFrame.from_records(records)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Over training seeds: one method's agents together
+# ------------------------------------------------------------------------------------------------------------
+
+SEED_NAME = re.compile(r"^(?P<method>.+)_s(?P<seed>\d+)$")  # the study's agent names: tcp_s0, dtcp_s3, ...
+METHODS_N_BOOT = 10_000
+
+
+def seed_groups(agents: Sequence[str]) -> dict[str, list[str]]:
+    """Agents named ``METHOD_sN`` (the study's names) grouped by METHOD, in order of first appearance; any
+    other name is a group of its own."""
+    groups: dict[str, list[str]] = {}
+    for agent in agents:
+        match = SEED_NAME.match(agent)
+        groups.setdefault(match["method"] if match else agent, []).append(agent)
+    return groups
+
+
+def agent_metrics(summary: Mapping[str, Any], statistic: str = "mass") -> dict[str, dict[str, float]]:
+    """Each agent's value (mean over its frames, all towns) of every metric the method table compares:
+    Shared Interest IoU per category, overall GTC and SC, concept IoU, and Table 4's r of ``statistic``
+    against each steering signal. NaN where the agent has no frame for it."""
+
+    def value(x: Any) -> float:
+        return math.nan if x is None else float(x)
+
+    out: dict[str, dict[str, float]] = {}
+    for agent in summary["shared_interest"]:
+        cells = summary["shared_interest"][agent]["all"]
+        concepts = summary["concepts"][agent]["all"]
+        row: dict[str, float] = {}
+        for name in CATEGORIES:
+            row[f"{name} IoU"] = value(cells[name]["iou"]) if cells else math.nan
+        for metric in ("gtc", "sc"):
+            row[f"{OVERALL} {METRIC_LABELS[metric]}"] = value(cells[OVERALL][metric]) if cells else math.nan
+        for name in CONCEPT_CLASSES:
+            row[f"concept {name} IoU"] = value(concepts[name]["iou"]) if concepts else math.nan
+        for signal in SIGNALS:
+            row[f"r {statistic} / {signal}"] = value(summary["correlation"][agent][statistic][signal]["r"])
+        out[agent] = row
+    return out
+
+
+def _finite(values: Sequence[float]) -> np.ndarray:
+    arr = np.asarray(values, dtype=float)
+    return arr[np.isfinite(arr)]
+
+
+def _difference(
+    a: np.ndarray, b: np.ndarray, rng: np.random.Generator, n_boot: int, confidence: float
+) -> tuple[float, float, float, float]:
+    """mean(a) − mean(b), its percentile bootstrap CI (each group's agents resampled with replacement, on
+    its own) and the two-sided Mann–Whitney U p; NaN for the CI and p unless both groups have two agents."""
+    diff = float(a.mean() - b.mean()) if len(a) and len(b) else math.nan
+    if len(a) < 2 or len(b) < 2:
+        return diff, math.nan, math.nan, math.nan
+    boots = a[rng.integers(0, len(a), (n_boot, len(a)))].mean(axis=1) - b[
+        rng.integers(0, len(b), (n_boot, len(b)))
+    ].mean(axis=1)
+    low, high = np.quantile(boots, [(1.0 - confidence) / 2.0, (1.0 + confidence) / 2.0])
+    p = float(sps.mannwhitneyu(a, b, alternative="two-sided").pvalue)
+    return diff, float(low), float(high), p
+
+
+def table_methods(
+    summary: Mapping[str, Any],
+    statistic: str = "mass",
+    groups: Mapping[str, Sequence[str]] | None = None,
+    n_boot: int = METHODS_N_BOOT,
+    seed: int = 0,
+    confidence: float = 0.95,
+) -> pd.DataFrame:
+    """Every metric of :func:`agent_metrics` over each method's training seeds, and each method against the
+    first one (the group of the first agent, as Table 4's baseline).
+
+    One row per metric: per method the mean over its agents, their SD (ddof 1) and how many had a value;
+    per other method the difference of means, its ``confidence`` bootstrap CI and the Mann–Whitney p. A
+    single agent's frames share its weights, so frames are not independent draws of a method: the agents
+    are the units here. ``groups``: method → agent names (default :func:`seed_groups`). Empty when no
+    method has two agents (Tables 3 and 4 show single agents).
+    """
+    groups = dict(groups) if groups is not None else seed_groups(list(summary["shared_interest"]))
+    unknown = sorted({a for agents in groups.values() for a in agents} - set(summary["shared_interest"]))
+    if unknown:
+        raise ConfigError(None, "groups", "names of the summary's agents", unknown)
+    if not groups or max(len(v) for v in groups.values()) < 2:
+        return pd.DataFrame()
+    values = agent_metrics(summary, statistic)
+    base, others = next(iter(groups)), list(groups)[1:]
+    rng = np.random.default_rng(seed)
+    records: list[dict[str, Any]] = []
+    for metric in next(iter(values.values())):
+        arrays = {g: _finite([values[a][metric] for a in agents]) for g, agents in groups.items()}
+        row: dict[str, Any] = {"metric": metric}
+        for g, arr in arrays.items():
+            row[f"mean {g}"] = float(arr.mean()) if len(arr) else math.nan
+            row[f"SD {g}"] = float(arr.std(ddof=1)) if len(arr) > 1 else math.nan
+            row[f"n {g}"] = len(arr)
+        for g in others:
+            diff, low, high, p = _difference(arrays[g], arrays[base], rng, n_boot, confidence)
+            pair = f"{g} − {base}"
+            row[pair], row[f"CI low {pair}"], row[f"CI high {pair}"], row[f"p {pair}"] = diff, low, high, p
+        records.append(row)
     return pd.DataFrame.from_records(records)
 
 

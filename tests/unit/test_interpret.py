@@ -342,6 +342,72 @@ def test_degenerate_correlations_are_nan_with_a_reason() -> None:
     assert m.fisher_z(0.1, 3, 0.2, 10).reason == "n for r1 is 3 < 4"
 
 
+# ------------------------------------------------------------------------------------- over training seeds
+
+
+def _summary(values: dict[str, dict[str, float | None]]) -> dict[str, object]:
+    """A summary in :func:`m.summarise`'s layout, with agent -> {category or concept or "r": value} and every
+    other cell 0.5 (an absent key is a category the agent saw on no frame: None)."""
+    out: dict[str, dict[str, object]] = {"shared_interest": {}, "concepts": {}, "correlation": {}}
+    for agent, v in values.items():
+        out["shared_interest"][agent] = {
+            "all": {c: {"iou": v.get(c), "gtc": 0.5, "sc": 0.5, "n_frames": 1} for c in m.CATEGORIES},
+            "by_town": {},
+        }
+        out["concepts"][agent] = {"all": {c: {"iou": 0.5, "n_frames": 1} for c in m.CONCEPT_CLASSES}}
+        out["correlation"][agent] = {
+            st: {sig: {"r": v.get("r", 0.5), "n": 9} for sig in m.SIGNALS} for st in m.STATISTICS
+        }
+    return out
+
+
+def test_seed_groups_follow_the_study_names() -> None:
+    assert m.seed_groups(["tcp_s0", "dtcp_s0", "tcp_s1", "dtcp15_s3", "rule_based", "a_s"]) == {
+        "tcp": ["tcp_s0", "tcp_s1"],
+        "dtcp": ["dtcp_s0"],
+        "dtcp15": ["dtcp15_s3"],
+        "rule_based": ["rule_based"],
+        "a_s": ["a_s"],
+    }
+
+
+def test_method_table_by_hand() -> None:
+    summary = _summary(
+        {
+            "tcp_s0": {"overall": 0.1, "pedestrians": 0.2, "r": 0.1},
+            "tcp_s1": {"overall": 0.3, "r": 0.3},  # no walker in view: pedestrians None
+            "dtcp_s0": {"overall": 0.4, "pedestrians": 0.1, "r": 0.5},
+            "dtcp_s1": {"overall": 0.6, "pedestrians": 0.3, "r": 0.7},
+        }
+    )
+    table = m.table_methods(summary).set_index("metric")
+    row = table.loc["overall IoU"]
+    assert row["mean tcp"] == pytest.approx(0.2) and row["mean dtcp"] == pytest.approx(0.5)
+    assert row["SD tcp"] == pytest.approx(math.sqrt(0.02)) and row["n tcp"] == 2
+    assert row["dtcp − tcp"] == pytest.approx(0.3)
+    # two agents a side: the resampled difference is one of 0.1 ... 0.5, its ends each with odds 1/16 > 2.5 %
+    assert row["CI low dtcp − tcp"] == pytest.approx(0.1) and row["CI high dtcp − tcp"] == pytest.approx(0.5)
+    # Mann-Whitney U = 4 of 4: exact two-sided p = 2 / C(4, 2)
+    assert row["p dtcp − tcp"] == pytest.approx(1 / 3)
+    peds = table.loc["pedestrians IoU"]  # one TCP agent had a value: a mean, but no SD, CI or p
+    assert peds["n tcp"] == 1 and peds["mean tcp"] == pytest.approx(0.2) and math.isnan(peds["SD tcp"])
+    assert peds["dtcp − tcp"] == pytest.approx(0.0) and math.isnan(peds["p dtcp − tcp"])
+    assert math.isnan(peds["CI low dtcp − tcp"])
+    r = table.loc["r mass / steer_ctrl"]
+    assert r["mean dtcp"] == pytest.approx(0.6) and r["dtcp − tcp"] == pytest.approx(0.4)
+    assert table.loc["overall GTC", "dtcp − tcp"] == pytest.approx(0.0)
+    assert list(table.index[:5]) == [f"{c} IoU" for c in m.CATEGORIES]
+
+
+def test_method_table_is_empty_for_single_agents_and_refuses_unknown_names() -> None:
+    summary = _summary({"tcp": {"overall": 0.1}, "dtcp": {"overall": 0.2}})
+    assert m.table_methods(summary).empty
+    grouped = m.table_methods(summary, groups={"both": ["tcp", "dtcp"]}).set_index("metric")
+    assert grouped.loc["overall IoU", "mean both"] == pytest.approx(0.15)
+    with pytest.raises(ConfigError, match="groups"):
+        m.table_methods(summary, groups={"tcp": ["tcp", "tcp_s9"]})
+
+
 def test_report_interpret_imports_neither_torch_nor_gymnasium() -> None:
     code = (
         "import sys, dtcp_bench.report.interpret; "
@@ -418,6 +484,8 @@ def test_driver_smoke_writes_every_output_for_both_agents(tmp_path: Path, driver
     # each table names the definitions that produced it, the frames included
     frames = "each agent on the frames of its own runs" if driver == "own" else f"({driver} drives)"
     assert tables_md.count(frames) == 3 and tables_md.count("pytorch-grad-cam 1.5.7") >= 3
+    # agents not named METHOD_sN are single agents: no table over training seeds
+    assert "Over training seeds" not in tables_md and saved["methods"] == []
     assert "mean + 1 std" in tables_md and "traffic lights = signal heads." in tables_md
 
 
