@@ -738,10 +738,14 @@ def interpret_cmd(
         help="Who drives: own (each agent its own runs, scored on them), rule_based (the expert; all scored "
         "on its frames), first (the first agent) or a spec path.",
     ),
+    workers: int = typer.Option(
+        1, help="Processes for driver=own: the agents' runs in parallel (the same outputs as with one)."
+    ),
     progress: bool = typer.Option(True, help="Show a progress bar."),
 ) -> None:
     """EigenCam of every agent on its own runs (or a shared driver's frames): Shared Interest (Table 3),
-    concept IoU, saliency-steering correlation with Fisher's z (Table 4) and a figure."""
+    concept IoU, saliency-steering correlation with Fisher's z (Table 4) and a figure; agents named
+    METHOD_sN (tcp_s0, tcp_s1, ...) also get a table over training seeds, each method against the first."""
     from dtcp_bench.evaluate.interpret_run import TABLES_MD, interpret
     from dtcp_bench.report.interpret import InterpretConfig
     from dtcp_bench.rollout.seeds import parse_seeds
@@ -766,6 +770,7 @@ def interpret_cmd(
             ),
             driver=driver,
             progress=progress,
+            workers=workers,
         )
     except DtcpBenchError as exc:
         _fail(exc)

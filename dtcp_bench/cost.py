@@ -165,9 +165,9 @@ def work(profile: Any, frames: float | None = None, costs: UnitCosts = MEASURED)
         ids = ids[: profile.interpret_max_routes] if profile.interpret_max_routes is not None else ids
         cap = profile.interpret_max_steps * INTERPRET_METRES_PER_STEP
         km = sum(min(loaded.lengths[i], cap) for i in ids) / 1000.0
-        out.append(
-            Work("interpret", len(profile.methods) * km, "student km", 1, 1)  # one process, in turn
-        )
+        students = len(profile.methods) * (len(profile.train_seeds) if profile.interpret_all_seeds else 1)
+        # driver "own": one task per student, spread over the local pool (a distributed backend: the same)
+        out.append(Work("interpret", students * km, "student km", students, students))
     return out
 
 

@@ -109,6 +109,9 @@ class StudyProfile:
     interpret_max_routes: int | None = 2
     interpret_max_steps: int = 600
     interpret_stride: int = 10
+    # every training seed's student, so the report can average the tables over seeds and compare the
+    # methods with the seeds as units; False: the first seed's of each method only (Tables 3-4 as the paper)
+    interpret_all_seeds: bool = True
     # --- machine
     workers: int = 2  # processes: evaluations in parallel (one agent each), training runs in parallel
     eval_batch_width: int = 4  # routes a student drives at once per evaluation (its batch_width, lockstep)
@@ -293,6 +296,8 @@ NOT_IDENTITY = ("description", "workers")
 STUDY_VERDICT = "qualification.json"  # the study's own verdict, in OUT/qualify/
 # what a field meant in ledgers written before it existed, where its default is not that old behaviour
 PREDATED: dict[str, Any] = {"qualify_heldout_suite": None}  # studies before the held-out gate ran none
+# (``interpret_all_seeds`` is not here: a study from before it resumes as one with it, and its interpret step,
+# whose inputs include it, runs again over every seed)
 
 
 def _identity_hash(profile: dict[str, Any]) -> str:
@@ -924,7 +929,8 @@ def _evaluated_selection(out: Path, run: str) -> dict[str, Any] | None:
 def run_interpret(profile: StudyProfile, out: Path) -> dict[str, Any]:
     from dtcp_bench.evaluate.interpret_run import interpret
 
-    specs = [str(out / "agents" / f"{m}_s{profile.train_seeds[0]}.toml") for m in profile.methods]
+    seeds = profile.train_seeds if profile.interpret_all_seeds else profile.train_seeds[:1]
+    specs = [str(out / "agents" / f"{m}_s{s}.toml") for m in profile.methods for s in seeds]
     summary = interpret(
         specs,
         profile.eval_suite,
@@ -934,6 +940,7 @@ def run_interpret(profile: StudyProfile, out: Path) -> dict[str, Any]:
         max_steps=profile.interpret_max_steps,
         stride=profile.interpret_stride,
         driver=INTERPRET_DRIVER,
+        workers=profile.workers,
     )
     return {"out": str(out / "interpret"), "n_frames": summary.get("n_frames")}
 
@@ -1108,6 +1115,7 @@ def run_study(
             p["interpret_max_routes"],
             p["interpret_max_steps"],
             p["interpret_stride"],
+            p["interpret_all_seeds"],
             # the definitions and who drives: changing a default re-runs the tables
             {"config": InterpretConfig().to_dict(), "driver": INTERPRET_DRIVER},
         ]

@@ -123,6 +123,7 @@ def interpret(
     env_config: dict[str, Any] | None = None,
     figure_frames: int = 6,
     progress: bool = True,
+    workers: int = 1,
 ) -> dict[str, Any]:
     """Score every agent's EigenCam; returns what ``out_dir/interpret.json`` holds.
 
@@ -131,6 +132,8 @@ def interpret(
     ``env_config`` overrides the RouteDrive config (e.g. ``{"camera": {"width": 64, "height": 64}}`` for
     students trained on 64 x 64 images). Files: interpret.json (every number, per-frame rows included),
     interpret_frames.csv, interpret_tables.md, the table CSVs and eigencam.png.
+    ``workers`` > 1 with driver "own": the agents' runs in that many processes, one agent per task (every
+    output is the same as with one: the frames are put back in the serial order).
     """
     from dtcp_bench.world.env import resolve_config
     from dtcp_bench.world.suite import load_suite
@@ -138,11 +141,12 @@ def interpret(
     config = config or InterpretConfig()
     seeds = [int(s) for s in seeds]
     _check_options(agent_specs, seeds, max_steps, stride, max_routes, figure_frames)
+    if int(workers) < 1:
+        raise ConfigError(None, "workers", "an integer >= 1", workers)
 
     driver_path = resolve_driver(driver)
     loaded_suite = load_suite(suite)
-    routes = [(str(rid), req) for rid, req in loaded_suite.routes]
-    routes = routes[:max_routes] if max_routes is not None else routes
+    routes = _routes(loaded_suite, max_routes)
     env_resolved = resolve_config(dict(env_config or {}))
     if not env_resolved["render_camera"]:
         raise ConfigError(None, "render_camera", "true (the agents see the camera)", False)
@@ -157,7 +161,16 @@ def interpret(
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    rows, figure = _drive_all(env_resolved, routes, seeds, drives, max_steps, stride, config, progress)
+    if driver == "own" and workers > 1 and len(students) > 1:
+        tasks = [
+            (Path(path), suite, max_routes, seeds, env_resolved, max_steps, stride, config)
+            for path in agent_specs
+        ]
+        runs = _drive_own_parallel(tasks, workers, progress)
+    else:
+        runs = _drive_runs(env_resolved, routes, seeds, drives, max_steps, stride, config, progress)
+    rows = [row for frames in runs for frame_rows, _ in frames for row in frame_rows]
+    figure = [fig for frames in runs for _, fig in frames]
 
     table = pd.DataFrame.from_records(rows)
     summary = metrics.summarise(table, names)
@@ -186,7 +199,15 @@ def interpret(
     return result
 
 
-def _drive_all(
+def _routes(loaded_suite: Any, max_routes: int | None) -> list[tuple[str, Any]]:
+    routes = [(str(rid), req) for rid, req in loaded_suite.routes]
+    return routes[:max_routes] if max_routes is not None else routes
+
+
+Frames = list[tuple[list[dict[str, Any]], _FigureFrame]]  # a run's sampled frames: rows per agent, figure
+
+
+def _drive_runs(
     env_config: dict[str, Any],
     routes: list[tuple[str, Any]],
     seeds: list[int],
@@ -195,12 +216,11 @@ def _drive_all(
     stride: int,
     config: InterpretConfig,
     progress: bool,
-) -> tuple[list[dict[str, Any]], list[_FigureFrame]]:
-    """Every (who drives, who is scored) run of every route x seed: the per-frame rows and figure frames."""
+) -> list[Frames]:
+    """Every (who drives, who is scored) run of every route x seed, in that order: each run's frames."""
     from tqdm import tqdm
 
-    rows: list[dict[str, Any]] = []
-    figure: list[_FigureFrame] = []
+    runs: list[Frames] = []
     env = make_env(env_config)
     bar = tqdm(
         total=len(drives) * len(routes) * len(seeds) * max_steps,
@@ -212,16 +232,47 @@ def _drive_all(
         for index, (route_id, request) in enumerate(routes):
             for seed in seeds:
                 for who, scored in drives:
-                    frames = _drive_route(
-                        env, index, route_id, request, seed, scored, who, max_steps, stride, config, bar
+                    runs.append(
+                        _drive_route(
+                            env, index, route_id, request, seed, scored, who, max_steps, stride, config, bar
+                        )
                     )
-                    for frame_rows, fig in frames:
-                        rows.extend(frame_rows)
-                        figure.append(fig)
     finally:
         bar.close()
         env.close()
-    return rows, figure
+    return runs
+
+
+def _drive_own(task: tuple[Any, ...]) -> list[Frames]:
+    """A worker's task: one agent (its spec path) on its own runs of every route x seed."""
+    spec_path, suite, max_routes, seeds, env_config, max_steps, stride, config = task
+    from dtcp_bench.world.suite import load_suite
+
+    loaded = _Loaded(*load_agent(spec_path))
+    routes = _routes(load_suite(suite), max_routes)
+    return _drive_runs(env_config, routes, seeds, [(loaded, [loaded])], max_steps, stride, config, False)
+
+
+def _drive_own_parallel(tasks: list[tuple[Any, ...]], workers: int, progress: bool) -> list[Frames]:
+    """:func:`_drive_own` of every agent in a process pool, its runs put back in the serial order (route,
+    then seed, then agent)."""
+    from tqdm import tqdm
+
+    from dtcp_bench.rollout.workers import single_threaded_pool
+
+    pool = single_threaded_pool(min(workers, len(tasks)), None, ())
+    try:
+        runs = pool.imap(_drive_own, tasks)
+        per_agent = list(tqdm(runs, total=len(tasks), unit="agent", desc="interpret", disable=not progress))
+    except BaseException:
+        pool.terminate()
+        raise
+    else:
+        pool.close()
+    finally:
+        pool.join()
+    n_runs = len(per_agent[0])
+    return [agent_runs[i] for i in range(n_runs) for agent_runs in per_agent]
 
 
 class _Panel:

@@ -116,7 +116,11 @@ def test_smoke_study_end_to_end_and_resume(tmp_path: Path) -> None:
     ):
         assert section in text, section
     assert (out / "report" / "figures" / "learning_curve.png").exists()
-    assert (out / "interpret" / "interpret.json").exists()
+    interpreted = json.loads((out / "interpret" / "interpret.json").read_text())
+    # every training seed's student is interpreted, and the methods are compared with the seeds as units
+    assert [a["name"] for a in interpreted["agents"]] == ["tcp_s0", "tcp_s1", "dtcp_s0", "dtcp_s1"]
+    assert {"mean tcp", "mean dtcp", "dtcp − tcp"} <= set(interpreted["methods"][0])
+    assert "Over training seeds" in text
     # a second run finds everything done and redoes nothing
     again = run_study(get_profile("smoke"), out, progress=False, echo=lambda _: None)
     assert {k: v["wall_s"] for k, v in again["steps"].items()} == {k: v["wall_s"] for k, v in steps.items()}

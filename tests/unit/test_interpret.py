@@ -489,6 +489,42 @@ def test_driver_smoke_writes_every_output_for_both_agents(tmp_path: Path, driver
     assert "mean + 1 std" in tables_md and "traffic lights = signal heads." in tables_md
 
 
+def test_driver_in_two_processes_gives_the_serial_outputs_and_the_table_over_seeds(tmp_path: Path) -> None:
+    from dtcp_bench.evaluate.interpret_run import INTERPRET_FILE, TABLE_FILES, TABLES_MD, interpret
+
+    specs = [_student(tmp_path, name) for name in ("tcp_s0", "tcp_s1", "dtcp_s0", "dtcp_s1")]
+    saved = {}
+    for workers in (1, 2):
+        out = tmp_path / f"out{workers}"
+        interpret(
+            specs,
+            "smoke",
+            out,
+            max_routes=1,
+            max_steps=20,
+            stride=10,
+            env_config={"camera": {"width": SIZE, "height": SIZE}},
+            progress=False,
+            workers=workers,
+        )
+        saved[workers] = json.loads((out / INTERPRET_FILE).read_text())
+        saved[workers]["csv"] = (out / TABLE_FILES["methods"]).read_text()
+        saved[workers]["md"] = (out / TABLES_MD).read_text()
+    assert saved[2] == saved[1]
+    # the frames in the serial order: route, seed, then agent
+    assert [f["agent"] for f in saved[1]["frames"]] == [
+        a for a in ("tcp_s0", "tcp_s1", "dtcp_s0", "dtcp_s1") for _ in (0, 10)
+    ]
+    methods = {row["metric"]: row for row in saved[1]["methods"]}
+    road = methods["concept road IoU"]  # every frame has road pixels
+    by_agent = [saved[1]["concepts"][a]["all"]["road"]["iou"] for a in ("tcp_s0", "tcp_s1")]
+    assert road["n tcp"] == 2 and road["mean tcp"] == pytest.approx(np.mean(by_agent))
+    assert road["SD tcp"] == pytest.approx(np.std(by_agent, ddof=1))
+    assert "Over training seeds" in saved[1]["md"] and "(tcp 2, dtcp 2)" in saved[1]["md"]
+    with pytest.raises(ConfigError, match="workers"):
+        interpret(specs, "smoke", tmp_path / "bad", workers=0, progress=False)
+
+
 def test_cli_interpret_help_and_errors(tmp_path: Path) -> None:
     from typer.testing import CliRunner
 
