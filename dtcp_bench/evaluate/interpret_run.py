@@ -514,7 +514,9 @@ def render_tables(tables: dict[str, pd.DataFrame], config: InterpretConfig, driv
             f"{saliency} Units: the agents ({sizes}); an agent's value is its mean over its frames, all "
             f"towns (Tables 3 and 4). SD over agents; the difference of means with a 95 % bootstrap CI "
             f"({metrics.METHODS_N_BOOT:,} draws, each method's agents resampled on their own) and the "
-            f"two-sided Mann–Whitney p. Table 4's statistic: {config.statistic}.",
+            "two-sided Mann–Whitney p, then that p adjusted by Holm over the table's metrics (one family per "
+            f"comparison). Table 4's statistic: {config.statistic}. A GTC difference is read beside the "
+            "salient fraction: a larger mask covers more of any object.",
             "",
             metrics.to_markdown(tables["methods"]),
         ]

@@ -600,6 +600,13 @@ def summarise(frames: pd.DataFrame, agents: Sequence[str]) -> dict[str, Any]:
         "concepts": concepts,
         "correlation": correlation,
         "comparisons": comparisons,
+        # the salient mask's share of the image: GTC grows with it, so a GTC difference needs it beside
+        "salient_fraction": {
+            agent: _mean(frames.loc[frames["agent"] == agent, "salient_fraction"])
+            if len(frames)
+            else math.nan
+            for agent in agents
+        },
         "agents_without_frames": missing,
     }
 
@@ -697,8 +704,8 @@ def seed_groups(agents: Sequence[str]) -> dict[str, list[str]]:
 
 def agent_metrics(summary: Mapping[str, Any], statistic: str = "mass") -> dict[str, dict[str, float]]:
     """Each agent's value (mean over its frames, all towns) of every metric the method table compares:
-    Shared Interest IoU per category, overall GTC and SC, concept IoU, and Table 4's r of ``statistic``
-    against each steering signal. NaN where the agent has no frame for it."""
+    Shared Interest IoU per category, overall GTC and SC, concept IoU, the salient mask's share of the image,
+    and Table 4's r of ``statistic`` against each steering signal. NaN where the agent has no frame for it."""
 
     def value(x: Any) -> float:
         return math.nan if x is None else float(x)
@@ -714,6 +721,7 @@ def agent_metrics(summary: Mapping[str, Any], statistic: str = "mass") -> dict[s
             row[f"{OVERALL} {METRIC_LABELS[metric]}"] = value(cells[OVERALL][metric]) if cells else math.nan
         for name in CONCEPT_CLASSES:
             row[f"concept {name} IoU"] = value(concepts[name]["iou"]) if concepts else math.nan
+        row["salient fraction"] = value(summary.get("salient_fraction", {}).get(agent))
         for signal in SIGNALS:
             row[f"r {statistic} / {signal}"] = value(summary["correlation"][agent][statistic][signal]["r"])
         out[agent] = row
@@ -723,6 +731,20 @@ def agent_metrics(summary: Mapping[str, Any], statistic: str = "mass") -> dict[s
 def _finite(values: Sequence[float]) -> np.ndarray:
     arr = np.asarray(values, dtype=float)
     return arr[np.isfinite(arr)]
+
+
+def holm(p_values: Sequence[float]) -> list[float]:
+    """Holm's step-down adjustment of a family of p values (NaN ones are not in the family and stay NaN):
+    the i-th smallest of m becomes max over j <= i of min(1, (m - j + 1) p_(j))."""
+    p = np.asarray(p_values, dtype=float)
+    out = np.full(p.shape, math.nan)
+    idx = np.flatnonzero(np.isfinite(p))
+    order = idx[np.argsort(p[idx], kind="stable")]
+    m, running = len(order), 0.0
+    for rank, i in enumerate(order):
+        running = max(running, min(1.0, (m - rank) * p[i]))
+        out[i] = running
+    return out.tolist()
 
 
 def _difference(
@@ -753,7 +775,8 @@ def table_methods(
     first one (the group of the first agent, as Table 4's baseline).
 
     One row per metric: per method the mean over its agents, their SD (ddof 1) and how many had a value;
-    per other method the difference of means, its ``confidence`` bootstrap CI and the Mann–Whitney p. A
+    per other method the difference of means, its ``confidence`` bootstrap CI, the Mann–Whitney p and that
+    p adjusted by Holm over the table's metrics (each comparison one family). A
     single agent's frames share its weights, so frames are not independent draws of a method: the agents
     are the units here. ``groups``: method → agent names (default :func:`seed_groups`). Empty when no
     method has two agents (Tables 3 and 4 show single agents).
@@ -780,7 +803,12 @@ def table_methods(
             pair = f"{g} − {base}"
             row[pair], row[f"CI low {pair}"], row[f"CI high {pair}"], row[f"p {pair}"] = diff, low, high, p
         records.append(row)
-    return pd.DataFrame.from_records(records)
+    table = pd.DataFrame.from_records(records)
+    for g in others:  # the table's metrics are one family per comparison
+        pair = f"{g} − {base}"
+        position = table.columns.get_loc(f"p {pair}") + 1
+        table.insert(position, f"p Holm {pair}", holm(table[f"p {pair}"].tolist()))
+    return table
 
 
 def to_markdown(df: pd.DataFrame, digits: int = 3) -> str:

@@ -358,6 +358,7 @@ def _summary(values: dict[str, dict[str, float | None]]) -> dict[str, object]:
         out["correlation"][agent] = {
             st: {sig: {"r": v.get("r", 0.5), "n": 9} for sig in m.SIGNALS} for st in m.STATISTICS
         }
+        out.setdefault("salient_fraction", {})[agent] = v.get("salient", 0.5)
     return out
 
 
@@ -374,10 +375,10 @@ def test_seed_groups_follow_the_study_names() -> None:
 def test_method_table_by_hand() -> None:
     summary = _summary(
         {
-            "tcp_s0": {"overall": 0.1, "pedestrians": 0.2, "r": 0.1},
-            "tcp_s1": {"overall": 0.3, "r": 0.3},  # no walker in view: pedestrians None
-            "dtcp_s0": {"overall": 0.4, "pedestrians": 0.1, "r": 0.5},
-            "dtcp_s1": {"overall": 0.6, "pedestrians": 0.3, "r": 0.7},
+            "tcp_s0": {"overall": 0.1, "pedestrians": 0.2, "r": 0.1, "salient": 0.1},
+            "tcp_s1": {"overall": 0.3, "r": 0.3, "salient": 0.2},  # no walker in view: pedestrians None
+            "dtcp_s0": {"overall": 0.4, "pedestrians": 0.1, "r": 0.5, "salient": 0.3},
+            "dtcp_s1": {"overall": 0.6, "pedestrians": 0.3, "r": 0.7, "salient": 0.5},
         }
     )
     table = m.table_methods(summary).set_index("metric")
@@ -396,7 +397,19 @@ def test_method_table_by_hand() -> None:
     r = table.loc["r mass / steer_ctrl"]
     assert r["mean dtcp"] == pytest.approx(0.6) and r["dtcp − tcp"] == pytest.approx(0.4)
     assert table.loc["overall GTC", "dtcp − tcp"] == pytest.approx(0.0)
+    assert table.loc["salient fraction", "dtcp − tcp"] == pytest.approx(0.25)
+    # Holm over the rows with a p: overall IoU, salient fraction and both r at 1/3 (the smallest of 9),
+    # GTC, SC and the concepts at 1 (tied values): every adjusted p is 1
+    assert table["p Holm dtcp − tcp"].dropna().tolist() == [1.0] * 9
+    assert math.isnan(table.loc["pedestrians IoU", "p Holm dtcp − tcp"])
     assert list(table.index[:5]) == [f"{c} IoU" for c in m.CATEGORIES]
+
+
+def test_holm_by_hand() -> None:
+    # sorted 0.01, 0.03, 0.04 of m = 3: 3 x 0.01, then max(0.03, 2 x 0.03), then max(0.06, 1 x 0.04)
+    out = m.holm([0.01, 0.04, 0.03, math.nan])
+    assert out[:3] == pytest.approx([0.03, 0.06, 0.06]) and math.isnan(out[3])
+    assert m.holm([0.5, 0.9]) == [1.0, 1.0] and m.holm([]) == []
 
 
 def test_method_table_is_empty_for_single_agents_and_refuses_unknown_names() -> None:
