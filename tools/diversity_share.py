@@ -9,7 +9,8 @@ fixed training batches (no augmentation, float32), this prints:
   meet) of the diversity terms (unweighted) and of every other term together, their cosine, and the
   diversity term's share of the encoder gradient, λ‖∇L_div‖ / ‖∇L_rest‖, for the paper's λ and for λ scaled
   to this map's range (5e-5 × 232 / 64);
-- the same share at the run's own λ_div (``share_run``), where the run set one (``diversity_weight``);
+- the same share at the run's own λ_div (``share_run``, and ``adam_share_run`` of Adam's step), where the
+  run set one (``diversity_weight``);
 - the λ at which the diversity gradient would be 10 % of the rest's;
 - the same norms and share on the attention MLPs (``init_att`` and ``wp_att``), which the diversity terms
   also reach through the attention-weighted maps (``attention`` in the JSON);
@@ -28,6 +29,7 @@ import json
 import sys
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -115,6 +117,7 @@ def measure(run_dir: Path, batches: int, batch_size: int, seed: int) -> dict[str
     span = min(c, h * w)  # L_div spans [−span, −1] on this network
     scaled = DTCP_DIVERSITY_WEIGHT * PAPER_RANGE / span
     lambda_run = config_data.get("diversity_weight")  # None: the preset's (5e-5 for DTCP, 0 for TCP)
+    results: list[dict[str, object]] = []
     out: dict[str, object] = {
         "run": str(run_dir),
         "batches": batches,
@@ -125,7 +128,7 @@ def measure(run_dir: Path, batches: int, batch_size: int, seed: int) -> dict[str
         "lambda_run": lambda_run,
         "map_shape": [c, h, w],
         "l_div_span": [-span, -1],
-        "checkpoints": [],
+        "checkpoints": results,
     }
     for path in ckpts:
         model, payload = load_checkpoint(path)
@@ -168,7 +171,7 @@ def measure(run_dir: Path, batches: int, batch_size: int, seed: int) -> dict[str
                 for name, (d, r) in split.items()
             }
         enc, att = figures["encoder"], figures["attention"]
-        row = {
+        row: dict[str, Any] = {
             "checkpoint": str(path.relative_to(run_dir)),
             "epoch": int(payload.get("epoch", 0)),
             "l_div": float(np.mean(l_div)),
@@ -179,7 +182,9 @@ def measure(run_dir: Path, batches: int, batch_size: int, seed: int) -> dict[str
             "attention": att,
             "adam_share": adam_share,
         }
-        out["checkpoints"].append(row)  # type: ignore[union-attr]
+        if adam_share is not None and lambda_run is not None:  # the share is linear in λ
+            row["adam_share_run"] = {k: v * lambda_run / DTCP_DIVERSITY_WEIGHT for k, v in adam_share.items()}
+        results.append(row)
         print(
             f"{row['checkpoint']:>22}  L_div {row['l_div']:+.3f}  future {row['l_future_div']:+.3f}  "
             f"|g_div| {enc['grad_div']:.3e}  |g_rest| {enc['grad_rest']:.3e}  cos {enc['cosine']:+.3f}  "
@@ -191,6 +196,12 @@ def measure(run_dir: Path, batches: int, batch_size: int, seed: int) -> dict[str
                 if adam_share is None
                 else f"; of Adam's step: encoder {adam_share['encoder']:.2e}, attention "
                 f"{adam_share['attention']:.2e}"
+            )
+            + (
+                f" (at the run's λ: {row['adam_share_run']['encoder']:.2e}, "
+                f"{row['adam_share_run']['attention']:.2e})"
+                if "adam_share_run" in row
+                else ""
             ),
             flush=True,
         )
