@@ -166,8 +166,10 @@ def work(profile: Any, frames: float | None = None, costs: UnitCosts = MEASURED)
         cap = profile.interpret_max_steps * INTERPRET_METRES_PER_STEP
         km = sum(min(loaded.lengths[i], cap) for i in ids) / 1000.0
         students = len(profile.methods) * (len(profile.train_seeds) if profile.interpret_all_seeds else 1)
-        # driver "own": one task per student, spread over the local pool (a distributed backend: the same)
-        out.append(Work("interpret", students * km, "student km", students, students))
+        # driver "own": one task per student on the study's local pool of `workers` processes, whatever the
+        # backend (no Ray path): at most that many at once
+        pool = max(1, min(students, profile.workers))
+        out.append(Work("interpret", students * km, "student km", pool, pool))
     return out
 
 

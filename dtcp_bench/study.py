@@ -292,12 +292,12 @@ def _hash(obj: Any) -> str:
 
 
 # profile fields that do not change a study's results: a study folder resumes across a change of them
-NOT_IDENTITY = ("description", "workers")
+# (interpret_all_seeds changes only the interpretation, whose step inputs and the report's record it: a
+# change re-runs those two steps, and a study from before the field resumes with either value)
+NOT_IDENTITY = ("description", "workers", "interpret_all_seeds")
 STUDY_VERDICT = "qualification.json"  # the study's own verdict, in OUT/qualify/
 # what a field meant in ledgers written before it existed, where its default is not that old behaviour
 PREDATED: dict[str, Any] = {"qualify_heldout_suite": None}  # studies before the held-out gate ran none
-# (``interpret_all_seeds`` is not here: a study from before it resumes as one with it, and its interpret step,
-# whose inputs include it, runs again over every seed)
 
 
 def _identity_hash(profile: dict[str, Any]) -> str:

@@ -512,11 +512,13 @@ def render_tables(tables: dict[str, pd.DataFrame], config: InterpretConfig, driv
             "## Over training seeds: each method's mean, and each method against the first",
             "",
             f"{saliency} Units: the agents ({sizes}); an agent's value is its mean over its frames, all "
-            f"towns (Tables 3 and 4). SD over agents; the difference of means with a 95 % bootstrap CI "
-            f"({metrics.METHODS_N_BOOT:,} draws, each method's agents resampled on their own) and the "
-            "two-sided Mann–Whitney p, then that p adjusted by Holm over the table's metrics (one family per "
-            f"comparison). Table 4's statistic: {config.statistic}. A GTC difference is read beside the "
-            "salient fraction: a larger mask covers more of any object.",
+            "towns (Tables 3 and 4; for the r rows its correlation over them). SD over agents; the "
+            f"difference of means with a 95 % percentile bootstrap CI ({metrics.METHODS_N_BOOT:,} draws, "
+            "each method's agents resampled on their own; with n agents a side its standard error is about "
+            "√((n − 1) / n) of the usual one, so it is narrow for few agents) and the two-sided Mann–Whitney "
+            "p, then that p adjusted by Holm over the table's metrics (one family per comparison). "
+            f"{metrics.design_floor(methods)} Table 4's statistic: {config.statistic}. A GTC difference is "
+            "read beside the salient fraction: a larger mask covers more of any object.",
             "",
             metrics.to_markdown(tables["methods"]),
         ]

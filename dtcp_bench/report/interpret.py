@@ -747,6 +747,22 @@ def holm(p_values: Sequence[float]) -> list[float]:
     return out.tolist()
 
 
+def design_floor(table: pd.DataFrame) -> str:
+    """A sentence on the smallest p the method table's design can give: a Mann–Whitney test of n_a against
+    n_b agents with every one of one side above the other's, 2 / C(n_a + n_b, n_a), and that times the
+    number of metrics after Holm."""
+    sizes = {c[2:]: int(table[c].max()) for c in table.columns if c.startswith("n ")}
+    if len(sizes) < 2:
+        return ""
+    base, parts = next(iter(sizes)), []
+    family = max((int(table[c].notna().sum()) for c in table.columns if c.startswith("p Holm ")), default=0)
+    for g, n in list(sizes.items())[1:]:
+        floor = 2.0 / math.comb(n + sizes[base], n) if n and sizes[base] else math.nan
+        holm_floor = min(1.0, family * floor)
+        parts.append(f"{g} ({n}) against {base} ({sizes[base]}): {floor:.3g}, {holm_floor:.3g} after Holm")
+    return f"The smallest p these sizes allow (complete separation): {'; '.join(parts)}."
+
+
 def _difference(
     a: np.ndarray, b: np.ndarray, rng: np.random.Generator, n_boot: int, confidence: float
 ) -> tuple[float, float, float, float]:

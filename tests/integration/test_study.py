@@ -61,6 +61,11 @@ def test_ledger_skips_done_steps_and_refuses_another_profile(tmp_path: Path) -> 
     assert Ledger(tmp_path, profile).done("collect", ["b"]) is not None
     with pytest.raises(StudyError, match="another profile"):  # unless the profile now sets another value
         Ledger(tmp_path, get_profile("smoke", {"select_every_epochs": 1}))
+    # a study from before interpret_all_seeds resumes with either value (only the interpretation uses it)
+    del stored["profile"]["interpret_all_seeds"]
+    (tmp_path / "study.json").write_text(json.dumps(stored))
+    for value in (False, True):
+        assert Ledger(tmp_path, get_profile("smoke", {"interpret_all_seeds": value})).done("collect", ["b"])
 
 
 @pytest.mark.slow

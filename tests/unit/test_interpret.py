@@ -274,7 +274,7 @@ def test_summary_skips_empty_ground_truth_and_groups_by_town() -> None:
         r["vehicles_iou"] = r["vehicles_gtc"] = r["vehicles_sc"] = iou
         for name in m.CONCEPT_CLASSES:
             r[f"concept_{name}_iou"] = iou
-        r.update({"lateral_centroid": stat, "left_right_balance": stat, "mass": 0.5, "salient_fraction": 0.1})
+        r.update({"lateral_centroid": stat, "left_right_balance": stat, "mass": 0.5, "salient_fraction": iou})
         return r
 
     rows = [
@@ -293,6 +293,9 @@ def test_summary_skips_empty_ground_truth_and_groups_by_town() -> None:
     expected = sps.pearsonr([0.3, 0.1, 0.4, 0.0], [0.1, 0.2, 0.3, 0.4]).statistic
     assert corr["n"] == 4 and corr["r"] == pytest.approx(expected)
     assert math.isnan(summary["correlation"]["tcp"]["mass"]["steer_ctrl"]["r"])  # constant statistic
+    assert summary["salient_fraction"]["tcp"] == pytest.approx(
+        0.3
+    )  # the frames with a value: (0.2+0.6+0.1)/3
     table = m.table_shared_interest(summary)
     assert list(table["town"]) == ["a", "b", "all"]
     assert "| town | agent |" in m.to_markdown(m.table_concepts(summary))
@@ -381,7 +384,13 @@ def test_method_table_by_hand() -> None:
             "dtcp_s1": {"overall": 0.6, "pedestrians": 0.3, "r": 0.7, "salient": 0.5},
         }
     )
-    table = m.table_methods(summary).set_index("metric")
+    flat = m.table_methods(summary)
+    # 2 against 2 agents: at best 2 / C(4, 2) = 1/3; over the 9 metrics with a p Holm makes that 1
+    assert m.design_floor(flat) == (
+        "The smallest p these sizes allow (complete separation): "
+        "dtcp (2) against tcp (2): 0.333, 1 after Holm."
+    )
+    table = flat.set_index("metric")
     row = table.loc["overall IoU"]
     assert row["mean tcp"] == pytest.approx(0.2) and row["mean dtcp"] == pytest.approx(0.5)
     assert row["SD tcp"] == pytest.approx(math.sqrt(0.02)) and row["n tcp"] == 2
@@ -436,9 +445,11 @@ def test_report_interpret_imports_neither_torch_nor_gymnasium() -> None:
 SIZE = 64
 
 
-def _student(tmp_path: Path, name: str) -> Path:
-    """A tiny random student checkpoint and its agent spec, named ``name``."""
-    ckpt = tiny_student_checkpoint(tmp_path / f"{name}.pt", SIZE, seed=len(name), model=name)
+def _student(tmp_path: Path, name: str, seed: int | None = None) -> Path:
+    """A tiny random student checkpoint and its agent spec, named ``name`` (weights from ``seed``, by default
+    the name's length)."""
+    seed = len(name) if seed is None else seed
+    ckpt = tiny_student_checkpoint(tmp_path / f"{name}.pt", SIZE, seed=seed, model=name.split("_")[0])
     spec = tmp_path / f"{name}.toml"
     spec.write_text(
         f'name = "{name}"\nentry_point = "dtcp_bench.policy.agent:TCPAgent"\ncheckpoint = "{ckpt.name}"\n'
@@ -505,7 +516,8 @@ def test_driver_smoke_writes_every_output_for_both_agents(tmp_path: Path, driver
 def test_driver_in_two_processes_gives_the_serial_outputs_and_the_table_over_seeds(tmp_path: Path) -> None:
     from dtcp_bench.evaluate.interpret_run import INTERPRET_FILE, TABLE_FILES, TABLES_MD, interpret
 
-    specs = [_student(tmp_path, name) for name in ("tcp_s0", "tcp_s1", "dtcp_s0", "dtcp_s1")]
+    names = ("tcp_s0", "tcp_s1", "dtcp_s0", "dtcp_s1")
+    specs = [_student(tmp_path, name, seed) for seed, name in enumerate(names)]  # four different networks
     saved = {}
     for workers in (1, 2):
         out = tmp_path / f"out{workers}"
@@ -513,6 +525,7 @@ def test_driver_in_two_processes_gives_the_serial_outputs_and_the_table_over_see
             specs,
             "smoke",
             out,
+            seeds=[0, 1],
             max_routes=1,
             max_steps=20,
             stride=10,
@@ -525,14 +538,13 @@ def test_driver_in_two_processes_gives_the_serial_outputs_and_the_table_over_see
         saved[workers]["md"] = (out / TABLES_MD).read_text()
     assert saved[2] == saved[1]
     # the frames in the serial order: route, seed, then agent
-    assert [f["agent"] for f in saved[1]["frames"]] == [
-        a for a in ("tcp_s0", "tcp_s1", "dtcp_s0", "dtcp_s1") for _ in (0, 10)
-    ]
+    order = [(f["seed"], f["agent"], f["step"]) for f in saved[1]["frames"]]
+    assert order == [(seed, a, step) for seed in (0, 1) for a in names for step in (0, 10)]
     methods = {row["metric"]: row for row in saved[1]["methods"]}
     road = methods["concept road IoU"]  # every frame has road pixels
     by_agent = [saved[1]["concepts"][a]["all"]["road"]["iou"] for a in ("tcp_s0", "tcp_s1")]
     assert road["n tcp"] == 2 and road["mean tcp"] == pytest.approx(np.mean(by_agent))
-    assert road["SD tcp"] == pytest.approx(np.std(by_agent, ddof=1))
+    assert by_agent[0] != by_agent[1] and road["SD tcp"] == pytest.approx(np.std(by_agent, ddof=1))
     assert "Over training seeds" in saved[1]["md"] and "(tcp 2, dtcp 2)" in saved[1]["md"]
     with pytest.raises(ConfigError, match="workers"):
         interpret(specs, "smoke", tmp_path / "bad", workers=0, progress=False)
