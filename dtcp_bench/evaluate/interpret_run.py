@@ -506,7 +506,7 @@ def render_tables(tables: dict[str, pd.DataFrame], config: InterpretConfig, driv
     ]
     if not tables["methods"].empty:
         methods = tables["methods"]
-        sizes = ", ".join(f"{c[2:]} {int(methods[c].max())}" for c in methods.columns if c.startswith("n "))
+        sizes = ", ".join(f"{g} {n}" for g, n in metrics.method_sizes(methods).items())
         parts += [
             "",
             "## Over training seeds: each method's mean, and each method against the first",

@@ -20,6 +20,7 @@ import pandas as pd
 from scipy import stats as sps
 
 from dtcp_bench.errors import ConfigError
+from dtcp_bench.report.stats import _percentile
 from dtcp_bench.types import LIGHT_INSTANCE_BASE, LIGHT_LINE_INSTANCE_BASE, SemanticClass
 
 # ------------------------------------------------------------------------------------------------------------
@@ -551,8 +552,10 @@ def summarise(frames: pd.DataFrame, agents: Sequence[str]) -> dict[str, Any]:
     shared: dict[str, Any] = {}
     concepts: dict[str, Any] = {}
     correlation: dict[str, Any] = {}
+    salient: dict[str, float] = {}
     for agent in agents:
         rows = frames[frames["agent"] == agent] if len(frames) else frames
+        salient[agent] = _mean(rows["salient_fraction"]) if len(rows) else math.nan
         by_town = {str(t): g for t, g in rows.groupby("town", sort=True)} if len(rows) else {}
         shared[agent] = {
             "all": _metric_block(rows) if len(rows) else {},
@@ -601,12 +604,7 @@ def summarise(frames: pd.DataFrame, agents: Sequence[str]) -> dict[str, Any]:
         "correlation": correlation,
         "comparisons": comparisons,
         # the salient mask's share of the image: GTC grows with it, so a GTC difference needs it beside
-        "salient_fraction": {
-            agent: _mean(frames.loc[frames["agent"] == agent, "salient_fraction"])
-            if len(frames)
-            else math.nan
-            for agent in agents
-        },
+        "salient_fraction": salient,
         "agents_without_frames": missing,
     }
 
@@ -747,11 +745,16 @@ def holm(p_values: Sequence[float]) -> list[float]:
     return out.tolist()
 
 
+def method_sizes(table: pd.DataFrame) -> dict[str, int]:
+    """Method -> its agents in a :func:`table_methods` table (the most that had a value for any metric)."""
+    return {c[2:]: int(table[c].max()) for c in table.columns if c.startswith("n ")}
+
+
 def design_floor(table: pd.DataFrame) -> str:
     """A sentence on the smallest p the method table's design can give: a Mann–Whitney test of n_a against
     n_b agents with every one of one side above the other's, 2 / C(n_a + n_b, n_a), and that times the
     number of metrics after Holm."""
-    sizes = {c[2:]: int(table[c].max()) for c in table.columns if c.startswith("n ")}
+    sizes = method_sizes(table)
     if len(sizes) < 2:
         return ""
     base, parts = next(iter(sizes)), []
@@ -774,9 +777,9 @@ def _difference(
     boots = a[rng.integers(0, len(a), (n_boot, len(a)))].mean(axis=1) - b[
         rng.integers(0, len(b), (n_boot, len(b)))
     ].mean(axis=1)
-    low, high = np.quantile(boots, [(1.0 - confidence) / 2.0, (1.0 + confidence) / 2.0])
+    low, high = _percentile(boots, confidence)
     p = float(sps.mannwhitneyu(a, b, alternative="two-sided").pvalue)
-    return diff, float(low), float(high), p
+    return diff, low, high, p
 
 
 def table_methods(
